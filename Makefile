@@ -1,5 +1,5 @@
 PY ?= .venv/bin/python
-PYTHON_BOOT ?= $(shell command -v python3.12 || ls /root/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | head -1)
+PYTHON_BOOT ?= $(shell for c in python3.12 python3.13 /root/.pyenv/versions/3.12*/bin/python3.12; do $$c --version >/dev/null 2>&1 && echo $$c && break; done)
 
 .PHONY: install test test-slow bench
 
