@@ -1,0 +1,110 @@
+"""Configs for the feedback-driven policy (inverse dynamics) and its behaviour-cloning baseline.
+
+`get_config(preset)` returns an `ml_collections.ConfigDict`; presets:
+  tiny   unit tests: 16 px, 1 layer, dim 32, a few seconds per test
+  cpu    the CPU default: 64 px, a ViT-tiny-like backbone sized for 10k steps at batch 64
+         on a 2-core machine in well under an hour (see benchmarks/policy_train_speed.py)
+  paper  accelerators: 128 px, ViT-S-like (dim 384, 6 layers, 6 heads), batch 128
+
+Sections:
+  model   architecture (everything here must match to resume or load a checkpoint)
+  loss    action loss ("huber" | "mse"), Huber delta, gripper BCE weight
+  optim   AdamW with linear warm-up, step decay x decay_factor at decay_at * num_steps, clipping
+  ema     EMA of params: decay, update every `every` steps, warm-up
+  train   steps, batch size, steps per jit call (lax.scan), logging/eval/checkpoint intervals
+  data    data source ("synthetic" when `path` is empty), goal interval k_max
+  control test-time gripper threshold
+"""
+from __future__ import annotations
+
+import ml_collections
+
+PRESETS = ("tiny", "cpu", "paper")
+
+
+def _base() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.preset = "cpu"
+
+    c.model = ml_collections.ConfigDict()
+    c.model.kind = "idm"  # "idm" (feedback-driven, current + goal) or "bc" (current + instruction)
+    c.model.image_size = 64
+    c.model.patch_size = 8
+    c.model.rgb_dim = 128
+    c.model.rgb_layers = 4
+    c.model.rgb_heads = 4
+    c.model.depth_dim = 64
+    c.model.depth_layers = 2
+    c.model.depth_heads = 2
+    c.model.mlp_ratio = 4.0
+    c.model.se_reduction = 4
+    c.model.agg_heads = 4
+    c.model.agg_mlp_ratio = 4.0
+    c.model.embed_dim = 128
+    c.model.head_hidden = (256, 128)
+    c.model.lang_dim = 384
+
+    c.loss = ml_collections.ConfigDict()
+    c.loss.action_loss = "huber"
+    c.loss.huber_delta = 1.0
+    c.loss.gripper_weight = 0.1
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.lr = 3e-4
+    c.optim.weight_decay = 0.01
+    c.optim.b1 = 0.9
+    c.optim.b2 = 0.999
+    c.optim.warmup_steps = 500
+    c.optim.decay_at = 0.7
+    c.optim.decay_factor = 0.1
+    c.optim.grad_clip = 1.0
+
+    c.ema = ml_collections.ConfigDict()
+    c.ema.decay = 0.999
+    c.ema.every = 1
+    c.ema.warmup = True
+
+    c.train = ml_collections.ConfigDict()
+    c.train.seed = 0
+    c.train.num_steps = 10_000
+    c.train.batch_size = 64
+    c.train.steps_per_call = 10
+    c.train.log_every = 100
+    c.train.eval_every = 1000
+    c.train.eval_batches = 4
+    c.train.ckpt_every = 1000
+    c.train.max_to_keep = 3
+
+    c.data = ml_collections.ConfigDict()
+    c.data.path = ""  # empty: synthetic moving squares
+    c.data.k_max = 5
+    c.data.num_distractors = 2
+
+    c.control = ml_collections.ConfigDict()
+    c.control.gripper_close_threshold = 0.4  # close when 1 - sigmoid(logit_open) > threshold
+    return c
+
+
+def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
+    """The named preset as a ConfigDict (see the module docstring). Unknown names raise ValueError."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown policy preset {preset!r}; choose one of {PRESETS}")
+    c = _base()
+    c.preset = preset
+    if preset == "tiny":
+        c.model.update(dict(image_size=16, patch_size=4, rgb_dim=32, rgb_layers=1, rgb_heads=2,
+                            depth_dim=16, depth_layers=1, depth_heads=2, mlp_ratio=2.0, agg_heads=2,
+                            agg_mlp_ratio=2.0, embed_dim=32, head_hidden=(32, 32)))
+        c.optim.update(dict(lr=1e-3, warmup_steps=5))
+        c.ema.decay = 0.9
+        c.train.update(dict(num_steps=40, batch_size=16, steps_per_call=4, log_every=4, eval_every=20,
+                            eval_batches=1, ckpt_every=20))
+        c.data.num_distractors = 1
+    elif preset == "paper":
+        c.model.update(dict(image_size=128, patch_size=8, rgb_dim=384, rgb_layers=12, rgb_heads=6,
+                            depth_dim=384, depth_layers=6, depth_heads=6, agg_heads=12, embed_dim=384,
+                            head_hidden=(1024, 512)))
+        c.optim.update(dict(lr=1e-4, warmup_steps=1000))
+        c.train.update(dict(num_steps=200_000, batch_size=128, steps_per_call=1, log_every=200,
+                            eval_every=5000, ckpt_every=5000))
+    return c

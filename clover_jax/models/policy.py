@@ -1,0 +1,338 @@
+"""Feedback-driven policy (inverse dynamics) and its behaviour-cloning baseline (Flax linen).
+
+State encoder (shared by current and goal frames):
+  RGB ViT [B,H,W,3] -> [B,g,g,d_rgb];  depth ViT [B,H,W,1] -> [B,g,g,d_depth]  (same token grid g)
+  concat on channels -> 3x3 conv to d_rgb -> squeeze-and-excitation channel gate -> tokens [B,g*g,d_rgb]
+  token aggregator: multi-head attention pooling with a learned query (one for "cur", one for
+  "goal"; every other weight shared) -> 2-layer MLP -> state embedding [B,E]
+Feedback policy (IDM): error = e_goal - e_cur -> MLP heads: action [B,6] (tanh) and gripper
+  logit [B] (logit of "gripper open").
+BC baseline: the same backbone on the current frame only ("cur" query); its embedding is
+  concatenated with a projection of the 384-d instruction embedding before the same heads.
+
+Inputs: rgb float32 in [-1, 1] [B,S,S,3]; depth float32 (normalised) [B,S,S,1]; S = image_size.
+Images of another shape raise ValueError stating the expected shape.
+
+Entry points: `build_policy(config) -> Policy`, `Policy.init / apply / embed / predict_action`,
+`cosine_distance(a, b)`, `make_policy_loss(policy, loss_config)`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from clover_jax.models.vit import MlpBlock, ViT
+
+QUERIES = ("cur", "goal")
+
+
+def cosine_distance(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
+    """1 - cos(a, b) along the last axis. a, b: [..., E] -> [...]; 0 for identical vectors."""
+    a = a.astype(jnp.float32)
+    b = b.astype(jnp.float32)
+    num = jnp.sum(a * b, axis=-1)
+    den = jnp.sqrt(jnp.sum(a * a, axis=-1) * jnp.sum(b * b, axis=-1))
+    return 1.0 - num / jnp.maximum(den, eps)
+
+
+def _check_image(name: str, x: jax.Array, size: int, channels: int) -> None:
+    expected = (size, size, channels)
+    if x.ndim != 4 or tuple(x.shape[1:]) != expected:
+        raise ValueError(f"{name} must have shape [B, {size}, {size}, {channels}], got {tuple(x.shape)}")
+
+
+class SqueezeExcite(nn.Module):
+    """Channel gate: x * sigmoid(W2 relu(W1 mean_tokens(x))). x: [B, h, w, C] -> same shape."""
+
+    reduction: int = 4
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        s = jnp.mean(x, axis=(1, 2))
+        s = nn.relu(nn.Dense(max(c // self.reduction, 1), name="squeeze")(s))
+        g = nn.sigmoid(nn.Dense(c, name="excite")(s))
+        return x * g[:, None, None, :]
+
+
+class AttentionPool(nn.Module):
+    """Multi-head attention pooling with `num_queries` learned queries, then a 2-layer MLP.
+
+    tokens [B, L, D], query index q (static int) -> embedding [B, out_dim].
+    All weights except the query vectors are shared between queries.
+    """
+
+    num_heads: int
+    mlp_ratio: float
+    out_dim: int
+    num_queries: int = 2
+
+    @nn.compact
+    def __call__(self, tokens, query_index: int):
+        b, _, d = tokens.shape
+        queries = self.param("query_vectors", nn.initializers.normal(0.02), (self.num_queries, d))
+        q = jnp.broadcast_to(queries[query_index][None, None, :], (b, 1, d))
+        kv = nn.LayerNorm(name="ln_kv")(tokens)
+        pooled = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, name="attn")(q, kv)[:, 0]
+        pooled = nn.LayerNorm(name="ln_mlp")(pooled)
+        return MlpBlock(int(d * self.mlp_ratio), self.out_dim, name="mlp")(pooled)
+
+
+class StateEncoder(nn.Module):
+    """RGB-D frames -> state embedding for query "cur" or "goal". See the module docstring."""
+
+    image_size: int
+    patch_size: int
+    rgb_dim: int
+    rgb_layers: int
+    rgb_heads: int
+    depth_dim: int
+    depth_layers: int
+    depth_heads: int
+    mlp_ratio: float
+    se_reduction: int
+    agg_heads: int
+    agg_mlp_ratio: float
+    embed_dim: int
+    num_queries: int = 2
+
+    def setup(self):
+        self.rgb_vit = ViT(self.patch_size, self.rgb_dim, self.rgb_layers, self.rgb_heads, self.mlp_ratio)
+        self.depth_vit = ViT(self.patch_size, self.depth_dim, self.depth_layers, self.depth_heads, self.mlp_ratio)
+        self.fuse = nn.Conv(self.rgb_dim, kernel_size=(3, 3), padding="SAME")
+        self.se = SqueezeExcite(self.se_reduction)
+        self.pool = AttentionPool(self.agg_heads, self.agg_mlp_ratio, self.embed_dim, self.num_queries)
+
+    def tokens(self, rgb, depth):
+        """rgb [B,S,S,3], depth [B,S,S,1] -> fused tokens [B, g*g, rgb_dim]."""
+        f_rgb = self.rgb_vit(rgb)
+        f_depth = self.depth_vit(depth)
+        x = self.se(self.fuse(jnp.concatenate([f_rgb, f_depth], axis=-1)))
+        b, gh, gw, c = x.shape
+        return x.reshape(b, gh * gw, c)
+
+    def aggregate(self, tokens, which: str):
+        """tokens [B, L, D] -> embedding [B, embed_dim] with the `which` query."""
+        return self.pool(tokens, QUERIES.index(which))
+
+    def __call__(self, rgb, depth, which: str):
+        return self.aggregate(self.tokens(rgb, depth), which)
+
+
+class ActionHeads(nn.Module):
+    """x [B, F] -> (action [B, 6] in (-1, 1), gripper logit [B]); ReLU MLPs of widths `hidden`."""
+
+    hidden: tuple
+
+    @nn.compact
+    def __call__(self, x):
+        def mlp(h, out, name):
+            for i, w in enumerate(self.hidden):
+                h = nn.relu(nn.Dense(w, name=f"{name}_fc{i}")(h))
+            return nn.Dense(out, name=f"{name}_out")(h)
+
+        action = jnp.tanh(mlp(x, 6, "action"))
+        gripper = mlp(x, 1, "gripper")[:, 0]
+        return action, gripper
+
+
+def _encoder_kwargs(m) -> dict:
+    names = [f.name for f in dataclasses.fields(StateEncoder) if f.name not in ("parent", "name", "num_queries")]
+    return {k: getattr(m, k) for k in names}
+
+
+class FeedbackPolicy(nn.Module):
+    """Inverse-dynamics policy pi(a | O_cur, O_goal) acting on the embedding error e_goal - e_cur.
+
+    __call__(rgb_cur, depth_cur, rgb_goal, depth_goal) -> dict
+      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E]
+    embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
+    """
+
+    image_size: int
+    patch_size: int
+    rgb_dim: int
+    rgb_layers: int
+    rgb_heads: int
+    depth_dim: int
+    depth_layers: int
+    depth_heads: int
+    mlp_ratio: float
+    se_reduction: int
+    agg_heads: int
+    agg_mlp_ratio: float
+    embed_dim: int
+    head_hidden: tuple
+
+    def setup(self):
+        self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=2)
+        self.heads = ActionHeads(tuple(self.head_hidden))
+
+    def _check(self, rgb, depth, suffix=""):
+        _check_image("rgb" + suffix, rgb, self.image_size, 3)
+        _check_image("depth" + suffix, depth, self.image_size, 1)
+
+    def embed(self, rgb, depth, which: str):
+        if which not in QUERIES:
+            raise ValueError(f"which must be one of {QUERIES}, got {which!r}")
+        self._check(rgb, depth)
+        return self.encoder(rgb, depth, which)
+
+    def __call__(self, rgb_cur, depth_cur, rgb_goal, depth_goal):
+        self._check(rgb_cur, depth_cur, "_cur")
+        self._check(rgb_goal, depth_goal, "_goal")
+        if rgb_cur.shape[0] != rgb_goal.shape[0]:
+            raise ValueError(f"current and goal batches differ: {rgb_cur.shape[0]} vs {rgb_goal.shape[0]}")
+        b = rgb_cur.shape[0]
+        # one backbone pass over current and goal frames together, then the two queries
+        tokens = self.encoder.tokens(jnp.concatenate([rgb_cur, rgb_goal]), jnp.concatenate([depth_cur, depth_goal]))
+        e_cur = self.encoder.aggregate(tokens[:b], "cur")
+        e_goal = self.encoder.aggregate(tokens[b:], "goal")
+        action, gripper = self.heads(e_goal - e_cur)
+        return {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal}
+
+
+class BCPolicy(nn.Module):
+    """Behaviour-cloning baseline pi(a | O_cur, instruction) on the same backbone (no goal frame).
+
+    __call__(rgb_cur, depth_cur, lang_emb [B, lang_dim]) -> dict action [B,6], gripper_logit [B], e_cur [B,E]
+    embed(rgb, depth, which="cur") -> [B,E] (only the "cur" query exists)
+    """
+
+    image_size: int
+    patch_size: int
+    rgb_dim: int
+    rgb_layers: int
+    rgb_heads: int
+    depth_dim: int
+    depth_layers: int
+    depth_heads: int
+    mlp_ratio: float
+    se_reduction: int
+    agg_heads: int
+    agg_mlp_ratio: float
+    embed_dim: int
+    head_hidden: tuple
+    lang_dim: int = 384
+
+    def setup(self):
+        self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=1)
+        self.lang_proj = nn.Dense(self.embed_dim)
+        self.heads = ActionHeads(tuple(self.head_hidden))
+
+    def embed(self, rgb, depth, which: str = "cur"):
+        if which != "cur":
+            raise ValueError(f"the BC policy has only the 'cur' query, got {which!r}")
+        _check_image("rgb", rgb, self.image_size, 3)
+        _check_image("depth", depth, self.image_size, 1)
+        return self.encoder(rgb, depth, "cur")
+
+    def __call__(self, rgb_cur, depth_cur, lang_emb):
+        e_cur = self.embed(rgb_cur, depth_cur, "cur")
+        if lang_emb.ndim != 2 or lang_emb.shape != (rgb_cur.shape[0], self.lang_dim):
+            raise ValueError(f"lang_emb must have shape [B, {self.lang_dim}], got {tuple(lang_emb.shape)}")
+        x = jnp.concatenate([e_cur, self.lang_proj(lang_emb)], axis=-1)
+        action, gripper = self.heads(x)
+        return {"action": action, "gripper_logit": gripper, "e_cur": e_cur}
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A built policy: the linen module plus the pure functions a trainer/controller needs.
+
+    kind "idm": apply(params, batch) reads rgb_cur, depth_cur, rgb_goal, depth_goal.
+    kind "bc" : apply(params, batch) reads rgb_cur, depth_cur, lang_emb.
+    """
+
+    module: nn.Module
+    kind: str
+    image_size: int
+    lang_dim: int
+
+    def init(self, rng: jax.Array):
+        """Parameters for this architecture (batch of 1 dummy frames)."""
+        s = self.image_size
+        rgb = jnp.zeros((1, s, s, 3), jnp.float32)
+        depth = jnp.zeros((1, s, s, 1), jnp.float32)
+        if self.kind == "idm":
+            return self.module.init(rng, rgb, depth, rgb, depth)
+        return self.module.init(rng, rgb, depth, jnp.zeros((1, self.lang_dim), jnp.float32))
+
+    def apply(self, params, batch: dict) -> dict:
+        """batch (see clover_jax.data.synthetic) -> outputs dict (action [B,6], gripper_logit [B], ...)."""
+        if self.kind == "idm":
+            return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["rgb_goal"], batch["depth_goal"])
+        return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["lang_emb"])
+
+    def embed(self, params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
+        """State embedding [B,E] of frames rgb [B,S,S,3], depth [B,S,S,1] with query `which`."""
+        return self.module.apply(params, rgb, depth, which, method="embed")
+
+    def predict_action(self, params, batch: dict, gripper_close_threshold: float = 0.4) -> jax.Array:
+        """7-D action [B,7]: 6-D relative action, then gripper +1 (open) / -1 (close).
+
+        The gripper closes when 1 - sigmoid(gripper_logit) > gripper_close_threshold.
+        """
+        out = self.apply(params, batch)
+        p_close = 1.0 - jax.nn.sigmoid(out["gripper_logit"])
+        grip = jnp.where(p_close > gripper_close_threshold, -1.0, 1.0)
+        return jnp.concatenate([out["action"], grip[:, None]], axis=-1)
+
+
+def build_policy(config) -> Policy:
+    """Build the policy described by `config.model` (a ConfigDict from clover_jax.configs.policy)."""
+    m = config.model
+    kwargs = dict(image_size=m.image_size, patch_size=m.patch_size, rgb_dim=m.rgb_dim, rgb_layers=m.rgb_layers,
+                  rgb_heads=m.rgb_heads, depth_dim=m.depth_dim, depth_layers=m.depth_layers,
+                  depth_heads=m.depth_heads, mlp_ratio=float(m.mlp_ratio), se_reduction=m.se_reduction,
+                  agg_heads=m.agg_heads, agg_mlp_ratio=float(m.agg_mlp_ratio), embed_dim=m.embed_dim,
+                  head_hidden=tuple(m.head_hidden))
+    if m.kind == "idm":
+        module = FeedbackPolicy(**kwargs)
+    elif m.kind == "bc":
+        module = BCPolicy(**kwargs, lang_dim=m.lang_dim)
+    else:
+        raise ValueError(f"unknown policy kind {m.kind!r}; expected 'idm' or 'bc'")
+    return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim)
+
+
+def make_policy_loss(policy: Policy, loss_config) -> Callable[[Any, dict, jax.Array], tuple]:
+    """loss_fn(params, batch, rng) -> (loss, metrics) for the trainer.
+
+    loss = Huber(delta) (or MSE) on action[:, :6]  +  gripper_weight * BCE-with-logits, where the
+    gripper target is 1 when batch["action"][:, 6] > 0 (open). Metrics (scalars): loss,
+    action_loss, gripper_bce, action_mse, gripper_acc.
+    """
+    kind = loss_config.action_loss
+    if kind not in ("huber", "mse"):
+        raise ValueError(f"loss.action_loss must be 'huber' or 'mse', got {kind!r}")
+    delta = float(loss_config.huber_delta)
+    w_grip = float(loss_config.gripper_weight)
+
+    def loss_fn(params, batch, rng):
+        del rng  # the policy is deterministic (no dropout)
+        out = policy.apply(params, batch)
+        target = batch["action"][:, :6]
+        err = out["action"] - target
+        if kind == "huber":
+            a_loss = jnp.mean(optax.huber_loss(out["action"], target, delta=delta))
+        else:
+            a_loss = jnp.mean(err ** 2)
+        g_target = (batch["action"][:, 6] > 0).astype(jnp.float32)
+        bce = jnp.mean(optax.sigmoid_binary_cross_entropy(out["gripper_logit"], g_target))
+        loss = a_loss + w_grip * bce
+        metrics = {
+            "loss": loss,
+            "action_loss": a_loss,
+            "gripper_bce": bce,
+            "action_mse": jnp.mean(err ** 2),
+            "gripper_acc": jnp.mean(((out["gripper_logit"] > 0).astype(jnp.float32) == g_target).astype(jnp.float32)),
+        }
+        return loss, metrics
+
+    return loss_fn

@@ -1,0 +1,88 @@
+"""A plain Vision Transformer encoder (Flax linen) that returns its patch-token grid.
+
+Patchify with a strided convolution, add fixed 2-D sin-cos positions, run pre-LN transformer
+blocks, finish with a LayerNorm. No CLS token: the output keeps the spatial token grid so that
+an RGB and a depth encoder with the same grid can be fused token by token.
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+import numpy as np
+
+
+def sincos_2d_positions(grid_h: int, grid_w: int, dim: int, temperature: float = 10000.0) -> np.ndarray:
+    """Fixed 2-D sin-cos position table, [grid_h * grid_w, dim] float32 (row-major tokens).
+
+    A quarter of the channels each holds sin(y), cos(y), sin(x), cos(x) at geometric frequencies.
+    `dim` must be divisible by 4.
+    """
+    if dim % 4:
+        raise ValueError(f"sin-cos positions need dim divisible by 4, got {dim}")
+    quarter = dim // 4
+    omega = 1.0 / temperature ** (np.arange(quarter, dtype=np.float64) / quarter)
+    ys, xs = np.meshgrid(np.arange(grid_h, dtype=np.float64), np.arange(grid_w, dtype=np.float64), indexing="ij")
+    ay = ys.reshape(-1, 1) * omega[None]
+    ax = xs.reshape(-1, 1) * omega[None]
+    table = np.concatenate([np.sin(ay), np.cos(ay), np.sin(ax), np.cos(ax)], axis=1)
+    return table.astype(np.float32)
+
+
+class MlpBlock(nn.Module):
+    """Dense(hidden) -> GELU -> Dense(out). x: [..., D] -> [..., out_dim or D]."""
+
+    hidden_dim: int
+    out_dim: int | None = None
+
+    @nn.compact
+    def __call__(self, x):
+        out_dim = self.out_dim or x.shape[-1]
+        x = nn.Dense(self.hidden_dim, name="fc1")(x)
+        x = nn.gelu(x)
+        return nn.Dense(out_dim, name="fc2")(x)
+
+
+class EncoderBlock(nn.Module):
+    """Pre-LN transformer block: x + MHSA(LN(x)), then x + MLP(LN(x)). x: [B, L, D]."""
+
+    num_heads: int
+    mlp_ratio: float = 4.0
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        h = nn.LayerNorm(name="ln_attn")(x)
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, name="attn")(h, h)
+        x = x + h
+        h = nn.LayerNorm(name="ln_mlp")(x)
+        h = MlpBlock(int(d * self.mlp_ratio), name="mlp")(h)
+        return x + h
+
+
+class ViT(nn.Module):
+    """ViT encoder returning the token grid.
+
+    Input  x: [B, H, W, C] float32, H and W divisible by `patch_size`.
+    Output   : [B, H // patch_size, W // patch_size, dim] float32 (final LayerNorm applied).
+    """
+
+    patch_size: int
+    dim: int
+    num_layers: int
+    num_heads: int
+    mlp_ratio: float = 4.0
+
+    @nn.compact
+    def __call__(self, x):
+        b, h, w, _ = x.shape
+        p = self.patch_size
+        if h % p or w % p:
+            raise ValueError(f"image {h}x{w} is not divisible by patch size {p}")
+        gh, gw = h // p, w // p
+        x = nn.Conv(self.dim, kernel_size=(p, p), strides=(p, p), padding="VALID", name="patchify")(x)
+        x = x.reshape(b, gh * gw, self.dim)
+        x = x + jnp.asarray(sincos_2d_positions(gh, gw, self.dim))[None]
+        for i in range(self.num_layers):
+            x = EncoderBlock(self.num_heads, self.mlp_ratio, name=f"block{i}")(x)
+        x = nn.LayerNorm(name="ln_out")(x)
+        return x.reshape(b, gh, gw, self.dim)
