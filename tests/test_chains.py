@@ -1,0 +1,185 @@
+"""Chain protocol: start states, rules, deterministic generation, numeric states, metrics."""
+import collections
+import itertools
+
+import numpy as np
+import pytest
+
+from clover_jax.envs import chains as C
+from clover_jax.envs import layout
+from clover_jax.envs.tasks import LIFT_TASKS, TASK_CATEGORY, TASK_NAMES
+
+
+def S(blocks=("table", "table", "slider_left"), led=0, bulb=0, slider="right", drawer="closed", grasped=None):
+    if grasped is None:
+        grasped = int("grasped" in blocks)
+    return C.SymbolicState(led, bulb, slider, drawer, tuple(blocks), grasped)
+
+
+@pytest.fixture(scope="module")
+def chains_1000():
+    return C.generate_chains(1000, seed=0)
+
+
+def test_192_initial_states():
+    states = C.initial_states()
+    assert len(states) == 192 == len(set(states))
+    for s in states:
+        assert s.grasped == 0 and s.blocks.count("table") in (1, 2)
+        assert s.blocks.count("slider_left") <= 1 and s.blocks.count("slider_right") <= 1
+        assert set(s.blocks) <= {"table", "slider_left", "slider_right"}
+    assert all(C.num_valid_chains(s) > 0 for s in states)
+    assert collections.Counter((s.led, s.lightbulb, s.slider, s.drawer) for s in states) == {
+        k: 12 for k in itertools.product((0, 1), (0, 1), ("right", "left"), ("closed", "open"))
+    }
+
+
+def test_every_task_has_rules():
+    assert set(C.RULES) == set(TASK_NAMES)
+    assert all(len(C.RULES[t]) >= 1 for t in TASK_NAMES)
+
+
+@pytest.mark.parametrize(
+    "task, state, expect",
+    [
+        ("turn_on_led", S(led=0), S(led=1)),
+        ("turn_on_led", S(led=1), None),
+        ("turn_off_lightbulb", S(bulb=1), S(bulb=0)),
+        ("move_slider_left", S(slider="right"), S(slider="left")),
+        ("move_slider_left", S(slider="left"), None),
+        ("open_drawer", S(drawer="closed"), S(drawer="open")),
+        ("close_drawer", S(drawer="closed"), None),
+        ("rotate_red_block_left", S(), S()),
+        ("push_pink_block_right", S(), None),  # pink is in the slider
+        # door right: the left compartment is reachable
+        ("lift_pink_block_slider", S(slider="right"), S(("table", "table", "grasped"), slider="right")),
+        ("lift_pink_block_slider", S(slider="left"), None),
+        ("lift_red_block_table", S(), S(("grasped", "table", "slider_left"))),
+        ("lift_red_block_drawer", S(("drawer", "table", "slider_left"), drawer="open"), S(("grasped", "table", "slider_left"), drawer="open")),
+        ("lift_red_block_drawer", S(("drawer", "table", "slider_left"), drawer="closed"), None),
+        # place needs the uncovered compartment free: door left -> slider_right
+        ("place_in_slider", S(("grasped", "table", "slider_left"), slider="left"), S(("slider_right", "table", "slider_left"), slider="left")),
+        ("place_in_slider", S(("grasped", "table", "slider_left"), slider="right"), None),
+        ("place_in_slider", S(("table", "table", "slider_left")), None),  # nothing grasped
+        ("place_in_drawer", S(("grasped", "table", "slider_left"), drawer="open"), S(("drawer", "table", "slider_left"), drawer="open")),
+        ("place_in_drawer", S(("grasped", "table", "slider_left"), drawer="closed"), None),
+        ("stack_block", S(("grasped", "table", "slider_left")), S(("stacked_top", "stacked_bottom", "slider_left"))),
+        ("stack_block", S(("grasped", "table", "table")), None),  # two candidates: ambiguous
+        ("stack_block", S(("grasped", "slider_right", "slider_left")), None),
+        ("unstack_block", S(("stacked_top", "stacked_bottom", "slider_left")), S(("table", "table", "slider_left"))),
+        ("unstack_block", S(), None),
+        ("push_into_drawer", S(("table", "slider_right", "slider_left"), drawer="open"), S(("drawer", "slider_right", "slider_left"), drawer="open")),
+        ("push_into_drawer", S(("table", "table", "slider_left"), drawer="open"), None),  # ambiguous
+        ("push_into_drawer", S(("table", "slider_right", "slider_left"), drawer="closed"), None),
+        ("move_slider_right", S(("grasped", "table", "slider_left"), slider="left"), None),  # hand full
+        ("turn_on_led", S(("grasped", "table", "slider_left")), None),
+    ],
+)
+def test_rules(task, state, expect):
+    if expect is None:
+        assert not C.can_apply(state, task)
+        with pytest.raises(ValueError, match="not executable"):
+            C.apply_task(state, task)
+    else:
+        assert C.can_apply(state, task)
+        assert C.apply_task(state, task) == expect
+
+
+def test_bad_states_and_tasks():
+    with pytest.raises(ValueError, match="slider"):
+        S(slider="middle")
+    with pytest.raises(ValueError, match="grasped"):
+        C.SymbolicState(0, 0, "right", "open", ("grasped", "table", "table"), 0)
+    with pytest.raises(ValueError, match="blocks"):
+        S(("table", "floor", "table"))
+    with pytest.raises(ValueError, match="unknown task"):
+        C.apply_task(S(), "open_door")
+
+
+def test_generation_is_deterministic_and_seeded(chains_1000):
+    assert len(chains_1000) == 1000
+    assert C.generate_chains(1000, seed=0) == chains_1000
+    other = C.generate_chains(1000, seed=1)
+    assert other != chains_1000
+    assert sum(a == b for a, b in zip(other, chains_1000)) < 50
+    assert C.generate_chains(7, seed=3) == C.generate_chains(7, seed=3)
+
+
+def test_chains_respect_the_protocol(chains_1000):
+    for ch in chains_1000:
+        assert isinstance(ch, C.Chain) and len(ch.tasks) == 5
+        assert ch.initial_state in C.initial_states()
+        cats = [TASK_CATEGORY[t] for t in ch.tasks]
+        assert len(set(cats)) == 5
+        states = C.simulate_chain(ch)  # raises unless every step has exactly one rule
+        for t, before, after in zip(ch.tasks, states, states[1:]):
+            assert len(C.applicable_rules(before, t)) == 1
+            if t in LIFT_TASKS:
+                assert after.grasped == 1
+            if before.grasped:  # a lift is followed by a place or a stack
+                assert t in ("place_in_slider", "place_in_drawer", "stack_block")
+        assert C.is_valid_chain(ch)
+
+
+def test_initial_states_balanced_and_all_tasks_used(chains_1000):
+    per_state = collections.Counter(ch.initial_state for ch in chains_1000)
+    assert len(per_state) == 192 and set(per_state.values()) == {5, 6}
+    used = collections.Counter(t for ch in chains_1000 for t in ch.tasks)
+    assert set(used) == set(TASK_NAMES)
+
+
+def test_final_lift_option():
+    chains = C.generate_chains(300, seed=0, allow_final_lift=False)
+    assert all(ch.tasks[-1] not in LIFT_TASKS for ch in chains)
+    assert all(C.is_valid_chain(ch, allow_final_lift=False) for ch in chains)
+    assert any(ch.tasks[-1] in LIFT_TASKS for ch in C.generate_chains(300, seed=0))
+
+
+def test_counts_match_brute_force():
+    """The completion counts (which make sampling uniform) equal an exhaustive enumeration of
+    distinct-task sequences checked with simulate_chain (CALVIN's check_sequence)."""
+    for s in (C.initial_states()[0], C.initial_states()[137]):
+        brute = sum(C.is_valid_chain(C.Chain(s, seq)) for seq in itertools.permutations(TASK_NAMES, 2))
+        assert brute == C.num_valid_chains(s, chain_len=2)
+
+
+def test_sampling_is_uniform_over_valid_sequences():
+    s = C.initial_states()[5]
+    n_valid = C.num_valid_chains(s, chain_len=2)
+    rng = np.random.default_rng(0)
+    draws = collections.Counter(C._sample_tasks(s, 2, True, rng) for _ in range(40 * n_valid))
+    assert len(draws) == n_valid
+    freq = np.array(list(draws.values())) / 40.0
+    assert 0.4 < freq.min() and freq.max() < 1.8
+
+
+def test_numeric_state():
+    s = C.SymbolicState(1, 0, "left", "open", ("slider_right", "table", "slider_left"), 0)
+    n = C.numeric_state(s)
+    assert n["led"] == 1 and n["lightbulb"] == 0
+    assert n["slider_q"] == pytest.approx(layout.SLIDER_RANGE) and n["drawer_q"] == pytest.approx(layout.DRAWER_RANGE)
+    np.testing.assert_array_equal(n["block_location"], [2, 0, 1])
+    n = C.numeric_state(S(slider="right", drawer="closed"))
+    assert n["slider_q"] == 0.0 and n["drawer_q"] == 0.0
+    with pytest.raises(ValueError, match="no physical start"):
+        C.numeric_state(S(("grasped", "table", "slider_left")))
+    batch = C.numeric_states(C.initial_states())
+    assert batch["block_location"].shape == (192, 3) and batch["slider_q"].shape == (192,)
+    assert set(np.unique(batch["block_location"])) == {0, 1, 2}
+
+
+def test_chain_task_ids(chains_1000):
+    ids = C.chain_task_ids(chains_1000[:10])
+    assert ids.shape == (10, 5) and ids.dtype == np.int32
+    assert [TASK_NAMES[i] for i in ids[3]] == list(chains_1000[3].tasks)
+
+
+def test_chain_metrics():
+    m = C.chain_metrics(np.array([0, 1, 2, 5, 5, 3, 0, 4]))
+    np.testing.assert_allclose(m["sr"], [6 / 8, 5 / 8, 4 / 8, 3 / 8, 2 / 8])
+    assert m["avg_len"] == pytest.approx(20 / 8)
+    assert C.chain_metrics([5] * 4) == {"sr": [1.0] * 5, "avg_len": 5.0}
+    assert C.chain_metrics([0, 0])["avg_len"] == 0.0
+    for bad in ([], [6], [-1], [[1, 2]], [1.5]):
+        with pytest.raises(ValueError):
+            C.chain_metrics(bad)
