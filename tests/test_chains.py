@@ -156,11 +156,11 @@ def test_sampling_is_uniform_over_valid_sequences():
 def test_numeric_state():
     s = C.SymbolicState(1, 0, "left", "open", ("slider_right", "table", "slider_left"), 0)
     n = C.numeric_state(s)
-    assert n["led"] == 1 and n["lightbulb"] == 0
+    assert n["led"] == 1 and n["lightbulb"] == 0 and n["slider"] == 1 and n["drawer"] == 1
     assert n["slider_q"] == pytest.approx(layout.SLIDER_RANGE) and n["drawer_q"] == pytest.approx(layout.DRAWER_RANGE)
     np.testing.assert_array_equal(n["block_location"], [2, 0, 1])
     n = C.numeric_state(S(slider="right", drawer="closed"))
-    assert n["slider_q"] == 0.0 and n["drawer_q"] == 0.0
+    assert n["slider_q"] == 0.0 and n["drawer_q"] == 0.0 and n["slider"] == 0 and n["drawer"] == 0
     with pytest.raises(ValueError, match="no physical start"):
         C.numeric_state(S(("grasped", "table", "slider_left")))
     batch = C.numeric_states(C.initial_states())

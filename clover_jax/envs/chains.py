@@ -379,12 +379,16 @@ def numeric_state(state: SymbolicState) -> dict:
     """What the env needs to build a physical start from `state`:
 
         led, lightbulb  int 0/1
-        slider_q        float: 0.0 (door right) or SLIDER_RANGE (door left)
-        drawer_q        float: 0.0 (closed) or DRAWER_RANGE (open)
+        slider          int: 0 door right, 1 door left
+        drawer          int: 0 closed, 1 open
+        slider_q        float: 0.0 (door right) or SLIDER_RANGE (door left), the joint target
+        drawer_q        float: 0.0 (closed) or DRAWER_RANGE (open), the joint target
         block_location  int32 [3] (red, blue, pink): 0 table, 1 slider_left, 2 slider_right,
                         3 drawer (never in an initial state)
 
-    ValueError for states the env cannot start from (a block grasped or stacked).
+    The keys are a superset of what `env.InitialCondition.from_numeric` reads (led, lightbulb,
+    slider, drawer, block_location; its LOC_* codes equal these). ValueError for states the env
+    cannot start from (a block grasped or stacked).
     """
     bad = [b for b in state.blocks if b not in BLOCK_LOCATION_CODES]
     if bad or state.grasped:
@@ -392,6 +396,8 @@ def numeric_state(state: SymbolicState) -> dict:
     return {
         "led": int(state.led),
         "lightbulb": int(state.lightbulb),
+        "slider": int(state.slider == "left"),
+        "drawer": int(state.drawer == "open"),
         "slider_q": float(layout.SLIDER_RANGE if state.slider == "left" else 0.0),
         "drawer_q": float(layout.DRAWER_RANGE if state.drawer == "open" else 0.0),
         "block_location": np.array([BLOCK_LOCATION_CODES[b] for b in state.blocks], dtype=np.int32),
@@ -399,13 +405,13 @@ def numeric_state(state: SymbolicState) -> dict:
 
 
 def numeric_states(states: Iterable[SymbolicState]) -> dict:
-    """`numeric_state` of many states, stacked: led/lightbulb int32 [N], slider_q/drawer_q
-    float32 [N], block_location int32 [N, 3] (e.g. for a vmapped env reset)."""
+    """`numeric_state` of many states, stacked: led/lightbulb/slider/drawer int32 [N],
+    slider_q/drawer_q float32 [N], block_location int32 [N, 3] (e.g. for a vmapped env reset)."""
     rows = [numeric_state(s) for s in states]
     if not rows:
         raise ValueError("numeric_states needs at least one state")
-    dtypes = {"led": np.int32, "lightbulb": np.int32, "slider_q": np.float32, "drawer_q": np.float32,
-              "block_location": np.int32}
+    dtypes = {"led": np.int32, "lightbulb": np.int32, "slider": np.int32, "drawer": np.int32,
+              "slider_q": np.float32, "drawer_q": np.float32, "block_location": np.int32}
     return {k: np.stack([np.asarray(r[k]) for r in rows]).astype(dt) for k, dt in dtypes.items()}
 
 
