@@ -255,13 +255,13 @@ class Policy:
     lang_dim: int
 
     def init(self, rng: jax.Array):
-        """Parameters for this architecture (batch of 1 dummy frames)."""
+        """Parameters for this architecture (traced on a batch of 1 dummy frames, one jit compile)."""
         s = self.image_size
         rgb = jnp.zeros((1, s, s, 3), jnp.float32)
         depth = jnp.zeros((1, s, s, 1), jnp.float32)
         if self.kind == "idm":
-            return self.module.init(rng, rgb, depth, rgb, depth)
-        return self.module.init(rng, rgb, depth, jnp.zeros((1, self.lang_dim), jnp.float32))
+            return jax.jit(self.module.init)(rng, rgb, depth, rgb, depth)
+        return jax.jit(self.module.init)(rng, rgb, depth, jnp.zeros((1, self.lang_dim), jnp.float32))
 
     def apply(self, params, batch: dict) -> dict:
         """batch (see clover_jax.data.synthetic) -> outputs dict (action [B,6], gripper_logit [B], ...)."""

@@ -1,0 +1,183 @@
+"""Self-describing orbax checkpoints: save, resume a killed run exactly, rebuild a model from a folder.
+
+Layout: `<dir>/<step>/` per saved step (orbax CheckpointManager), items
+  params, ema_params          model parameters (StandardSave)
+  train                       {"opt_state", "step", "rng"} (StandardSave)
+  meta                        JSON: format, builder ("module:function" that turns the config into a
+                              model with .init(rng)), config (ConfigDict as a dict), param_shapes
+                              ({"path/to/leaf": shape}), dataset_stats (any JSON dict)
+
+`Checkpointer(dir, config, builder=..., dataset_stats=...)` saves and restores a TrainState;
+restoring checks that the checkpoint's `model` config section and parameter shapes equal the
+current ones and raises CheckpointMismatchError naming each difference.
+`load_model_from_checkpoint(dir)` needs nothing but the folder.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from typing import Any
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+
+from clover_jax.training.train_state import TrainState
+
+FORMAT = "clover_jax.checkpoint/1"
+ARCH_SECTION = "model"
+
+
+class CheckpointMismatchError(ValueError):
+    """A checkpoint was written for another config or architecture."""
+
+
+def _jsonable(tree):
+    return json.loads(json.dumps(tree, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
+
+
+def config_to_dict(config) -> dict:
+    """ConfigDict (or dict) -> plain JSON-compatible dict (tuples become lists)."""
+    if isinstance(config, ml_collections.ConfigDict):
+        config = config.to_dict()
+    return _jsonable(config)
+
+
+def param_shapes(params) -> dict:
+    """{"a/b/kernel": [shape...]} for every leaf of a parameter tree."""
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    return {"/".join(str(getattr(k, "key", k)) for k in path): list(leaf.shape) for path, leaf in flat}
+
+
+def _diff(a: Any, b: Any, prefix: str) -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if k not in a:
+                out.append(f"{key}: absent in checkpoint, {b[k]!r} in this run")
+            elif k not in b:
+                out.append(f"{key}: {a[k]!r} in checkpoint, absent in this run")
+            else:
+                out.extend(_diff(a[k], b[k], key))
+        return out
+    return [] if a == b else [f"{prefix}: checkpoint {a!r} vs this run {b!r}"]
+
+
+def _abstract(tree):
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), tree)
+
+
+def _manager(directory: str, create: bool, max_to_keep: int | None = None) -> ocp.CheckpointManager:
+    opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=opts)
+
+
+def _require_dir(directory: str) -> None:
+    if not os.path.isdir(directory):
+        raise FileNotFoundError(f"no checkpoint directory at {os.path.abspath(directory)}")
+
+
+def read_meta(directory: str, step: int | None = None) -> dict:
+    """The JSON metadata of the checkpoint at `step` (latest when None)."""
+    _require_dir(directory)
+    mngr = _manager(directory, create=False)
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint steps in {os.path.abspath(directory)}")
+    return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
+
+class Checkpointer:
+    """Saves/restores TrainStates of one run under `directory` (see the module docstring).
+
+    builder: "module:function" with function(config) -> model having .init(rng) -> params.
+    """
+
+    def __init__(self, directory: str, config, *, builder: str, dataset_stats: dict | None = None,
+                 max_to_keep: int = 3):
+        self.directory = os.path.abspath(directory)
+        self.config = config_to_dict(config)
+        self.builder = builder
+        self.dataset_stats = _jsonable(dataset_stats or {})
+        self._mngr = _manager(self.directory, create=True, max_to_keep=max_to_keep)
+
+    def latest_step(self) -> int | None:
+        return self._mngr.latest_step()
+
+    def save(self, state: TrainState, wait: bool = True) -> int:
+        step = int(jax.device_get(state.step))
+        meta = {"format": FORMAT, "builder": self.builder, "config": self.config,
+                "param_shapes": param_shapes(state.params), "dataset_stats": self.dataset_stats, "step": step}
+        train = {"opt_state": state.opt_state, "step": state.step, "rng": state.rng}
+        self._mngr.save(step, args=ocp.args.Composite(
+            params=ocp.args.StandardSave(state.params), ema_params=ocp.args.StandardSave(state.ema_params),
+            train=ocp.args.StandardSave(train), meta=ocp.args.JsonSave(meta)), force=True)
+        if wait:
+            self._mngr.wait_until_finished()
+        return step
+
+    def check_compatible(self, meta: dict, params) -> None:
+        """Raise CheckpointMismatchError unless `meta` describes this run's architecture."""
+        problems = []
+        if meta.get("format") != FORMAT:
+            problems.append(f"format: checkpoint {meta.get('format')!r} vs this run {FORMAT!r}")
+        if meta.get("builder") != self.builder:
+            problems.append(f"builder: checkpoint {meta.get('builder')!r} vs this run {self.builder!r}")
+        problems += _diff(meta.get("config", {}).get(ARCH_SECTION), self.config.get(ARCH_SECTION), ARCH_SECTION)
+        if not problems:
+            problems += _diff(meta.get("param_shapes"), param_shapes(params), "params")
+        if problems:
+            raise CheckpointMismatchError(
+                f"checkpoint in {self.directory} was written for another architecture: " + "; ".join(problems))
+
+    def restore(self, template: TrainState, step: int | None = None) -> TrainState:
+        """Restore into the structure/shardings of `template` (a freshly created state of this run)."""
+        _require_dir(self.directory)
+        step = self._mngr.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint steps in {self.directory}")
+        meta = read_meta(self.directory, step)
+        self.check_compatible(meta, template.params)
+        train_t = {"opt_state": template.opt_state, "step": template.step, "rng": template.rng}
+        out = self._mngr.restore(step, args=ocp.args.Composite(
+            params=ocp.args.StandardRestore(_abstract(template.params)),
+            ema_params=ocp.args.StandardRestore(_abstract(template.ema_params)),
+            train=ocp.args.StandardRestore(_abstract(train_t))))
+        t = out["train"]
+        return TrainState(step=t["step"], params=out["params"], opt_state=t["opt_state"],
+                          ema_params=out["ema_params"], rng=t["rng"])
+
+    def close(self) -> None:
+        self._mngr.wait_until_finished()
+        self._mngr.close()
+
+
+def _import_builder(spec: str):
+    module, _, fn = spec.partition(":")
+    return getattr(importlib.import_module(module), fn)
+
+
+def load_model_from_checkpoint(directory: str, step: int | None = None, use_ema: bool = True):
+    """Rebuild the model from a checkpoint folder alone.
+
+    Returns (model, params, meta): model = builder(config) (e.g. a clover_jax.models.policy.Policy),
+    params = EMA params (or raw params with use_ema=False), meta = the checkpoint's JSON metadata
+    (config dict, dataset_stats, step, ...). Missing folder -> FileNotFoundError.
+    """
+    meta = read_meta(directory, step)
+    config = ml_collections.ConfigDict(meta["config"])
+    model = _import_builder(meta["builder"])(config)
+    abstract = jax.eval_shape(model.init, jax.random.PRNGKey(0))
+    if param_shapes(abstract) != meta["param_shapes"]:
+        raise CheckpointMismatchError(f"checkpoint in {os.path.abspath(directory)}: the rebuilt model's parameter "
+                                      f"shapes differ from the saved ones (code changed since it was written?)")
+    mngr = _manager(directory, create=False)
+    step = meta["step"]
+    item = "ema_params" if use_ema else "params"
+    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
+    params = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))[item]
+    mngr.close()
+    return model, params, meta
