@@ -107,7 +107,8 @@ class Camera:
     def world_rays(self, mjx_data) -> tuple[jax.Array, jax.Array]:
         """(origin [3], unit directions [H*W, 3]) of the pixel rays in world coordinates."""
         pos, rot = self.pose(mjx_data)
-        return pos, self.ray_dirs_cam @ rot.T
+        d = self.ray_dirs_cam  # elementwise R @ d (a [P,3]x[3,3] dot is slow per env on CPU)
+        return pos, d[:, 0:1] * rot[:, 0] + d[:, 1:2] * rot[:, 1] + d[:, 2:3] * rot[:, 2]
 
     def project(self, points_world: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
         """Projects world points [N, 3] to continuous pixel coords [N, 2] as (row, col); numpy.

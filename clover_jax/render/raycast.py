@@ -54,8 +54,9 @@ _EPS = 1e-9
 
 
 # --------------------------------------------------------------------------------------------
-# intersection kernels: local-frame origins o [G, 3] (or [G, 1, 3]), directions d [G, P, 3],
-# sizes [G, 3] -> distance t [G, P] along the (unit) ray, +inf where missed.
+# intersection kernels, struct-of-arrays so that XLA fuses each into one loop over [G, P]:
+# o = (ox, oy, oz) local ray origins, each [G, 1]; d = (dx, dy, dz) local unit directions, each
+# [G, P]; s = (s0, s1, s2) geom sizes, each [G, 1] -> distance t [G, P] along the ray, inf = miss.
 # --------------------------------------------------------------------------------------------
 
 def _safe(x):
@@ -69,58 +70,67 @@ def _first_root(a, b, c):
     return jnp.where((disc >= 0) & (t > 0), t, jnp.inf)
 
 
-def _hit_plane(o, d, size):
-    t = -o[..., 2] / _safe(d[..., 2])
-    ok = (d[..., 2] < -_EPS) & (t > 0)
-    p = o[..., :2] + t[..., None] * d[..., :2]
-    half = size[:, None, :2]
-    ok &= jnp.all((half <= 0) | (jnp.abs(p) <= half), axis=-1)
+def _first_root_unit(b, c):
+    """Same with a = 1 (unit direction)."""
+    disc = b * b - c
+    t = -b - jnp.sqrt(jnp.maximum(disc, 0.0))
+    return jnp.where((disc >= 0) & (t > 0), t, jnp.inf)
+
+
+def _hit_plane(o, d, s):
+    (ox, oy, oz), (dx, dy, dz) = o, d
+    t = -oz / _safe(dz)
+    ok = (dz < -_EPS) & (t > 0)
+    px, py = ox + t * dx, oy + t * dy
+    ok &= ((s[0] <= 0) | (jnp.abs(px) <= s[0])) & ((s[1] <= 0) | (jnp.abs(py) <= s[1]))
     return jnp.where(ok, t, jnp.inf)
 
 
-def _hit_ellipsoid(o, d, size):
-    inv = 1.0 / size[:, None, :]
-    os_, ds = o * inv, d * inv
-    return _first_root(jnp.sum(ds * ds, -1), jnp.sum(os_ * ds, -1), jnp.sum(os_ * os_, -1) - 1.0)
+def _hit_ellipsoid(o, d, s):
+    ox, oy, oz = o[0] / s[0], o[1] / s[1], o[2] / s[2]
+    dx, dy, dz = d[0] / s[0], d[1] / s[1], d[2] / s[2]
+    return _first_root(dx * dx + dy * dy + dz * dz, ox * dx + oy * dy + oz * dz,
+                       ox * ox + oy * oy + oz * oz - 1.0)
 
 
-def _hit_capsule(o, d, size):
-    r, h = size[:, None, 0], size[:, None, 1]
-    a = d[..., 0] ** 2 + d[..., 1] ** 2
-    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
-    t = _first_root(a, b, c)
-    t = jnp.where(jnp.abs(o[..., 2] + t * d[..., 2]) <= h, t, jnp.inf)
-    for sgn in (1.0, -1.0):  # the two end spheres (unit |d|, so a = 1)
-        oz = o[..., 2] - sgn * h
-        bb = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1] + oz * d[..., 2]
-        cc = o[..., 0] ** 2 + o[..., 1] ** 2 + oz * oz - r * r
-        t = jnp.minimum(t, _first_root(1.0, bb, cc))
+def _side(o, d, r, h):
+    """Entry distance into the infinite z-cylinder of radius r, kept where |z| <= h."""
+    (ox, oy, oz), (dx, dy, dz) = o, d
+    t = _first_root(dx * dx + dy * dy, ox * dx + oy * dy, ox * ox + oy * oy - r * r)
+    return jnp.where(jnp.abs(oz + t * dz) <= h, t, jnp.inf)
+
+
+def _hit_capsule(o, d, s):
+    (ox, oy, oz), (dx, dy, dz) = o, d
+    r, h = s[0], s[1]
+    t = _side(o, d, r, h)
+    bxy, cxy = ox * dx + oy * dy, ox * ox + oy * oy - r * r
+    for sgn in (1.0, -1.0):  # the two end spheres
+        z = oz - sgn * h
+        t = jnp.minimum(t, _first_root_unit(bxy + z * dz, cxy + z * z))
     return t
 
 
-def _hit_cylinder(o, d, size):
-    r, h = size[:, None, 0], size[:, None, 1]
-    a = d[..., 0] ** 2 + d[..., 1] ** 2
-    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
-    t = _first_root(a, b, c)
-    t = jnp.where(jnp.abs(o[..., 2] + t * d[..., 2]) <= h, t, jnp.inf)
-    dz = _safe(d[..., 2])
+def _hit_cylinder(o, d, s):
+    (ox, oy, oz), (dx, dy, dz) = o, d
+    r, h = s[0], s[1]
+    t = _side(o, d, r, h)
+    inv = 1.0 / _safe(dz)
     for sgn in (1.0, -1.0):  # the two flat caps
-        tc = (sgn * h - o[..., 2]) / dz
-        px, py = o[..., 0] + tc * d[..., 0], o[..., 1] + tc * d[..., 1]
-        ok = (tc > 0) & (px * px + py * py <= r * r)
-        t = jnp.minimum(t, jnp.where(ok, tc, jnp.inf))
+        tc = (sgn * h - oz) * inv
+        px, py = ox + tc * dx, oy + tc * dy
+        t = jnp.minimum(t, jnp.where((tc > 0) & (px * px + py * py <= r * r), tc, jnp.inf))
     return t
 
 
-def _hit_box(o, d, size):
-    s = size[:, None, :]
-    inv = 1.0 / _safe(d)
-    t1, t2 = (-s - o) * inv, (s - o) * inv
-    tnear = jnp.max(jnp.minimum(t1, t2), axis=-1)
-    tfar = jnp.min(jnp.maximum(t1, t2), axis=-1)
+def _hit_box(o, d, s):
+    tnear, tfar = None, None
+    for oi, di, si in zip(o, d, s):  # slab test, axis by axis
+        inv = 1.0 / _safe(di)
+        t1, t2 = (-si - oi) * inv, (si - oi) * inv
+        lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+        tnear = lo if tnear is None else jnp.maximum(tnear, lo)
+        tfar = hi if tfar is None else jnp.minimum(tfar, hi)
     return jnp.where((tnear <= tfar) & (tnear > 0), tnear, jnp.inf)
 
 
@@ -131,9 +141,64 @@ _KERNELS = {GEOM_PLANE: _hit_plane, GEOM_ELLIPSOID: _hit_ellipsoid, GEOM_CAPSULE
 def _hit_sphere_world(origin, dirs, centres, radii):
     """Spheres need no local frame: origin [3], dirs [P, 3], centres [G, 3], radii [G] -> [G, P]."""
     oc = origin[None, :] - centres  # [G, 3]
-    b = oc @ dirs.T  # [G, P]
+    b = (oc[:, 0:1] * dirs[None, :, 0] + oc[:, 1:2] * dirs[None, :, 1]
+         + oc[:, 2:3] * dirs[None, :, 2])
     c = jnp.sum(oc * oc, -1, keepdims=True) - (radii * radii)[:, None]
-    return _first_root(1.0, b, c)
+    return _first_root_unit(b, c)
+
+
+def _index_bits(n: int) -> int:
+    return max(1, int(np.ceil(np.log2(max(n, 2)))))
+
+
+def _pack(t: jax.Array, idx: jax.Array, bits: int) -> jax.Array:
+    """Packs geom indices into the low mantissa bits of non-negative distances (int32 keys).
+
+    Non-negative float32 values order like their int32 bit patterns, so an integer min over keys
+    is a min over distances that carries the argmin along: one plain fused reduction instead of
+    XLA's variadic argmin reduce. The price is truncating the distance's relative precision to
+    2^(bits-23) (1.5e-5 for up to 64 geoms: 30 um at 2 m). +inf stays +inf after unpacking.
+    """
+    mask = (1 << bits) - 1
+    return (jax.lax.bitcast_convert_type(t, jnp.int32) & ~mask) | idx
+
+
+def _unpack(key: jax.Array, bits: int) -> tuple[jax.Array, jax.Array]:
+    mask = (1 << bits) - 1
+    return jax.lax.bitcast_convert_type(key & ~mask, jnp.float32), key & mask
+
+
+def cast_geoms(type_slices, origin, dirs, xpos, xmat, sizes, bits: int | None = None):
+    """Nearest hit over a set of geoms grouped by type.
+
+    Args:
+        type_slices: ((geom_type, start, stop), ...) runs of the geom axis by type.
+        origin: [3] world ray origin (the camera); dirs: [P, 3] world unit directions.
+        xpos [G, 3], xmat [G, 3, 3], sizes [G, 3]: the geoms' world poses and sizes.
+        bits: index bits of the packed keys (default: enough for G).
+    Returns:
+        key [P] int32: packed (distance, geom index) of the nearest hit, see `_pack`/`_unpack`;
+        the distance is +inf where the ray misses everything.
+    Each type's [g, P] intersection and its min over g fuse into one loop; no [G, P] array is
+    materialised.
+    """
+    bits = _index_bits(xpos.shape[0]) if bits is None else bits
+    best = None
+    for gtype, a, b in type_slices:
+        if gtype == GEOM_SPHERE:
+            t = _hit_sphere_world(origin, dirs, xpos[a:b], sizes[a:b, 0])
+        else:
+            rot = xmat[a:b]  # [g, 3, 3], columns = geom axes in world
+            rel = origin[None, :] - xpos[a:b]
+            o = tuple(jnp.sum(rel * rot[:, :, i], -1)[:, None] for i in range(3))  # R^T (c - x)
+            d = tuple(rot[:, 0, i][:, None] * dirs[None, :, 0]
+                      + rot[:, 1, i][:, None] * dirs[None, :, 1]
+                      + rot[:, 2, i][:, None] * dirs[None, :, 2] for i in range(3))  # R^T dir
+            s = tuple(sizes[a:b, i][:, None] for i in range(3))
+            t = _KERNELS[gtype](o, d, s)
+        key = jnp.min(_pack(t, jnp.arange(a, b, dtype=jnp.int32)[:, None], bits), axis=0)
+        best = key if best is None else jnp.minimum(best, key)
+    return best
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,14 +262,20 @@ class RGBDCamera:
 
     Attributes (pytree leaves):
         camera: the `Camera` (rays in the camera frame, intrinsics).
-        geom_ids: [G] int32 rendered geom ids, grouped by type (see `type_slices`).
+        geom_ids: [G] int32 rendered geom ids: the moving ones grouped by type (see
+            `type_slices`), then the static ones (see `all_slices`).
         geom_types: [G] int32 their MuJoCo geom types.
         geom_sizes: [G, 3] float32 their sizes (used unless `render(use_model_sizes=True)`).
         default_rgba: [ngeom, 4] float32 colours as MuJoCo draws them (`effective_rgba`).
         light_dir: [3] unit world direction towards the key light.
         background: [3] float32 rgb in [0, 1] for pixels that hit nothing.
+        static_key: [P] int32 or None: the packed nearest hit (see `_pack`) over the static
+            geoms, precomputed at construction when the camera and those geoms are welded to the
+            world (`static_cache=True`); render then only casts the moving geoms.
     Static:
-        type_slices: ((geom_type, start, stop), ...) runs of `geom_ids` by type.
+        type_slices: ((geom_type, start, stop), ...) runs of `geom_ids` by type that are cast
+            at render time (all of them when there is no static cache).
+        all_slices: the same runs over every rendered geom.
         far: depth value of "no hit" (and the far clip).
         ambient, key, head: shading weights.
         skipped_geoms: geom ids of visible geoms of unsupported types (mesh, hfield, ...).
@@ -218,7 +289,9 @@ class RGBDCamera:
     default_rgba: jax.Array
     light_dir: jax.Array
     background: jax.Array
+    static_key: jax.Array | None
     type_slices: tuple = struct.field(pytree_node=False)
+    all_slices: tuple = struct.field(pytree_node=False)
     far: float = struct.field(pytree_node=False)
     ambient: float = struct.field(pytree_node=False, default=0.3)
     key: float = struct.field(pytree_node=False, default=0.55)
@@ -250,6 +323,7 @@ class RGBDCamera:
         key: float = 0.55,
         head: float = 0.25,
         cull_static: bool = True,
+        static_cache: bool = True,
     ) -> "RGBDCamera":
         """Builds the renderer (numpy, once).
 
@@ -265,6 +339,8 @@ class RGBDCamera:
             background: rgb in [0, 1] of no-hit pixels.
             ambient, key, head: shading weights (ambient, key light, camera headlight).
             cull_static: drop world-welded geoms outside the view of a world-fixed camera.
+            static_cache: with a world-fixed camera, precompute the hits on world-welded geoms
+                once (assumes the camera pose and those geoms are never changed in the model).
         """
         width = height if width is None else width
         cam = Camera.create(mj_model, camera, height, width)
@@ -297,15 +373,33 @@ class RGBDCamera:
         if ids.size == 0:
             raise ValueError("no geom to render (check geomgroup / geom_ids / alpha)")
         gtype = np.asarray(mj_model.geom_type)[ids]
-        order = np.argsort(gtype, kind="stable")
-        ids, gtype = ids[order], gtype[order]
-        slices, start = [], 0
-        for t in np.unique(gtype):
-            n = int(np.sum(gtype == t))
-            slices.append((int(t), start, start + n))
-            start += n
+        moving = mj_model.body_weldid[mj_model.geom_bodyid[ids]] != 0
+        cache = bool(static_cache and cam_fixed and (~moving).any())
+        group = np.where(moving | (not cache), 0, 1)  # moving geoms first, then static ones
+        order = np.lexsort((gtype, group))
+        ids, gtype, group = ids[order], gtype[order], group[order]
+        all_slices, cast_slices, start = [], [], 0
+        for g in (0, 1):
+            for t in np.unique(gtype[group == g]):
+                n = int(np.sum((gtype == t) & (group == g)))
+                all_slices.append((int(t), start, start + n))
+                if g == 0:
+                    cast_slices.append((int(t), start, start + n))
+                start += n
         if far is None:
             far = float(mj_model.stat.extent * mj_model.vis.map.zfar)
+        static_key = None
+        if cache:
+            data = mujoco.MjData(mj_model)
+            mujoco.mj_forward(mj_model, data)
+            n_moving = int(np.sum(group == 0))
+            static_slices = tuple(sl for sl in all_slices if sl[1] >= n_moving)
+            dirs = np.asarray(cam.ray_dirs_cam) @ data.cam_xmat[cam.cam_id].reshape(3, 3).T
+            static_key = cast_geoms(
+                static_slices, jnp.asarray(data.cam_xpos[cam.cam_id], jnp.float32),
+                jnp.asarray(dirs, jnp.float32), jnp.asarray(data.geom_xpos[ids], jnp.float32),
+                jnp.asarray(data.geom_xmat[ids].reshape(-1, 3, 3), jnp.float32),
+                jnp.asarray(mj_model.geom_size[ids], jnp.float32), _index_bits(ids.size))
         l = np.asarray(light_dir, np.float64)
         return RGBDCamera(
             camera=cam,
@@ -315,7 +409,8 @@ class RGBDCamera:
             default_rgba=jnp.asarray(rgba, jnp.float32),
             light_dir=jnp.asarray(l / np.linalg.norm(l), jnp.float32),
             background=jnp.asarray(background, jnp.float32),
-            type_slices=tuple(slices),
+            static_key=static_key,
+            type_slices=tuple(cast_slices), all_slices=tuple(all_slices),
             far=float(far), ambient=float(ambient), key=float(key), head=float(head),
             skipped_geoms=skipped, culled_geoms=culled,
         )
@@ -327,20 +422,16 @@ class RGBDCamera:
         into `geom_ids`; origin [3]; dirs [P, 3] world unit directions). Unbatched."""
         sizes = self.geom_sizes if geom_sizes is None else geom_sizes
         origin, dirs = self.camera.world_rays(mjx_data)
-        xpos = mjx_data.geom_xpos[self.geom_ids]  # [G, 3]
-        xmat = mjx_data.geom_xmat[self.geom_ids]  # [G, 3, 3]
-        ts = []
-        for gtype, a, b in self.type_slices:
-            if gtype == GEOM_SPHERE:
-                ts.append(_hit_sphere_world(origin, dirs, xpos[a:b], sizes[a:b, 0]))
-                continue
-            rot = xmat[a:b]
-            o = jnp.einsum("gji,gj->gi", rot, origin[None, :] - xpos[a:b])[:, None, :]
-            d = jnp.einsum("pj,gji->gpi", dirs, rot)
-            ts.append(_KERNELS[gtype](o, d, sizes[a:b]))
-        t_all = jnp.concatenate(ts, axis=0) if len(ts) > 1 else ts[0]  # [G, P]
-        k = jnp.argmin(t_all, axis=0)
-        t = jnp.min(t_all, axis=0)
+        bits = _index_bits(len(self.geom_types))
+        use_cache = self.static_key is not None and geom_sizes is None
+        slices = self.type_slices if use_cache else self.all_slices
+        key = None
+        if slices:
+            key = cast_geoms(slices, origin, dirs, mjx_data.geom_xpos[self.geom_ids],
+                             mjx_data.geom_xmat[self.geom_ids], sizes, bits)  # [P]
+        if use_cache:
+            key = self.static_key if key is None else jnp.minimum(key, self.static_key)
+        t, k = _unpack(key, bits)
         return t, k, origin, dirs
 
     def shade(self, mjx_data, t, k, origin, dirs, geom_rgba=None, geom_sizes=None):
@@ -350,17 +441,23 @@ class RGBDCamera:
         depth = t * self.camera.axis_cos
         hit = depth < self.far  # inf (miss) fails too
         depth = jnp.where(hit, depth, self.far)
-        gid = self.geom_ids[k]
-        xpos, xmat = mjx_data.geom_xpos[gid], mjx_data.geom_xmat[gid]  # [P, 3], [P, 3, 3]
-        p_world = origin[None, :] + jnp.where(hit, t, 0.0)[:, None] * dirs
-        p_local = jnp.einsum("pji,pj->pi", xmat, p_world - xpos)
-        n = jnp.einsum("pij,pj->pi", xmat, _local_normal(self.geom_types[k], p_local, sizes[k]))
+        # one row gather per pixel from a per-env [G, 19] table (cheaper than 5 separate gathers)
+        rgba = self.default_rgba if geom_rgba is None else geom_rgba
+        ids = self.geom_ids
+        table = jnp.concatenate([mjx_data.geom_xpos[ids], mjx_data.geom_xmat[ids].reshape(-1, 9),
+                                 sizes, rgba[ids, :3], self.geom_types[:, None].astype(sizes.dtype)],
+                                axis=-1)
+        row = jnp.take(table, k, axis=0, mode="clip")  # [P, 19]
+        xpos, xmat = row[:, 0:3], row[:, 3:12].reshape(-1, 3, 3)
+        size, colour, gtype = row[:, 12:15], row[:, 15:18], row[:, 18].astype(jnp.int32)
+        rel = origin[None, :] + jnp.where(hit, t, 0.0)[:, None] * dirs - xpos
+        p_local = jnp.sum(xmat * rel[:, :, None], axis=1)  # R^T rel, elementwise (no tiny dots)
+        n = jnp.sum(xmat * _local_normal(gtype, p_local, size)[:, None, :], axis=2)  # R n_local
         n = n / (jnp.linalg.norm(n, axis=-1, keepdims=True) + _EPS)
         n = jnp.where(jnp.sum(n * dirs, -1, keepdims=True) > 0, -n, n)  # face the camera
-        lam = (self.ambient + self.key * jnp.maximum(n @ self.light_dir, 0.0)
+        lam = (self.ambient + self.key * jnp.maximum(jnp.sum(n * self.light_dir, -1), 0.0)
                + self.head * jnp.maximum(-jnp.sum(n * dirs, -1), 0.0))
-        rgba = self.default_rgba if geom_rgba is None else geom_rgba
-        col = rgba[gid, :3] * lam[:, None]
+        col = colour * lam[:, None]
         col = jnp.where(hit[:, None], col, self.background[None, :])
         rgb = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
         return rgb.reshape(h, w, 3), depth.reshape(h, w).astype(jnp.float32)
