@@ -206,24 +206,34 @@ def cast_geoms(type_slices, origin, dirs, xpos, xmat, sizes, bits: int | None = 
 # --------------------------------------------------------------------------------------------
 
 def _local_normal(gtype, p, size):
-    """Outward normal (unnormalised) at local surface point p [P, 3] of geoms of type gtype [P]."""
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    r, h = size[:, 0], size[:, 1]
-    ez = jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), jnp.ones_like(z)], -1)
-    n_plane = ez
-    n_sphere = p
-    n_capsule = p - ez * jnp.clip(z, -h, h)[:, None]
-    n_ellipsoid = p / (size * size + _EPS)
-    on_cap = jnp.abs(z) / (h + _EPS) > jnp.sqrt(x * x + y * y) / (r + _EPS)
-    n_cylinder = jnp.where(on_cap[:, None], ez * jnp.sign(z)[:, None],
-                           jnp.stack([x, y, jnp.zeros_like(z)], -1))
-    rel = jnp.abs(p) / (size + _EPS)
-    face = jax.nn.one_hot(jnp.argmax(rel, -1), 3, dtype=p.dtype)
-    n_box = face * jnp.sign(p)
-    conds = [gtype == GEOM_PLANE, gtype == GEOM_SPHERE, gtype == GEOM_CAPSULE,
-             gtype == GEOM_ELLIPSOID, gtype == GEOM_CYLINDER]
-    choices = [n_plane, n_sphere, n_capsule, n_ellipsoid, n_cylinder]
-    return jnp.select([c[:, None] for c in conds], choices, n_box)
+    """Outward normal (unnormalised) at local surface points of geoms of type gtype [P].
+
+    p = (x, y, z) and size = (s0, s1, s2) are tuples of [P] arrays (struct-of-arrays: XLA's CPU
+    reductions over a trailing axis of 3 are slow); returns a tuple (nx, ny, nz).
+    """
+    x, y, z = p
+    s0, s1, s2 = size
+    zero, one = jnp.zeros_like(z), jnp.ones_like(z)
+    # capsule: p minus its projection on the axis segment; cylinder: side or cap
+    zc = z - jnp.clip(z, -s1, s1)
+    on_cap = jnp.abs(z) * s0 > jnp.sqrt(x * x + y * y) * s1
+    # box: the face whose normalised coordinate is largest
+    ax, ay, az = jnp.abs(x) / (s0 + _EPS), jnp.abs(y) / (s1 + _EPS), jnp.abs(z) / (s2 + _EPS)
+    fx = (ax >= ay) & (ax >= az)
+    fy = ~fx & (ay >= az)
+    fz = ~fx & ~fy
+    is_ = lambda t: gtype == t
+    nx = jnp.select([is_(GEOM_PLANE), is_(GEOM_ELLIPSOID), is_(GEOM_CYLINDER), is_(GEOM_BOX)],
+                    [zero, x / (s0 * s0 + _EPS), jnp.where(on_cap, zero, x),
+                     jnp.where(fx, jnp.sign(x), zero)], x)  # sphere, capsule: x
+    ny = jnp.select([is_(GEOM_PLANE), is_(GEOM_ELLIPSOID), is_(GEOM_CYLINDER), is_(GEOM_BOX)],
+                    [zero, y / (s1 * s1 + _EPS), jnp.where(on_cap, zero, y),
+                     jnp.where(fy, jnp.sign(y), zero)], y)
+    nz = jnp.select([is_(GEOM_PLANE), is_(GEOM_ELLIPSOID), is_(GEOM_CYLINDER), is_(GEOM_BOX),
+                     is_(GEOM_CAPSULE)],
+                    [one, z / (s2 * s2 + _EPS), jnp.where(on_cap, jnp.sign(z), zero),
+                     jnp.where(fz, jnp.sign(z), zero), zc], z)
+    return nx, ny, nz
 
 
 def effective_rgba(mj_model: mujoco.MjModel) -> np.ndarray:
@@ -441,24 +451,36 @@ class RGBDCamera:
         depth = t * self.camera.axis_cos
         hit = depth < self.far  # inf (miss) fails too
         depth = jnp.where(hit, depth, self.far)
-        # one row gather per pixel from a per-env [G, 19] table (cheaper than 5 separate gathers)
+        # one row gather per pixel from a per-env [G, 16] table (cheaper than 5 separate gathers)
         rgba = self.default_rgba if geom_rgba is None else geom_rgba
         ids = self.geom_ids
         table = jnp.concatenate([mjx_data.geom_xpos[ids], mjx_data.geom_xmat[ids].reshape(-1, 9),
-                                 sizes, rgba[ids, :3], self.geom_types[:, None].astype(sizes.dtype)],
-                                axis=-1)
-        row = jnp.take(table, k, axis=0, mode="clip")  # [P, 19]
-        xpos, xmat = row[:, 0:3], row[:, 3:12].reshape(-1, 3, 3)
-        size, colour, gtype = row[:, 12:15], row[:, 15:18], row[:, 18].astype(jnp.int32)
-        rel = origin[None, :] + jnp.where(hit, t, 0.0)[:, None] * dirs - xpos
-        p_local = jnp.sum(xmat * rel[:, :, None], axis=1)  # R^T rel, elementwise (no tiny dots)
-        n = jnp.sum(xmat * _local_normal(gtype, p_local, size)[:, None, :], axis=2)  # R n_local
-        n = n / (jnp.linalg.norm(n, axis=-1, keepdims=True) + _EPS)
-        n = jnp.where(jnp.sum(n * dirs, -1, keepdims=True) > 0, -n, n)  # face the camera
-        lam = (self.ambient + self.key * jnp.maximum(jnp.sum(n * self.light_dir, -1), 0.0)
-               + self.head * jnp.maximum(-jnp.sum(n * dirs, -1), 0.0))
-        col = colour * lam[:, None]
-        col = jnp.where(hit[:, None], col, self.background[None, :])
+                                 sizes, self.geom_types[:, None].astype(sizes.dtype)], axis=-1)
+        row = jnp.take(table, k, axis=0, mode="clip")  # [P, 16]
+        # from here on struct-of-arrays ([P] components): no reductions over a trailing 3-axis
+        r = [row[:, i] for i in range(16)]
+        xmat = lambda i, j: r[3 + 3 * i + j]  # world-from-local rotation entry (i, j)
+        dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+        tt = jnp.where(hit, t, 0.0)
+        rel = [origin[i] + tt * dirs[:, i] - r[i] for i in range(3)]
+        p_local = tuple(xmat(0, j) * rel[0] + xmat(1, j) * rel[1] + xmat(2, j) * rel[2]
+                        for j in range(3))  # R^T rel
+        nl = _local_normal(r[15].astype(jnp.int32), p_local, (r[12], r[13], r[14]))
+        n = [xmat(i, 0) * nl[0] + xmat(i, 1) * nl[1] + xmat(i, 2) * nl[2] for i in range(3)]
+        inv = jax.lax.rsqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + _EPS)
+        n = [c * inv for c in n]
+        n_dot_ray = n[0] * dx + n[1] * dy + n[2] * dz
+        # two-sided: flip normals that face away from the camera
+        n = [jnp.where(n_dot_ray > 0, -c, c) for c in n]
+        light = self.light_dir
+        lam = (self.ambient + self.key * jnp.maximum(n[0] * light[0] + n[1] * light[1]
+                                                     + n[2] * light[2], 0.0)
+               + self.head * jnp.abs(n_dot_ray))
+        # without the barrier XLA fuses the whole shading chain into the [P, 3] colour output
+        # and recomputes it once per channel (measured 2.4x slower on CPU)
+        lam = jax.lax.optimization_barrier(lam)
+        colour = jnp.take(rgba[ids, :3], k, axis=0, mode="clip")
+        col = jnp.where(hit[:, None], colour * lam[:, None], self.background[None, :])
         rgb = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
         return rgb.reshape(h, w, 3), depth.reshape(h, w).astype(jnp.float32)
 
