@@ -126,7 +126,9 @@ def _hit_cylinder(o, d, s):
 def _hit_box(o, d, s):
     tnear, tfar = None, None
     for oi, di, si in zip(o, d, s):  # slab test, axis by axis
-        inv = 1.0 / _safe(di)
+        # plain 1/d: d = 0 gives +-inf slabs (right), or NaN when the ray lies exactly in a face
+        # plane, and NaN fails the final test (a miss on that measure-zero grazing ray)
+        inv = 1.0 / di
         t1, t2 = (-si - oi) * inv, (si - oi) * inv
         lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
         tnear = lo if tnear is None else jnp.maximum(tnear, lo)
