@@ -305,9 +305,9 @@ class RGBDCamera:
     type_slices: tuple = struct.field(pytree_node=False)
     all_slices: tuple = struct.field(pytree_node=False)
     far: float = struct.field(pytree_node=False)
-    ambient: float = struct.field(pytree_node=False, default=0.3)
+    ambient: float = struct.field(pytree_node=False, default=0.25)
     key: float = struct.field(pytree_node=False, default=0.55)
-    head: float = struct.field(pytree_node=False, default=0.25)
+    head: float = struct.field(pytree_node=False, default=0.2)
     skipped_geoms: tuple = struct.field(pytree_node=False, default=())
     culled_geoms: tuple = struct.field(pytree_node=False, default=())
 
@@ -331,9 +331,9 @@ class RGBDCamera:
         far: float | None = None,
         light_dir: Sequence[float] = (0.3, -0.4, 1.0),
         background: Sequence[float] = (0.08, 0.08, 0.1),
-        ambient: float = 0.3,
+        ambient: float = 0.25,
         key: float = 0.55,
-        head: float = 0.25,
+        head: float = 0.2,
         cull_static: bool = True,
         static_cache: bool = True,
     ) -> "RGBDCamera":
@@ -349,7 +349,8 @@ class RGBDCamera:
             far: "no hit" depth and far clip (default `stat.extent * vis.map.zfar`, MuJoCo's).
             light_dir: world direction towards the key light (normalised here).
             background: rgb in [0, 1] of no-hit pixels.
-            ambient, key, head: shading weights (ambient, key light, camera headlight).
+            ambient, key, head: shading weights (ambient, key light, camera headlight); they sum
+                to 1 so a white face lit head-on by both lights is not clipped.
             cull_static: drop world-welded geoms outside the view of a world-fixed camera.
             static_cache: with a world-fixed camera, precompute the hits on world-welded geoms
                 once (assumes the camera pose and those geoms are never changed in the model).
