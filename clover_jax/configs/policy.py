@@ -2,8 +2,10 @@
 
 `get_config(preset)` returns an `ml_collections.ConfigDict`; presets:
   tiny   unit tests: 16 px, 1 layer, dim 32, a few seconds per test
-  cpu    the CPU default: 64 px, a ViT-tiny-like backbone sized for 10k steps at batch 64
-         on a 2-core machine in well under an hour (see benchmarks/policy_train_speed.py)
+  cpu    the CPU default: 64 px, patch 16 (4x4 tokens), RGB ViT dim 128 x 4 layers x 4 heads,
+         depth ViT dim 64 x 2 layers (1.6M params), sized for 10k steps at batch 64 on a
+         2-core machine in well under an hour (see benchmarks/policy_train_speed.py: patch 8 at
+         the same widths cost ~4x the CPU time per step)
   paper  accelerators: 128 px, ViT-S-like (dim 384, 6 layers, 6 heads), batch 128
 
 Sections:
@@ -29,7 +31,7 @@ def _base() -> ml_collections.ConfigDict:
     c.model = ml_collections.ConfigDict()
     c.model.kind = "idm"  # "idm" (feedback-driven, current + goal) or "bc" (current + instruction)
     c.model.image_size = 64
-    c.model.patch_size = 8
+    c.model.patch_size = 16  # 4x4 token grid at 64 px; patch 8 (8x8) measured ~4x slower per step
     c.model.rgb_dim = 128
     c.model.rgb_layers = 4
     c.model.rgb_heads = 4

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from clover_jax.models.vit import MlpBlock, ViT
+from clover_jax.models.vit import Conv3x3, MlpBlock, ViT
 
 QUERIES = ("cur", "goal")
 
@@ -104,7 +104,7 @@ class StateEncoder(nn.Module):
     def setup(self):
         self.rgb_vit = ViT(self.patch_size, self.rgb_dim, self.rgb_layers, self.rgb_heads, self.mlp_ratio)
         self.depth_vit = ViT(self.patch_size, self.depth_dim, self.depth_layers, self.depth_heads, self.mlp_ratio)
-        self.fuse = nn.Conv(self.rgb_dim, kernel_size=(3, 3), padding="SAME")
+        self.fuse = Conv3x3(self.rgb_dim)
         self.se = SqueezeExcite(self.se_reduction)
         self.pool = AttentionPool(self.agg_heads, self.agg_mlp_ratio, self.embed_dim, self.num_queries)
 

@@ -1,6 +1,6 @@
 """A plain Vision Transformer encoder (Flax linen) that returns its patch-token grid.
 
-Patchify with a strided convolution, add fixed 2-D sin-cos positions, run pre-LN transformer
+Patchify (a stride-p convolution, written as reshape + Dense), add fixed 2-D sin-cos positions, run pre-LN transformer
 blocks, finish with a LayerNorm. No CLS token: the output keeps the spatial token grid so that
 an RGB and a depth encoder with the same grid can be fused token by token.
 """
@@ -26,6 +26,41 @@ def sincos_2d_positions(grid_h: int, grid_w: int, dim: int, temperature: float =
     ax = xs.reshape(-1, 1) * omega[None]
     table = np.concatenate([np.sin(ay), np.cos(ay), np.sin(ax), np.cos(ax)], axis=1)
     return table.astype(np.float32)
+
+
+class PatchEmbed(nn.Module):
+    """Patchify: a stride-p, p x p convolution written as reshape + Dense (identical math).
+
+    x [B, H, W, C] -> [B, H/p, W/p, dim]. Written without a conv op because XLA:CPU runs
+    convolutions inside a loop body (the scanned train step) orders of magnitude slower
+    (jax-ml/jax#12868; measured here: 0.05 s -> 6 s for this layer).
+    """
+
+    patch_size: int
+    dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        b, h, w, c = x.shape
+        p = self.patch_size
+        x = x.reshape(b, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, h // p, w // p, p * p * c)
+        return nn.Dense(self.dim, name="proj")(x)
+
+
+class Conv3x3(nn.Module):
+    """3x3 'SAME' convolution as im2col + Dense (no conv op; see PatchEmbed for why).
+
+    x [B, h, w, C] -> [B, h, w, features]; zero padding at the border.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        b, h, w, c = x.shape
+        xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+        cols = jnp.concatenate([xp[:, i:i + h, j:j + w, :] for i in range(3) for j in range(3)], axis=-1)
+        return nn.Dense(self.features, name="proj")(cols)
 
 
 class MlpBlock(nn.Module):
@@ -79,7 +114,7 @@ class ViT(nn.Module):
         if h % p or w % p:
             raise ValueError(f"image {h}x{w} is not divisible by patch size {p}")
         gh, gw = h // p, w // p
-        x = nn.Conv(self.dim, kernel_size=(p, p), strides=(p, p), padding="VALID", name="patchify")(x)
+        x = PatchEmbed(p, self.dim, name="patchify")(x)
         x = x.reshape(b, gh * gw, self.dim)
         x = x + jnp.asarray(sincos_2d_positions(gh, gw, self.dim))[None]
         for i in range(self.num_layers):
