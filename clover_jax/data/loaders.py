@@ -1,0 +1,434 @@
+"""Training loaders over the RLDS demonstration dataset: planner clips and policy pairs.
+
+Pipeline: a split is decoded once, sequentially, through TFDS's array_record data source into a
+:class:`FrameTable` (all frames of all episodes in flat numpy arrays, plus segment bounds); the
+loaders then sample index sets and gather from it. Gathering from memory is ~3 orders of
+magnitude faster than decoding one episode record per sample (which a grain / data-source map
+over per-episode records would do; see benchmarks/loader_throughput.py), so no worker processes
+are needed on a 2-core machine. Memory: (3 + 4) bytes per pixel per frame, i.e. 28 KB per 64x64
+frame, ~1.7 GB per 1k episodes of 60 steps. A background thread prefetches batches.
+
+Sampling is a pure function of (seed, step): sample position p = step * B + b belongs to epoch
+p // N (N = number of anchors); each epoch is a fresh permutation of the anchors drawn from
+``np.random.default_rng([seed, epoch])``. So iterators are infinite, run in epochs, restart at
+any step (``batches_from(step)``, needed to resume training), and are repeatable for a seed.
+
+Planner clips (:class:`PlannerClipLoader`): an anchor is a frame t of a task segment [s, e); the
+clip is the conditioning frame t and K frames t + j * stride, j = 1..K. Anchors are
+t in [s, max(s, e - 1 - K * stride)], so windows lie inside one segment; a segment shorter than
+K * stride + 1 frames has the single anchor s and frame indices past e - 1 are clamped to e - 1
+(the last frame of the segment is repeated: the scene after success stays still).
+
+Policy pairs (:class:`PolicyPairLoader`): an anchor is a frame t with t + 1 still inside its
+segment; k is uniform in [1, min(k_max, e - 1 - t)] (drawn per sample and epoch), the goal is
+frame t + k and the action is action[t].
+
+Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
+  * RGB: uint8 / 127.5 - 1, in [-1, 1].
+  * Planner depth: a fixed metric range [d_lo, d_hi] = train-split depth percentiles 0.1 / 99.9,
+    mapped linearly to [-1, 1] and clipped. Chosen over the official release's per-clip min-max
+    because a fixed map keeps depth metric (the same value means the same distance in every clip,
+    depth RMSE is in one unit, and planned depth can be mapped back to metres for the policy),
+    while per-clip min-max rescales every clip differently and blows up sensor noise in flat clips.
+  * Policy depth: (depth - depth_mean) / depth_std (the interface of clover_jax.data.synthetic
+    that experiments/train_policy.py consumes).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+
+from clover_jax.data.rlds_format import DatasetFormatError, open_split, read_json, write_json_atomic
+
+STATS_VERSION = 1
+DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
+
+
+def _text(v) -> str:
+    return v.decode("utf-8") if isinstance(v, bytes) else str(v)
+
+
+@dataclass
+class FrameTable:
+    """Every frame of one split, decoded, in flat arrays (N frames, E episodes, G segments, S sentences).
+
+    rgb        uint8   [N, H, W, 3]
+    depth      float32 [N, H, W]     metres
+    action     float32 [N, 7]
+    frame_seg  int32   [N]           segment of each frame
+    seg_start, seg_end  int64 [G]    global frame range [start, end) of each segment
+    seg_sentence int32 [G]           index into `sentences` of each segment's instruction
+    seg_task   list[str] [G]
+    sentences  list[str] [S]         unique instructions, in first-seen order
+    sentence_emb float32 [S, 384]    the stored (pooled) language_embedding of each sentence
+    episode_ids list[str] [E]; episode_scene list[str] [E]
+    fingerprint: sha256 over the split's shard hashes (identifies the data for caches)
+    """
+
+    path: str
+    split: str
+    height: int
+    width: int
+    rgb: np.ndarray
+    depth: np.ndarray
+    action: np.ndarray
+    frame_seg: np.ndarray
+    seg_start: np.ndarray
+    seg_end: np.ndarray
+    seg_sentence: np.ndarray
+    seg_task: list
+    sentences: list
+    sentence_emb: np.ndarray
+    episode_ids: list
+    episode_scene: list
+    fingerprint: str
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @classmethod
+    def load(cls, path: str, split: str, *, height: int | None = None, width: int | None = None,
+             require_complete: bool = True, progress: bool = False) -> "FrameTable":
+        """Decode split `split` of the dataset in `path` (errors: see rlds_format.open_split)."""
+        source, meta = open_split(path, split, height=height, width=width, require_complete=require_complete)
+        prog = meta["splits"][split]
+        H, W = int(meta["height"]), int(meta["width"])
+        n_eps = len(source)
+        n_frames = sum(s["num_steps"] for s in prog["shards"])
+        rgb = np.empty((n_frames, H, W, 3), np.uint8)
+        depth = np.empty((n_frames, H, W), np.float32)
+        action = np.empty((n_frames, 7), np.float32)
+        frame_seg = np.empty((n_frames,), np.int32)
+        seg_start, seg_end, seg_sentence, seg_task = [], [], [], []
+        sentences: dict[str, int] = {}
+        emb: list[np.ndarray] = []
+        ids, scenes = [], []
+        it = range(n_eps)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, unit="ep", desc=f"decode {split}")
+        f = 0
+        for i in it:
+            ex = source[i]
+            md = ex["episode_metadata"]
+            steps = list(ex["steps"])
+            T = len(steps)
+            if f + T > n_frames:
+                raise DatasetFormatError(f"{path!r} split {split!r}: episodes hold more steps than the manifest says")
+            for t, st in enumerate(steps):
+                rgb[f + t] = st["observation"]["rgb"]
+                depth[f + t] = st["observation"]["depth"]
+                action[f + t] = st["action"]
+            bounds = [int(b) for b in md["task_boundaries"]] + [T]
+            tasks = [_text(x) for x in md["tasks"]]
+            for g, (b0, b1) in enumerate(zip(bounds[:-1], bounds[1:])):
+                sent = _text(steps[b0]["language_instruction"])
+                if sent not in sentences:
+                    sentences[sent] = len(sentences)
+                    emb.append(np.asarray(steps[b0]["language_embedding"], np.float32))
+                frame_seg[f + b0:f + b1] = len(seg_start)
+                seg_start.append(f + b0)
+                seg_end.append(f + b1)
+                seg_sentence.append(sentences[sent])
+                seg_task.append(tasks[g])
+            ids.append(_text(md["episode_id"]))
+            scenes.append(_text(md["scene"]))
+            f += T
+        if f != n_frames:
+            raise DatasetFormatError(f"{path!r} split {split!r}: read {f} steps, manifest lists {n_frames}")
+        fp = hashlib.sha256("".join(s["sha256"] for s in prog["shards"]).encode()).hexdigest()
+        return cls(path=path, split=split, height=H, width=W, rgb=rgb, depth=depth, action=action,
+                   frame_seg=frame_seg, seg_start=np.asarray(seg_start, np.int64), seg_end=np.asarray(seg_end, np.int64),
+                   seg_sentence=np.asarray(seg_sentence, np.int32), seg_task=seg_task, sentences=list(sentences),
+                   sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp)
+
+
+def compute_statistics(table: FrameTable) -> dict:
+    """Dataset statistics (JSON-able): action mean/std/min/max [7], depth min/max/mean/std/percentiles, counts.
+
+    Depth moments are exact (float64 accumulation); percentiles use every pixel of every 4th frame.
+    """
+    d = table.depth
+    n = d.size
+    s1 = float(np.sum(d, dtype=np.float64))
+    s2 = float(np.sum(np.square(d, dtype=np.float64)))
+    mean = s1 / n
+    sub = d[::4].ravel()
+    pct = np.percentile(sub, DEPTH_PERCENTILES)
+    a = table.action.astype(np.float64)
+    seg_len = table.seg_end - table.seg_start
+    tasks: dict[str, int] = {}
+    for t in table.seg_task:
+        tasks[t] = tasks.get(t, 0) + 1
+    scenes: dict[str, int] = {}
+    for s in table.episode_scene:
+        scenes[s] = scenes.get(s, 0) + 1
+    return {
+        "version": STATS_VERSION, "split": table.split, "fingerprint": table.fingerprint,
+        "height": table.height, "width": table.width,
+        "num_episodes": len(table.episode_ids), "num_steps": table.num_frames, "num_segments": int(len(seg_len)),
+        "segment_length": {"min": int(seg_len.min()), "max": int(seg_len.max()), "mean": float(seg_len.mean())},
+        "segments_per_task": dict(sorted(tasks.items())), "episodes_per_scene": dict(sorted(scenes.items())),
+        "num_sentences": len(table.sentences),
+        "action_mean": a.mean(0).tolist(), "action_std": a.std(0).tolist(),
+        "action_min": a.min(0).tolist(), "action_max": a.max(0).tolist(),
+        "depth_min": float(d.min()), "depth_max": float(d.max()), "depth_mean": mean,
+        "depth_std": float(np.sqrt(max(s2 / n - mean * mean, 0.0))),
+        "depth_percentiles": {str(p): float(v) for p, v in zip(DEPTH_PERCENTILES, pct)},
+    }
+
+
+def dataset_statistics(table: FrameTable, *, cache: bool = True) -> dict:
+    """Statistics of `table`, cached as ``stats-<split>.json`` beside the data (recomputed when the
+    data changed, i.e. the fingerprint differs; a read-only directory just skips the cache)."""
+    p = os.path.join(table.path, f"stats-{table.split}.json")
+    if cache:
+        old = read_json(p)
+        if old and old.get("fingerprint") == table.fingerprint and old.get("version") == STATS_VERSION:
+            return old
+    stats = compute_statistics(table)
+    if cache:
+        try:
+            write_json_atomic(p, stats)
+        except OSError:
+            pass
+    return stats
+
+
+class _IndexedLoader:
+    """Shared epoch/permutation/prefetch machinery; subclasses define anchors and `_gather`."""
+
+    def __init__(self, table: FrameTable, batch_size: int, seed: int, prefetch: int):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.table, self.batch_size, self.seed, self.prefetch = table, int(batch_size), int(seed), int(prefetch)
+        self._perm_cache: dict[int, np.ndarray] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def num_anchors(self) -> int:
+        return int(len(self.anchors))
+
+    @property
+    def steps_per_epoch(self) -> float:
+        return self.num_anchors / self.batch_size
+
+    def _epoch(self, e: int) -> np.ndarray:
+        """Epoch e's permutation of anchor rows (cached for the 2 most recent epochs)."""
+        with self._lock:
+            p = self._perm_cache.get(e)
+            if p is None:
+                p = np.random.default_rng([self.seed, e]).permutation(self.num_anchors)
+                self._perm_cache[e] = p
+                for k in sorted(self._perm_cache)[:-2]:
+                    del self._perm_cache[k]
+            return p
+
+    def sample_ids(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(anchor rows [B], epochs [B]) of batch `step`."""
+        pos = int(step) * self.batch_size + np.arange(self.batch_size)
+        ep, i = pos // self.num_anchors, pos % self.num_anchors
+        rows = np.empty(self.batch_size, np.int64)
+        for e in np.unique(ep):
+            m = ep == e
+            rows[m] = self._epoch(int(e))[i[m]]
+        return rows, ep
+
+    def batch_at(self, step: int) -> dict:
+        """The batch of step `step`: a pure function of (data, seed, step)."""
+        rows, ep = self.sample_ids(step)
+        return self._gather(rows, ep)
+
+    def batches_from(self, start_step: int = 0) -> Iterator[dict]:
+        """Infinite iterator: item n is batch_at(start_step + n); a background thread prefetches."""
+        if self.prefetch <= 0:
+            step = int(start_step)
+            while True:
+                yield self.batch_at(step)
+                step += 1
+        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
+        stop = threading.Event()
+
+        def work():
+            step = int(start_step)
+            try:
+                while not stop.is_set():
+                    item = self.batch_at(step)
+                    while not stop.is_set():
+                        try:
+                            q.put(item, timeout=0.1)
+                            break
+                        except queue.Full:
+                            pass
+                    step += 1
+            except BaseException as e:  # surface errors in the consumer
+                q.put(e)
+
+        th = threading.Thread(target=work, daemon=True, name=f"{type(self).__name__}-prefetch")
+        th.start()
+        try:
+            while True:
+                item = q.get()
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            th.join(timeout=5)
+
+    def __iter__(self):
+        return self.batches_from(0)
+
+
+def _check_stats(stats: dict, table: FrameTable, keys) -> dict:
+    missing = [k for k in keys if k not in stats]
+    if missing:
+        raise ValueError(f"normalisation statistics lack {missing} (pass dataset_statistics(...) output)")
+    return stats
+
+
+def _norm_stats(table: FrameTable, stats: dict | None, norm_split: str | None) -> dict:
+    """Statistics used for normalisation: given `stats`, else those of split `norm_split` of the same
+    dataset (default train; the table's own split when that does not exist)."""
+    if stats is not None:
+        return stats
+    if norm_split and norm_split != table.split and os.path.exists(os.path.join(table.path, f"progress-{norm_split}.json")):
+        cached = read_json(os.path.join(table.path, f"stats-{norm_split}.json"))
+        if cached and cached.get("version") == STATS_VERSION:
+            return cached
+        return dataset_statistics(FrameTable.load(table.path, norm_split, height=table.height, width=table.width))
+    return dataset_statistics(table)
+
+
+class PlannerClipLoader(_IndexedLoader):
+    """Batches of planner clips (see module docstring).
+
+    Batch dict (numpy):
+      cond_rgbd    float32 [B, H, W, 4]     conditioning frame: RGB in [-1, 1], depth in [-1, 1]
+      frames_rgbd  float32 [B, K, H, W, 4]  frames t + j * stride, j = 1..K
+      lang_tokens  float32 [B, L, 384]      encoder token states of the segment's instruction
+      lang_mask    bool    [B, L]
+      lang_pooled  float32 [B, 384]         encoder pooled vector
+    Args:
+      table: a FrameTable; batch_size: B; seed: sampling seed; num_frames: K; stride: frame stride.
+      encoder: `.encode(list[str])` -> dict(tokens, mask, pooled) (default: project MiniLM).
+      stats / norm_split: normalisation statistics (default: the train split's).
+    """
+
+    def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, num_frames: int = 8, stride: int = 5,
+                 encoder: Any = None, stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4):
+        super().__init__(table, batch_size, seed, prefetch)
+        if num_frames < 1 or stride < 1:
+            raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
+        self.num_frames, self.stride = int(num_frames), int(stride)
+        span = self.num_frames * self.stride
+        starts = [np.arange(s, max(s, e - 1 - span) + 1) for s, e in zip(table.seg_start, table.seg_end)]
+        self.anchors = np.concatenate(starts).astype(np.int64)
+        self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_percentiles",))
+        self.depth_lo = float(self.stats["depth_percentiles"]["0.1"])
+        self.depth_hi = float(self.stats["depth_percentiles"]["99.9"])
+        if not self.depth_hi > self.depth_lo:
+            self.depth_hi = self.depth_lo + 1e-3
+        if encoder is None:
+            from data_pipelines.rlds_dataset import default_encoder
+
+            encoder = default_encoder()
+        enc = encoder.encode(list(table.sentences))
+        self.lang_tokens = np.asarray(enc["tokens"], np.float32)
+        self.lang_mask = np.asarray(enc["mask"], bool)
+        self.lang_pooled = np.asarray(enc["pooled"], np.float32)
+
+    def statistics(self) -> dict:
+        return {"source": "rlds_planner_clips", "path": self.table.path, "split": self.table.split,
+                "num_frames": self.num_frames, "stride": self.stride, "depth_range": [self.depth_lo, self.depth_hi],
+                "seed": self.seed, "dataset": self.stats}
+
+    def _rgbd(self, idx: np.ndarray) -> np.ndarray:
+        rgb = self.table.rgb[idx].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
+        scale = np.float32(2.0 / (self.depth_hi - self.depth_lo))
+        d = (self.table.depth[idx] - np.float32(self.depth_lo)) * scale - np.float32(1.0)
+        np.clip(d, -1.0, 1.0, out=d)
+        return np.concatenate([rgb, d[..., None]], axis=-1)
+
+    def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
+        t = self.anchors[rows]
+        seg = self.table.frame_seg[t]
+        last = self.table.seg_end[seg] - 1
+        fut = np.minimum(t[:, None] + self.stride * np.arange(1, self.num_frames + 1)[None], last[:, None])
+        sent = self.table.seg_sentence[seg]
+        B, K, H, W = len(t), self.num_frames, self.table.height, self.table.width
+        return {"cond_rgbd": self._rgbd(t), "frames_rgbd": self._rgbd(fut.ravel()).reshape(B, K, H, W, 4),
+                "lang_tokens": self.lang_tokens[sent], "lang_mask": self.lang_mask[sent],
+                "lang_pooled": self.lang_pooled[sent]}
+
+
+class PolicyPairLoader(_IndexedLoader):
+    """Batches of policy pairs; the batch interface of clover_jax.data.synthetic / train_policy:
+
+      rgb_cur, rgb_goal      float32 [B, H, W, 3] in [-1, 1]
+      depth_cur, depth_goal  float32 [B, H, W, 1]  (depth - depth_mean) / depth_std
+      action                 float32 [B, 7]        action at the current frame (as recorded)
+      lang_emb               float32 [B, 384]      stored language_embedding of the segment
+    Also has `statistics()` (JSON-able; saved in checkpoints) and `batch_at(step)`.
+    """
+
+    def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
+                 stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4):
+        super().__init__(table, batch_size, seed, prefetch)
+        if k_max < 1:
+            raise ValueError(f"k_max must be >= 1, got {k_max}")
+        self.k_max = int(k_max)
+        last = table.seg_end[table.frame_seg] - 1
+        self.anchors = np.nonzero(np.arange(table.num_frames) < last)[0].astype(np.int64)
+        self.room = np.minimum(last[self.anchors] - self.anchors, self.k_max)  # k in [1, room]
+        if self.num_anchors == 0:
+            raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment has two frames")
+        self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_mean", "depth_std"))
+        self.depth_mean = np.float32(self.stats["depth_mean"])
+        self.depth_std = np.float32(max(self.stats["depth_std"], 1e-6))
+
+    def statistics(self) -> dict:
+        s = self.stats
+        return {"source": "rlds_policy_pairs", "path": self.table.path, "split": self.table.split,
+                "depth_mean": float(self.depth_mean), "depth_std": float(self.depth_std), "k_max": self.k_max,
+                "image_size": self.table.height, "seed": self.seed,
+                "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
+
+    def goal_offsets(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+        """k per sample: uniform in [1, room], a pure function of (seed, epoch, anchor row)."""
+        u = np.empty(len(rows))
+        for e in np.unique(epochs):
+            m = epochs == e
+            u[m] = np.random.default_rng([self.seed, int(e), 1]).random(self.num_anchors)[rows[m]]
+        return 1 + np.floor(u * self.room[rows]).astype(np.int64)
+
+    def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
+        t = self.anchors[rows]
+        g = t + self.goal_offsets(rows, epochs)
+        tb = self.table
+        rgb = lambda i: tb.rgb[i].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
+        dep = lambda i: ((tb.depth[i] - self.depth_mean) / self.depth_std)[..., None]
+        return {"rgb_cur": rgb(t), "depth_cur": dep(t), "rgb_goal": rgb(g), "depth_goal": dep(g),
+                "action": tb.action[t].copy(), "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]]}
+
+
+def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> PolicyPairLoader:
+    """What experiments/train_policy.make_data_source needs for a real dataset at config.data.path.
+
+    split "train" -> dataset split "train" (seed config.train.seed); "eval" -> "validation"
+    (seed + seed_offset). Resolution is config.model.image_size (checked against the data).
+    """
+    ds_split = {"train": "train", "eval": "validation"}.get(split, split)
+    size = int(config.model.image_size)
+    table = FrameTable.load(config.data.path, ds_split, height=size, width=size)
+    seed = int(config.train.seed) + (seed_offset if split == "eval" else 0)
+    return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max))
