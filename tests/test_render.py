@@ -167,3 +167,23 @@ def test_unknown_camera_lists_available():
     assert camera_names(m) == ["static", "top"]
     with pytest.raises(ValueError, match=r"unknown camera 'nope'.*static.*top"):
         RGBDCamera.create(m, "nope", 16, 16)
+
+
+def test_tiled_cast_matches_dense_without_overflow():
+    m, d, mm, _ = _setup(TEST_SCENE_XML)
+    datas = []
+    for dx in (0.0, 0.12):
+        d.qpos[:3] = [dx, 0.0, 0.425]
+        mujoco.mj_forward(m, d)
+        datas.append(mjx.put_data(m, d))
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *datas)
+    dense = RGBDCamera.create(m, "static", 16, 16, static_cache=False)
+    tiled = RGBDCamera.create(m, "static", 16, 16, static_cache=False, tile=4, max_per_tile=4)
+    # static cache + tiles (only the moving block is cast per tile)
+    cached = RGBDCamera.create(m, "static", 16, 16, tile=4, max_per_tile=4)
+    ref = jax.vmap(dense.render, (None, 0))(mm, batch)
+    for cam in (tiled, cached):
+        assert int(jax.vmap(cam.tile_overflow)(batch).max()) == 0
+        out = jax.vmap(cam.render, (None, 0))(mm, batch)
+        np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(ref[0]))
+        np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), atol=1e-5)

@@ -136,7 +136,12 @@ def _hit_box(o, d, s):
     return jnp.where((tnear <= tfar) & (tnear > 0), tnear, jnp.inf)
 
 
-_KERNELS = {GEOM_PLANE: _hit_plane, GEOM_ELLIPSOID: _hit_ellipsoid, GEOM_CAPSULE: _hit_capsule,
+def _hit_sphere_local(o, d, s):
+    (ox, oy, oz), (dx, dy, dz) = o, d
+    return _first_root_unit(ox * dx + oy * dy + oz * dz, ox * ox + oy * oy + oz * oz - s[0] * s[0])
+
+
+_KERNELS = {GEOM_SPHERE: _hit_sphere_local, GEOM_PLANE: _hit_plane, GEOM_ELLIPSOID: _hit_ellipsoid, GEOM_CAPSULE: _hit_capsule,
             GEOM_CYLINDER: _hit_cylinder, GEOM_BOX: _hit_box}
 
 
@@ -201,6 +206,140 @@ def cast_geoms(type_slices, origin, dirs, xpos, xmat, sizes, bits: int | None = 
         key = jnp.min(_pack(t, jnp.arange(a, b, dtype=jnp.int32)[:, None], bits), axis=0)
         best = key if best is None else jnp.minimum(best, key)
     return best
+
+
+def obb_half_extents(mj_model: mujoco.MjModel, ids: np.ndarray) -> np.ndarray:
+    """[G, 3] half extents of each geom's local-frame bounding box (inf for planes)."""
+    size = np.asarray(mj_model.geom_size, np.float64)[ids]
+    gtype = np.asarray(mj_model.geom_type)[ids]
+    r, h = size[:, 0], size[:, 1]
+    out = size.copy()
+    out[gtype == GEOM_SPHERE] = np.stack([r, r, r], -1)[gtype == GEOM_SPHERE]
+    out[gtype == GEOM_CAPSULE] = np.stack([r, r, h + r], -1)[gtype == GEOM_CAPSULE]
+    out[gtype == GEOM_CYLINDER] = np.stack([r, r, h], -1)[gtype == GEOM_CYLINDER]
+    out[gtype == GEOM_PLANE] = np.inf
+    return out
+
+
+@struct.dataclass
+class Tiles:
+    """Screen tiles for culling the geoms cast at render time.
+
+    Each geom's local bounding box is projected (its 8 corners) to a pixel rectangle; a tile
+    intersects only the geoms whose rectangle contains one of its pixel centres. That is
+    conservative (the projection of a box lies inside the rectangle of its projected corners)
+    and much tighter than bounding spheres for the flat boxes of the desk.
+
+    Attributes:
+        dirs_cam: [T, Pt, 3] the tile's pixel ray directions (camera frame), Pt = tile^2.
+        bounds: [T, 4] float32 (col_min, col_max, row_min, row_max) of its pixel centres.
+        to_pixels: [P] int32, pixel p's position in the flattened [T * Pt] tile order.
+        corners: [G, 8, 3] local bounding-box corners of the rendered geoms (0 for planes).
+        unbounded: [G] bool, geoms that are never culled (planes).
+        focal, cx, cy: intrinsics (pixels).
+    """
+
+    dirs_cam: jax.Array
+    bounds: jax.Array
+    to_pixels: jax.Array
+    corners: jax.Array
+    unbounded: jax.Array
+    focal: float = struct.field(pytree_node=False)
+    cx: float = struct.field(pytree_node=False)
+    cy: float = struct.field(pytree_node=False)
+
+    @staticmethod
+    def create(cam: Camera, tile: int, half_extents: np.ndarray) -> "Tiles":
+        height, width = cam.height, cam.width
+        ty, tx = height // tile, width // tile
+        pix = np.arange(height * width).reshape(ty, tile, tx, tile).transpose(0, 2, 1, 3)
+        pix = pix.reshape(ty * tx, tile * tile)  # [T, Pt] pixel ids, tile-major
+        rows, cols = pix // width + 0.5, pix % width + 0.5
+        bounds = np.stack([cols.min(1), cols.max(1), rows.min(1), rows.max(1)], -1)
+        to_pixels = np.empty(height * width, np.int64)
+        to_pixels[pix.reshape(-1)] = np.arange(pix.size)
+        unbounded = ~np.all(np.isfinite(half_extents), -1)
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+        corners = np.where(unbounded[:, None, None], 0.0, signs[None] * np.where(
+            np.isfinite(half_extents), half_extents, 0.0)[:, None, :])
+        k = np.asarray(cam.intrinsics)
+        return Tiles(dirs_cam=jnp.asarray(np.asarray(cam.ray_dirs_cam)[pix], jnp.float32),
+                     bounds=jnp.asarray(bounds, jnp.float32),
+                     to_pixels=jnp.asarray(to_pixels, jnp.int32),
+                     corners=jnp.asarray(corners, jnp.float32),
+                     unbounded=jnp.asarray(unbounded),
+                     focal=float(k[0, 0]), cx=float(k[0, 2]), cy=float(k[1, 2]))
+
+    def overlap(self, a: int, b: int, origin, cam_rot, xpos, xmat) -> jax.Array:
+        """[T, b - a] bool: tile meets the screen rectangle of geom (a..b)'s bounding box."""
+        c = self.corners[a:b]  # [g, 8, 3] local
+        rot = xmat[a:b]
+        world = xpos[a:b, None, :] + jnp.sum(rot[:, None, :, :] * c[:, :, None, :], -1)  # [g,8,3]
+        rel = world - origin
+        pc = [jnp.sum(rel * cam_rot[:, i], -1) for i in range(3)]  # camera frame, [g, 8]
+        depth = -pc[2]
+        front = jnp.all(depth > 1e-3, -1)  # a corner behind the camera: no culling
+        inv = 1.0 / jnp.where(depth > 1e-3, depth, 1.0)
+        u = self.cx + self.focal * pc[0] * inv
+        v = self.cy - self.focal * pc[1] * inv
+        umin, umax, vmin, vmax = u.min(-1), u.max(-1), v.min(-1), v.max(-1)
+        bd = self.bounds
+        hit = ((umax[None, :] >= bd[:, 0:1]) & (umin[None, :] <= bd[:, 1:2])
+               & (vmax[None, :] >= bd[:, 2:3]) & (vmin[None, :] <= bd[:, 3:4]))
+        return hit | ~front[None, :] | self.unbounded[None, a:b]
+
+
+def cast_geoms_tiled(type_slices, per_tile, tiles: Tiles, origin, cam_rot, xpos, xmat, sizes,
+                     bits: int):
+    """`cast_geoms` with screen-tile culling: per tile and geom type, only the `per_tile`
+    nearest geoms whose projected bounding box covers a pixel centre of the tile are
+    intersected.
+
+    Exact when no tile meets more than `per_tile` geoms of one type (see
+    `RGBDCamera.tile_overflow`); beyond that the farthest candidates of the tile are dropped.
+    Returns key [P] int32 as `cast_geoms` does.
+    """
+    col = lambda a, i: a[..., i:i + 1]
+    dc = tiles.dirs_cam
+    dirs = col(dc, 0) * cam_rot[:, 0] + col(dc, 1) * cam_rot[:, 1] + col(dc, 2) * cam_rot[:, 2]
+    best = None
+    for (gtype, a, b), k in zip(type_slices, per_tile):
+        g = b - a
+        overlap = tiles.overlap(a, b, origin, cam_rot, xpos, xmat)  # [T, g]
+        dist = jnp.sqrt(jnp.sum((xpos[a:b] - origin[None, :]) ** 2, -1))
+        o_all = jnp.stack([jnp.sum((origin[None, :] - xpos[a:b]) * xmat[a:b][:, :, i], -1)
+                           for i in range(3)], -1)  # [g, 3] R^T (c - x)
+        params = jnp.concatenate([o_all, xmat[a:b].reshape(g, 9), sizes[a:b]], -1)  # [g, 15]
+        if k < g:
+            # rank each overlapping geom in its tile (nearest centre first, ties by index) and
+            # gather the k best; no lax.top_k (slow on CPU at these tiny sizes)
+            score = jnp.where(overlap, dist[None, :], jnp.inf)  # [T, g]
+            idx = jnp.arange(g)
+            before = (score[:, None, :] < score[:, :, None]) | (
+                (score[:, None, :] == score[:, :, None]) & (idx[None, None, :] < idx[None, :, None]))
+            rank = jnp.sum(before, -1)  # [T, g]
+            hit_j = (rank[None, :, :] == jnp.arange(k)[:, None, None]) & overlap[None]  # [k, T, g]
+            sel = jnp.sum(jnp.where(hit_j, idx, 0), -1)  # [k, T]
+            valid = jnp.any(hit_j, -1)
+        else:
+            sel = jnp.broadcast_to(jnp.arange(g)[:, None], (g, overlap.shape[0]))
+            valid = overlap.T  # [g, T]
+        chosen = jnp.take(params, sel, axis=0)  # [k, T, 15]; geom axis major, like cast_geoms
+        o = tuple(chosen[..., i:i + 1] for i in range(3))  # [k, T, 1]
+        d = tuple(chosen[..., 3 + i:4 + i] * dirs[None, :, :, 0]
+                  + chosen[..., 6 + i:7 + i] * dirs[None, :, :, 1]
+                  + chosen[..., 9 + i:10 + i] * dirs[None, :, :, 2] for i in range(3))  # [k, T, Pt]
+        sz = tuple(chosen[..., 12 + i:13 + i] for i in range(3))
+        t = jnp.where(valid[..., None], _KERNELS[gtype](o, d, sz), jnp.inf)
+        key = jnp.min(_pack(t, (a + sel)[..., None].astype(jnp.int32), bits), axis=0)  # [T, Pt]
+        best = key if best is None else jnp.minimum(best, key)
+    return best.reshape(-1)[tiles.to_pixels]
+
+
+def tile_overlap_counts(type_slices, tiles: Tiles, origin, cam_rot, xpos, xmat) -> jax.Array:
+    """[n_types, T] int32: how many geoms of each type each tile meets."""
+    return jnp.stack([jnp.sum(tiles.overlap(a, b, origin, cam_rot, xpos, xmat), axis=1)
+                      for _, a, b in type_slices]).astype(jnp.int32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -302,7 +441,9 @@ class RGBDCamera:
     light_dir: jax.Array
     background: jax.Array
     static_key: jax.Array | None
+    tiles: Tiles | None
     type_slices: tuple = struct.field(pytree_node=False)
+    tile_k: tuple = struct.field(pytree_node=False)
     all_slices: tuple = struct.field(pytree_node=False)
     far: float = struct.field(pytree_node=False)
     ambient: float = struct.field(pytree_node=False, default=0.25)
@@ -336,6 +477,8 @@ class RGBDCamera:
         head: float = 0.2,
         cull_static: bool = True,
         static_cache: bool = True,
+        tile: int = 0,
+        max_per_tile: int = 8,
     ) -> "RGBDCamera":
         """Builds the renderer (numpy, once).
 
@@ -352,6 +495,14 @@ class RGBDCamera:
             ambient, key, head: shading weights (ambient, key light, camera headlight); they sum
                 to 1 so a white face lit head-on by both lights is not clipped.
             cull_static: drop world-welded geoms outside the view of a world-fixed camera.
+            tile, max_per_tile: screen-tile culling of the geoms cast at render time: per
+                `tile` x `tile` pixel tile (a divisor of H and W is used; 0 = off) and geom type,
+                only the `max_per_tile` nearest geoms whose projected bounding box covers one
+                of the tile's pixel centres are intersected. Exact while no tile meets more (`tile_overflow` tells);
+                beyond that the farthest are dropped. Types with <= max_per_tile geoms are
+                never dropped. Off by default: on the play table (27 moving geoms, 64 px, B=16,
+                2 CPU cores) it paid only at max_per_tile=4 (2.2x), which drops geoms in
+                cluttered tiles; at 6-8 it was no faster than the dense cast.
             static_cache: with a world-fixed camera, precompute the hits on world-welded geoms
                 once (assumes the camera pose and those geoms are never changed in the model).
         """
@@ -413,6 +564,11 @@ class RGBDCamera:
                 jnp.asarray(dirs, jnp.float32), jnp.asarray(data.geom_xpos[ids], jnp.float32),
                 jnp.asarray(data.geom_xmat[ids].reshape(-1, 3, 3), jnp.float32),
                 jnp.asarray(mj_model.geom_size[ids], jnp.float32), _index_bits(ids.size))
+        tiles, tile_k = None, ()
+        ts = int(np.gcd(np.gcd(height, width), tile)) if tile > 0 else 0
+        if ts > 1:
+            tiles = Tiles.create(cam, ts, obb_half_extents(mj_model, ids))
+            tile_k = tuple(min(b - a, int(max_per_tile)) for _, a, b in cast_slices)
         l = np.asarray(light_dir, np.float64)
         return RGBDCamera(
             camera=cam,
@@ -422,7 +578,7 @@ class RGBDCamera:
             default_rgba=jnp.asarray(rgba, jnp.float32),
             light_dir=jnp.asarray(l / np.linalg.norm(l), jnp.float32),
             background=jnp.asarray(background, jnp.float32),
-            static_key=static_key,
+            static_key=static_key, tiles=tiles, tile_k=tile_k,
             type_slices=tuple(cast_slices), all_slices=tuple(all_slices),
             far=float(far), ambient=float(ambient), key=float(key), head=float(head),
             skipped_geoms=skipped, culled_geoms=culled,
@@ -439,13 +595,28 @@ class RGBDCamera:
         use_cache = self.static_key is not None and geom_sizes is None
         slices = self.type_slices if use_cache else self.all_slices
         key = None
-        if slices:
-            key = cast_geoms(slices, origin, dirs, mjx_data.geom_xpos[self.geom_ids],
-                             mjx_data.geom_xmat[self.geom_ids], sizes, bits)  # [P]
+        xpos, xmat = mjx_data.geom_xpos[self.geom_ids], mjx_data.geom_xmat[self.geom_ids]
+        if slices and self.tiles is not None and use_cache:
+            key = cast_geoms_tiled(slices, self.tile_k, self.tiles, origin,
+                                   self.camera.pose(mjx_data)[1], xpos, xmat, sizes, bits)
+        elif slices:
+            key = cast_geoms(slices, origin, dirs, xpos, xmat, sizes, bits)  # [P]
         if use_cache:
             key = self.static_key if key is None else jnp.minimum(key, self.static_key)
         t, k = _unpack(key, bits)
         return t, k, origin, dirs
+
+    def tile_overflow(self, mjx_data) -> jax.Array:
+        """int32 scalar: how many geoms the tile culling drops in the worst tile for this state
+        (0 = the tiled render is exact). Unbatched; vmap for [B]."""
+        if self.tiles is None or not self.type_slices:
+            return jnp.int32(0)
+        pos, rot = self.camera.pose(mjx_data)
+        counts = tile_overlap_counts(self.type_slices, self.tiles, pos, rot,
+                                     mjx_data.geom_xpos[self.geom_ids],
+                                     mjx_data.geom_xmat[self.geom_ids])
+        ks = jnp.asarray(self.tile_k, jnp.int32)[:, None]
+        return jnp.max(jnp.maximum(counts - ks, 0))
 
     def shade(self, mjx_data, t, k, origin, dirs, geom_rgba=None, geom_sizes=None):
         """Turns a cast (see `cast`) into (rgb uint8 [H, W, 3], depth float32 [H, W])."""
