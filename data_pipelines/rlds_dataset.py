@@ -195,6 +195,18 @@ def episode_to_example(ep: dict, norm: dict, embeddings: dict[str, np.ndarray]) 
     return {"steps": steps, "episode_metadata": meta}
 
 
+def serialize_deterministic(features, example: dict) -> bytes:
+    """`features.serialize_example(example)` with deterministic proto serialisation.
+
+    TFDS serialises the tf.train.Example with plain ``SerializeToString()``, whose map-entry order
+    (the Example's feature map) varies between processes; byte-identical resumes need
+    ``deterministic=True``. The bytes parse exactly like TFDS's own.
+    """
+    encoded = features.encode_example(example)
+    proto = features._example_serializer.get_tf_example(encoded)  # same proto TFDS builds
+    return proto.SerializeToString(deterministic=True)
+
+
 @contextlib.contextmanager
 def _locked(path: str):
     fd = os.open(os.path.join(path, ".lock"), os.O_CREAT | os.O_RDWR, 0o644)
@@ -393,7 +405,7 @@ class RLDSWriter:
                 norm = check_episode(ep, self.height, self.width)
                 seen.add(eid)
                 ex = episode_to_example(ep, norm, self._embed(norm["instructions"]))
-                buffer.append((eid, self._features.serialize_example(ex), norm["T"]))
+                buffer.append((eid, serialize_deterministic(self._features, ex), norm["T"]))
                 n_new += 1
                 steps_new += norm["T"]
                 if bar is not None:

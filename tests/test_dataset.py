@@ -1,0 +1,267 @@
+"""Demonstration dataset: TFDS (array_record, no TensorFlow) round trip, loaders, resume, errors.
+
+Synthetic episodes only (data_pipelines.synthetic_episodes), 16x16 px, a hash-based stand-in
+for the sentence encoder; no env.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+tfds = pytest.importorskip("tensorflow_datasets")
+
+from clover_jax.data.loaders import FrameTable, PlannerClipLoader, PolicyPairLoader, dataset_statistics  # noqa: E402
+from clover_jax.data.rlds_format import DatasetFormatError, open_split  # noqa: E402
+from data_pipelines.rlds_dataset import EpisodeError, RLDSWriter, write_split  # noqa: E402
+from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episode, synthetic_episodes  # noqa: E402
+
+H = W = 16
+T = 20
+N_TRAIN, N_VAL, PER_SHARD = 6, 2, 2
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _write(path, split="train", n=N_TRAIN, scene="A", **kw):
+    return write_split(path, split, synthetic_episodes(n, height=H, width=W, num_steps=T, scene=scene),
+                       height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(), progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    path = str(root / "clover_rlds" / "1.0.0")
+    _write(path, "train")
+    _write(path, "validation", n=N_VAL, scene="D")
+    return path
+
+
+@pytest.fixture(scope="module")
+def table(dataset):
+    return FrameTable.load(dataset, "train", height=H, width=W)
+
+
+def test_tfds_reads_back_without_tensorflow(dataset):
+    assert "tensorflow" not in sys.modules
+    b = tfds.builder_from_directory(dataset)
+    assert b.info.splits["train"].num_examples == N_TRAIN
+    assert b.info.splits["validation"].num_examples == N_VAL
+    assert b.info.splits["train"].num_shards == N_TRAIN // PER_SHARD
+    assert (b.info.metadata["height"], b.info.metadata["width"]) == (H, W)
+    src = tfds.data_source("clover_rlds", data_dir=os.path.dirname(os.path.dirname(dataset)))["train"]
+    assert len(src) == N_TRAIN
+    for i in (0, 2):  # episode 2 is a 2-task sequence
+        ref = synthetic_episode(i, height=H, width=W, num_steps=T, num_tasks=2 if i == 2 else 1)
+        ex = src[i]
+        md = ex["episode_metadata"]
+        assert md["episode_id"].decode() == ref["episode_id"] and md["scene"].decode() == "A"
+        assert md["task"].decode() == ref["task"] and int(md["num_steps"]) == T
+        bounds = list(ref.get("task_boundaries", [0]))
+        assert [int(x) for x in md["task_boundaries"]] == bounds
+        instr = ref["instruction"] if i == 2 else [ref["instruction"]]
+        assert [s.decode() for s in md["instructions"]] == instr
+        steps = list(ex["steps"])
+        assert len(steps) == T
+        np.testing.assert_array_equal(np.stack([s["observation"]["rgb"] for s in steps]), ref["rgb"])
+        np.testing.assert_array_equal(np.stack([s["observation"]["depth"] for s in steps]), ref["depth"])
+        np.testing.assert_array_equal(np.stack([s["observation"]["robot_obs"] for s in steps]), ref["robot_obs"])
+        np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), ref["action"])
+        assert steps[0]["observation"]["rgb"].dtype == np.uint8 and steps[0]["observation"]["depth"].dtype == np.float32
+        assert [bool(s["is_first"]) for s in steps] == [t == 0 for t in range(T)]
+        assert [bool(s["is_last"]) for s in steps] == [t == T - 1 for t in range(T)]
+        assert bool(steps[-1]["is_terminal"])
+        seg = np.searchsorted(bounds, np.arange(T), side="right") - 1
+        assert [s["language_instruction"].decode() for s in steps] == [instr[g] for g in seg]
+        emb = HashEncoder().encode(instr)["pooled"]
+        np.testing.assert_allclose(np.stack([s["language_embedding"] for s in steps]), emb[seg])
+
+
+def test_planner_clips(table):
+    K, stride = 3, 4
+    ld = PlannerClipLoader(table, 5, seed=1, num_frames=K, stride=stride, encoder=HashEncoder())
+    b = ld.batch_at(0)
+    assert b["cond_rgbd"].shape == (5, H, W, 4) and b["frames_rgbd"].shape == (5, K, H, W, 4)
+    assert b["lang_tokens"].shape == (5, 32, 384) and b["lang_mask"].shape == (5, 32) and b["lang_mask"].dtype == bool
+    assert b["lang_pooled"].shape == (5, 384)
+    for k in ("cond_rgbd", "frames_rgbd", "lang_tokens", "lang_pooled"):
+        assert b[k].dtype == np.float32
+    for x in (b["cond_rgbd"], b["frames_rgbd"]):
+        assert x.min() >= -1 and x.max() <= 1
+    # windows inside one segment; padding by repeating the segment's last frame
+    t = ld.anchors
+    seg = table.frame_seg[t]
+    last = table.seg_end[seg] - 1
+    assert np.all(t + stride * K <= np.maximum(last, table.seg_start[seg] + stride * K))
+    rows, _ = ld.sample_ids(0)
+    t0 = ld.anchors[rows[0]]
+    np.testing.assert_allclose(b["cond_rgbd"][0, ..., :3], table.rgb[t0] / 127.5 - 1, atol=1e-6)
+    want = HashEncoder().encode([table.sentences[table.seg_sentence[table.frame_seg[t0]]]])
+    np.testing.assert_array_equal(b["lang_tokens"][0], want["tokens"][0])
+    # long clip in a short segment: clamped to the last frame
+    long = PlannerClipLoader(table, 2, num_frames=8, stride=5, encoder=HashEncoder())
+    assert np.all(np.diff(long.anchors) >= 0) and len(long.anchors) == len(table.seg_start)
+    fb = long.batch_at(0)["frames_rgbd"]
+    np.testing.assert_array_equal(fb[:, -1], fb[:, -2])
+    # determinism, epochs, resume
+    again = PlannerClipLoader(table, 5, seed=1, num_frames=K, stride=stride, encoder=HashEncoder())
+    other = PlannerClipLoader(table, 5, seed=2, num_frames=K, stride=stride, encoder=HashEncoder())
+    far = int(3 * ld.steps_per_epoch) + 1
+    it = again.batches_from(far)
+    for n in range(2):
+        got = next(it)
+        for k, v in ld.batch_at(far + n).items():
+            np.testing.assert_array_equal(got[k], v)
+    it.close()
+    assert not np.array_equal(other.batch_at(0)["cond_rgbd"], b["cond_rgbd"])
+    seen = np.concatenate([ld.sample_ids(s)[0] for s in range(int(np.ceil(ld.steps_per_epoch)))])
+    assert set(seen[:ld.num_anchors]) == set(range(ld.num_anchors))  # every anchor once per epoch
+
+
+def test_policy_pairs(table):
+    ld = PolicyPairLoader(table, 7, seed=3, k_max=5)
+    b = next(ld.batches_from(0))
+    for k in ("rgb_cur", "rgb_goal"):
+        assert b[k].shape == (7, H, W, 3) and b[k].dtype == np.float32 and b[k].min() >= -1 and b[k].max() <= 1
+    for k in ("depth_cur", "depth_goal"):
+        assert b[k].shape == (7, H, W, 1) and b[k].dtype == np.float32
+    assert b["action"].shape == (7, 7) and b["lang_emb"].shape == (7, 384)
+    assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb"}
+    s = ld.statistics()
+    json.dumps(s)
+    np.testing.assert_allclose(b["depth_cur"].mean(), 0.0, atol=1.5)
+    # k in [1, 5] inside the segment; action is the current frame's
+    for step in range(4):
+        rows, ep = ld.sample_ids(step)
+        t = ld.anchors[rows]
+        k = ld.goal_offsets(rows, ep)
+        assert k.min() >= 1 and k.max() <= 5
+        assert np.all(table.frame_seg[t] == table.frame_seg[t + k])
+        bb = ld.batch_at(step)
+        np.testing.assert_array_equal(bb["action"], table.action[t])
+        np.testing.assert_allclose(bb["rgb_goal"], table.rgb[t + k] / 127.5 - 1, atol=1e-6)
+    ks = np.concatenate([ld.goal_offsets(*ld.sample_ids(s)) for s in range(40)])
+    assert set(ks.tolist()) == {1, 2, 3, 4, 5}
+    b2 = PolicyPairLoader(table, 7, seed=3).batch_at(0)
+    for k in b:
+        np.testing.assert_array_equal(b[k], b2[k])
+
+
+def test_statistics_cached(dataset, table):
+    st = dataset_statistics(table)
+    f = os.path.join(dataset, "stats-train.json")
+    assert os.path.exists(f)
+    assert st["num_episodes"] == N_TRAIN and st["num_steps"] == N_TRAIN * T
+    assert len(st["action_mean"]) == 7 and st["depth_min"] <= st["depth_percentiles"]["50.0"] <= st["depth_max"]
+    mtime = os.path.getmtime(f)
+    assert dataset_statistics(table) == st and os.path.getmtime(f) == mtime
+    val = FrameTable.load(dataset, "validation", height=H, width=W)
+    ld = PolicyPairLoader(val, 2)  # normalised with the train split's statistics
+    assert ld.stats["split"] == "train"
+
+
+_KILL_SCRIPT = textwrap.dedent("""
+    import sys, time
+    from data_pipelines.rlds_dataset import write_split
+    from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episodes
+    def slow():
+        for i, ep in enumerate(synthetic_episodes({n}, height={h}, width={w}, num_steps={t})):
+            if i >= {per}:
+                time.sleep(0.5)
+            yield ep
+    write_split(sys.argv[1], "train", slow(), height={h}, width={w}, episodes_per_shard={per},
+                encoder=HashEncoder(), progress=False)
+""")
+
+
+def _shards(path):
+    return {n: open(os.path.join(path, n), "rb").read() for n in sorted(os.listdir(path)) if ".array_record-" in n
+            and not n.startswith(".")}
+
+
+def test_kill_and_resume_is_byte_identical(tmp_path):
+    ref = str(tmp_path / "ref")
+    _write(ref)
+    part = str(tmp_path / "part")
+    script = _KILL_SCRIPT.format(n=N_TRAIN, h=H, w=W, t=T, per=PER_SHARD)
+    proc = subprocess.Popen([sys.executable, "-c", script, part], cwd=REPO)
+    prog = os.path.join(part, "progress-train.json")
+    deadline = time.time() + 60
+    try:
+        while time.time() < deadline:
+            if os.path.exists(prog) and json.load(open(prog))["shards"]:
+                break
+            assert proc.poll() is None, "writer subprocess exited early"
+            time.sleep(0.05)
+        else:
+            pytest.fail("first shard not written in time")
+        time.sleep(0.6)  # into the second shard's episodes
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    state = json.load(open(prog))
+    assert not state["complete"] and 1 <= len(state["shards"]) < N_TRAIN // PER_SHARD
+    # readers: our loaders refuse the partial split; TFDS sees only completed shards
+    with pytest.raises(DatasetFormatError, match="partially written"):
+        FrameTable.load(part, "train")
+    n_done = sum(s["num_episodes"] for s in state["shards"])
+    assert len(tfds.builder_from_directory(part).as_data_source("train")) == n_done
+    with open(os.path.join(part, ".tmp-clover_rlds-train.array_record-00009-1"), "wb") as f:
+        f.write(b"half a shard")  # a leftover of a killed write is ignored and cleaned up
+    w = RLDSWriter(part, "train", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(), progress=False)
+    assert w.num_episodes_done == n_done
+    summary = w.write(synthetic_episodes(N_TRAIN, height=H, width=W, num_steps=T))
+    assert summary["episodes_written"] == N_TRAIN - n_done and summary["episodes_total"] == N_TRAIN
+    a, b = _shards(ref), _shards(part)
+    assert list(a) == list(b) and all(a[k] == b[k] for k in a)
+    assert json.load(open(os.path.join(part, "progress-train.json")))["shards"] == \
+        json.load(open(os.path.join(ref, "progress-train.json")))["shards"]
+    assert FrameTable.load(part, "train").num_frames == N_TRAIN * T
+    # the producer may also leave the done episodes out (after an exception mid-run here)
+    skip = str(tmp_path / "skip")
+
+    def failing():
+        yield from synthetic_episodes(5, height=H, width=W, num_steps=T)
+        raise RuntimeError("producer crashed")
+
+    with pytest.raises(RuntimeError, match="crashed"):
+        RLDSWriter(skip, "train", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(),
+                   progress=False).write(failing())
+    w = RLDSWriter(skip, "train", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(), progress=False)
+    assert w.num_episodes_done == 4
+    w.write(synthetic_episodes(N_TRAIN, height=H, width=W, num_steps=T, start=w.num_episodes_done))
+    assert _shards(skip) == a
+
+
+def test_errors(tmp_path, dataset):
+    missing = str(tmp_path / "nope")
+    with pytest.raises(DatasetFormatError, match="does not exist"):
+        FrameTable.load(missing, "train")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetFormatError, match="no TFDS metadata"):
+        FrameTable.load(str(empty), "train")
+    with pytest.raises(DatasetFormatError, match="no split 'test'.*train, validation"):
+        FrameTable.load(dataset, "test")
+    with pytest.raises(DatasetFormatError, match=r"16x16.*64 was expected"):
+        FrameTable.load(dataset, "train", height=64, width=64)
+    with pytest.raises(DatasetFormatError, match="already complete"):
+        _write(dataset)
+    with pytest.raises(DatasetFormatError, match="config"):
+        RLDSWriter(dataset, "train", height=H, width=W, episodes_per_shard=3, encoder=HashEncoder())
+    with pytest.raises(DatasetFormatError, match="16x16"):
+        RLDSWriter(dataset, "extra", height=32, width=32, encoder=HashEncoder())
+    bad = synthetic_episode(0, height=H, width=W, num_steps=T)
+    bad["depth"] = bad["depth"][:, :8]
+    with pytest.raises(EpisodeError, match="'A-0-0': depth has shape"):
+        write_split(str(tmp_path / "bad"), "train", [bad], height=H, width=W, encoder=HashEncoder(), progress=False)
+    bad = synthetic_episode(0, height=H, width=W, num_steps=T)
+    bad["task"] = "fly_away"
+    with pytest.raises(EpisodeError, match="unknown task 'fly_away'"):
+        write_split(str(tmp_path / "bad2"), "train", [bad], height=H, width=W, encoder=HashEncoder(), progress=False)
