@@ -97,7 +97,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.model.update(dict(image_size=16, patch_size=4, rgb_dim=32, rgb_layers=1, rgb_heads=2,
                             depth_dim=16, depth_layers=1, depth_heads=2, mlp_ratio=2.0, agg_heads=2,
                             agg_mlp_ratio=2.0, embed_dim=32, head_hidden=(32, 32)))
-        c.optim.update(dict(lr=1e-3, warmup_steps=5))
+        c.optim.update(dict(lr=3e-3, warmup_steps=5))
         c.ema.decay = 0.9
         c.train.update(dict(num_steps=40, batch_size=16, steps_per_call=4, log_every=4, eval_every=20,
                             eval_batches=1, ckpt_every=20))

@@ -69,7 +69,7 @@ def make_train_fn(loss_fn: LossFn, tx: optax.GradientTransformation, *, ema_deca
         ema = ema_update(state.ema_params, params, step, ema_decay, ema_every, ema_warmup)
         metrics = dict(metrics)
         metrics["loss"] = loss
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         if schedule is not None:
             metrics["lr"] = jnp.asarray(schedule(state.step), jnp.float32)
         return TrainState(step=step, params=params, opt_state=opt_state, ema_params=ema, rng=rng), metrics

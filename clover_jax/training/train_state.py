@@ -32,9 +32,13 @@ class TrainState(flax.struct.PyTreeNode):
 
 
 def create_train_state(params, tx: optax.GradientTransformation, rng: jax.Array) -> TrainState:
-    """Fresh state at step 0; ema_params is a copy of params."""
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                      ema_params=jax.tree.map(jnp.array, params), rng=jnp.asarray(rng))
+    """Fresh state at step 0; params and ema_params are copies of `params`.
+
+    (Copies, because the train step donates its input state: the caller's arrays stay valid.)
+    """
+    return TrainState(step=jnp.zeros((), jnp.int32), params=jax.tree.map(jnp.copy, params),
+                      opt_state=tx.init(params), ema_params=jax.tree.map(jnp.copy, params),
+                      rng=jnp.array(rng, copy=True))
 
 
 def make_schedule(optim_config, num_steps: int) -> optax.Schedule:

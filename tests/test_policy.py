@@ -1,0 +1,148 @@
+"""Feedback-driven policy and BC baseline at the tiny preset: shapes, embeddings, losses, errors."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from clover_jax.configs.overrides import apply_overrides
+from clover_jax.configs.policy import get_config
+from clover_jax.data.synthetic import SyntheticMovingSquares
+from clover_jax.models.policy import build_policy, cosine_distance, make_policy_loss
+from clover_jax.training.step import make_train_fn
+from clover_jax.training.train_state import create_train_state, make_optimizer
+
+
+@pytest.fixture(scope="module")
+def idm():
+    config = get_config("tiny")
+    policy = build_policy(config)
+    params = policy.init(jax.random.PRNGKey(0))
+    data = SyntheticMovingSquares(config.model.image_size, config.train.batch_size, seed=0)
+    return config, policy, params, data
+
+
+@pytest.fixture(scope="module")
+def bc():
+    config = get_config("tiny")
+    config.model.kind = "bc"
+    policy = build_policy(config)
+    return config, policy, policy.init(jax.random.PRNGKey(0))
+
+
+def test_idm_shapes_and_dtypes(idm):
+    config, policy, params, data = idm
+    batch = data.batch_at(0)
+    b, s, e = config.train.batch_size, config.model.image_size, config.model.embed_dim
+    assert batch["rgb_cur"].shape == (b, s, s, 3) and batch["depth_goal"].shape == (b, s, s, 1)
+    assert batch["action"].shape == (b, 7) and set(np.unique(batch["action"][:, 6])) <= {-1.0, 1.0}
+    assert batch["rgb_cur"].min() >= -1 and batch["rgb_cur"].max() <= 1
+    out = jax.jit(policy.apply)(params, batch)
+    assert out["action"].shape == (b, 6) and out["action"].dtype == jnp.float32
+    assert out["gripper_logit"].shape == (b,) and out["gripper_logit"].dtype == jnp.float32
+    assert out["e_cur"].shape == (b, e) and out["e_goal"].shape == (b, e)
+    assert np.all(np.abs(out["action"]) < 1)
+    act = jax.jit(policy.predict_action)(params, batch, config.control.gripper_close_threshold)
+    assert act.shape == (b, 7) and set(np.unique(np.asarray(act[:, 6]))) <= {-1.0, 1.0}
+
+
+def test_bc_shapes(bc, idm):
+    config, policy, params = bc
+    batch = idm[3].batch_at(0)
+    out = jax.jit(policy.apply)(params, batch)
+    assert out["action"].shape == (config.train.batch_size, 6) and out["gripper_logit"].shape == (config.train.batch_size,)
+    assert "e_goal" not in out
+    with pytest.raises(ValueError, match="only the 'cur' query"):
+        policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "goal")
+    with pytest.raises(ValueError, match=r"lang_emb must have shape \[B, 384\]"):
+        policy.apply(params, dict(batch, lang_emb=batch["lang_emb"][:, :10]))
+
+
+def test_embed_matches_forward_and_self_distance_is_zero(idm):
+    _, policy, params, data = idm
+    batch = data.batch_at(1)
+    out = policy.apply(params, batch)
+    e_cur = policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "cur")
+    e_goal = policy.embed(params, batch["rgb_goal"], batch["depth_goal"], "goal")
+    np.testing.assert_allclose(e_cur, out["e_cur"], atol=1e-5)
+    np.testing.assert_allclose(e_goal, out["e_goal"], atol=1e-5)
+    np.testing.assert_allclose(cosine_distance(e_cur, e_cur), 0.0, atol=1e-6)
+    e_cg = policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "goal")
+    np.testing.assert_allclose(cosine_distance(e_cg, e_cg), 0.0, atol=1e-6)
+    assert not np.allclose(e_cur, e_cg)  # the two queries are separate parameters
+    with pytest.raises(ValueError, match="which must be one of"):
+        policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "next")
+
+
+def test_cosine_distance_values():
+    a = jnp.array([[1.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    b = jnp.array([[0.0, 3.0], [-1.0, -1.0], [5.0, 0.0]])
+    np.testing.assert_allclose(cosine_distance(a, b), [1.0, 2.0, 0.0], atol=1e-6)
+
+
+def test_wrong_image_size_is_rejected_with_expected_shape(idm):
+    _, policy, params, data = idm
+    batch = data.batch_at(0)
+    small = dict(batch, rgb_goal=batch["rgb_goal"][:, :8, :8])
+    with pytest.raises(ValueError, match=r"rgb_goal must have shape \[B, 16, 16, 3\], got \(16, 8, 8, 3\)"):
+        policy.apply(params, small)
+    with pytest.raises(ValueError, match=r"depth must have shape \[B, 16, 16, 1\]"):
+        policy.embed(params, batch["rgb_cur"], batch["rgb_cur"], "cur")
+
+
+def test_loss_options_and_gripper_target(idm):
+    config, policy, params, data = idm
+    batch = data.batch_at(2)
+    out = policy.apply(params, batch)
+    huber = make_policy_loss(policy, config.loss)
+    loss, m = huber(params, batch, jax.random.PRNGKey(0))
+    err = np.asarray(out["action"]) - batch["action"][:, :6]
+    np.testing.assert_allclose(m["action_mse"], np.mean(err ** 2), rtol=1e-5)
+    np.testing.assert_allclose(m["action_loss"], np.mean(0.5 * err ** 2), rtol=1e-5)  # |err| < delta = 1
+    target = (batch["action"][:, 6] > 0).astype(np.float32)
+    logit = np.asarray(out["gripper_logit"], np.float64)
+    bce = np.mean(np.log1p(np.exp(-logit)) * target + np.log1p(np.exp(logit)) * (1 - target))
+    np.testing.assert_allclose(m["gripper_bce"], bce, rtol=1e-4)
+    np.testing.assert_allclose(loss, m["action_loss"] + 0.1 * bce, rtol=1e-4)
+    np.testing.assert_allclose(m["gripper_acc"], np.mean((logit > 0) == (target > 0)), rtol=1e-6)
+    mse_cfg = config.loss.copy_and_resolve_references()
+    mse_cfg.action_loss = "mse"
+    _, m2 = make_policy_loss(policy, mse_cfg)(params, batch, None)
+    np.testing.assert_allclose(m2["action_loss"], np.mean(err ** 2), rtol=1e-5)
+    bad = config.loss.copy_and_resolve_references()
+    bad.action_loss = "l1"
+    with pytest.raises(ValueError, match="huber' or 'mse"):
+        make_policy_loss(policy, bad)
+
+
+@pytest.mark.parametrize("kind", ["idm", "bc"])
+def test_loss_decreases_on_synthetic_data(kind, idm, bc):
+    config, policy, params = (idm[0], idm[1], idm[2]) if kind == "idm" else bc
+    data = idm[3]
+    tx, schedule = make_optimizer(config.optim, config.train.num_steps)
+    state = create_train_state(params, tx, jax.random.PRNGKey(1))
+    train = make_train_fn(make_policy_loss(policy, config.loss), tx, ema_decay=config.ema.decay, schedule=schedule)
+    losses = []
+    for call in range(5):  # 5 calls x 8 scanned steps = 40 steps
+        items = [data.batch_at(call * 8 + i) for i in range(8)]
+        state, m = train(state, {k: np.stack([b[k] for b in items]) for k in items[0]})
+        losses.extend(np.asarray(m["loss"]).tolist())
+    assert int(state.step) == 40 and len(losses) == 40
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last < 0.93 * first, (first, last)  # measured: 0.181 -> 0.163 (idm), predicting 0 gives ~0.18
+
+
+def test_config_presets_and_overrides():
+    for name in ("tiny", "cpu", "paper"):
+        c = get_config(name)
+        assert c.model.image_size % c.model.patch_size == 0 and c.model.rgb_dim % 4 == 0
+    assert get_config("paper").model.image_size == 128
+    c = apply_overrides(get_config("tiny"), ["--config.model.rgb_dim=64", "optim.lr=1e-2", "model.head_hidden=(8,8)",
+                                             "ema.warmup=false", "loss.action_loss=mse"])
+    assert c.model.rgb_dim == 64 and c.optim.lr == 0.01 and c.model.head_hidden == (8, 8)
+    assert c.ema.warmup is False and c.loss.action_loss == "mse"
+    with pytest.raises(KeyError, match="model.nope"):
+        apply_overrides(c, ["--config.model.nope=1"])
+    with pytest.raises(ValueError, match="model.rgb_dim"):
+        apply_overrides(c, ["--config.model.rgb_dim=abc"])
+    with pytest.raises(ValueError, match="unknown policy preset"):
+        get_config("huge")
