@@ -4,7 +4,7 @@ Format decision: TFDS **without TensorFlow**, array_record shards.
   Install sizes, fresh Python 3.12 venvs (``du -sm`` of the venv; an empty venv is 14 MB):
     tensorflow-datasets 4.9.10 + array_record 0.8.6 + importlib_resources      315 MB (+301 MB)
     ... + grain 0.2.18                                                          320 MB (+5 MB)
-    ... + tensorflow-cpu 2.21 instead of grain                               (see report)  ~+1.4 GB
+    ... + tensorflow-cpu 2.21 (instead of grain)                              1758 MB (+1443 MB)
   (The project venv already has numpy/protobuf/etils, so there the first line adds less.)
   Without TF, TFDS serialises examples (``FeaturesDict.serialize_example``: tf.train.Example
   protos from its bundled protobuf code), and reads array_record back with

@@ -39,7 +39,6 @@ import hashlib
 import os
 import queue
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any, Iterator
 
