@@ -71,7 +71,9 @@ ACTION_SOURCES = {"zero": zero_actions, "random": random_actions, "expert": expe
 
 
 def rollout_frames(env, source: ActionSource, steps: int, seed: int = 0):
-    """One env, `steps` control steps; returns (rgb [T+1, H, W, 3] u8, depth [T+1, H, W] f32)."""
+    """One env, `steps` control steps; returns rgb [T+1, H, W, 3] u8, depth [T+1, H, W] f32 and
+    the (LED, light bulb) logical states [T+1, 2]."""
+    from clover_jax.envs import layout
 
     def run(key):
         k_reset, k_act = jax.random.split(key)
@@ -82,11 +84,16 @@ def rollout_frames(env, source: ActionSource, steps: int, seed: int = 0):
             st, ca = c
             action, ca = source.act(ca, st, k)
             st = env.step(st, action)
-            return (st, ca), (st.obs["rgb"], st.obs["depth"])
+            return (st, ca), (st.obs["rgb"], st.obs["depth"], lights(st))
 
-        _, (rgb, depth) = jax.lax.scan(body, (state, carry), jax.random.split(k_act, steps))
-        return (jnp.concatenate([state.obs["rgb"][None], rgb]),
-                jnp.concatenate([state.obs["depth"][None], depth]))
+        def lights(st):
+            so = st.obs["scene_obs"]
+            return jnp.stack([so[layout.LED], so[layout.LIGHTBULB]])
+
+        _, (rgb, depth, lit) = jax.lax.scan(body, (state, carry), jax.random.split(k_act, steps))
+        cat = lambda first, rest: jnp.concatenate([first[None], rest])
+        return (cat(state.obs["rgb"], rgb), cat(state.obs["depth"], depth),
+                cat(lights(state), lit))
 
     return jax.jit(run)(jax.random.PRNGKey(seed))
 
@@ -128,7 +135,7 @@ def main(argv=None):
         env = PlayTableEnv(scene_name, EnvConfig(camera=cam))
         source = ACTION_SOURCES[args.actions](env, task)
         t0 = time.perf_counter()
-        rgb, depth = jax.device_get(rollout_frames(env, source, args.steps, args.seed))
+        rgb, depth, lit = jax.device_get(rollout_frames(env, source, args.steps, args.seed))
         dt = time.perf_counter() - t0
         hit = depth < 0.999 * cam.far
         rng = (float(np.percentile(depth[hit], 1)), float(np.percentile(depth[hit], 99)))
@@ -138,7 +145,8 @@ def main(argv=None):
             imageio.imwrite(f"{stem}_{t:03d}.png", frames[t])
         imageio.mimsave(f"{stem}.gif", frames, duration=1 / 15, loop=0)
         print(f"scene {scene_name} ({args.actions}, {task}): {len(frames)} frames {rgb.shape[1:]} in "
-              f"{dt:.0f}s incl. compile, depth {rng[0]:.2f}..{rng[1]:.2f} m -> {stem}.gif", flush=True)
+              f"{dt:.0f}s incl. compile, depth {rng[0]:.2f}..{rng[1]:.2f} m, LED {lit[0, 0]:.0f}->"
+              f"{lit[-1, 0]:.0f}, bulb {lit[0, 1]:.0f}->{lit[-1, 1]:.0f} -> {stem}.gif", flush=True)
 
 
 if __name__ == "__main__":

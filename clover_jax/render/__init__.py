@@ -6,7 +6,7 @@
 """
 
 from clover_jax.render.camera import Camera, camera_names, pinhole_intrinsics, resolve_camera
-from clover_jax.render.raycast import RGBDCamera, effective_rgba, render_batch
+from clover_jax.render.raycast import RGBDCamera, Tiles, effective_rgba, render_batch
 
-__all__ = ["Camera", "RGBDCamera", "camera_names", "effective_rgba", "pinhole_intrinsics",
+__all__ = ["Camera", "RGBDCamera", "Tiles", "camera_names", "effective_rgba", "pinhole_intrinsics",
            "render_batch", "resolve_camera"]

@@ -6,6 +6,17 @@ pixels), so there are no Python loops over pixels and only one loop (at trace ti
 handful of geom types present. Normals are analytic per primitive and computed only for the
 winning geom of each pixel ([P] work).
 
+What makes it fast on CPU (measured, see benchmarks/render_throughput.py):
+    * struct-of-arrays kernels ([G, P] per component, never a trailing axis of 3) so that XLA
+      fuses each type's intersection and its min over geoms into one loop;
+    * the argmin rides along the min: the geom index is packed into the low mantissa bits of
+      the distance (`_pack`), one integer min instead of XLA's variadic argmin reduce (2x);
+    * hits on world-welded geoms seen by a world-fixed camera are computed once at
+      construction (`static_key`), so only moving geoms are cast per frame;
+    * shading gathers one table row per pixel and sits behind an optimisation barrier so XLA
+      does not recompute it per colour channel;
+    * optional screen-tile culling (`tile`, `max_per_tile`), off by default.
+
 Supported geom types: plane, sphere, capsule, ellipsoid, cylinder, box. Mesh, hfield and sdf
 geoms are not rendered (they are listed in `RGBDCamera.skipped_geoms`).
 
@@ -364,16 +375,20 @@ def _local_normal(gtype, p, size):
     fy = ~fx & (ay >= az)
     fz = ~fx & ~fy
     is_ = lambda t: gtype == t
-    nx = jnp.select([is_(GEOM_PLANE), is_(GEOM_ELLIPSOID), is_(GEOM_CYLINDER), is_(GEOM_BOX)],
-                    [zero, x / (s0 * s0 + _EPS), jnp.where(on_cap, zero, x),
-                     jnp.where(fx, jnp.sign(x), zero)], x)  # sphere, capsule: x
-    ny = jnp.select([is_(GEOM_PLANE), is_(GEOM_ELLIPSOID), is_(GEOM_CYLINDER), is_(GEOM_BOX)],
-                    [zero, y / (s1 * s1 + _EPS), jnp.where(on_cap, zero, y),
-                     jnp.where(fy, jnp.sign(y), zero)], y)
-    nz = jnp.select([is_(GEOM_PLANE), is_(GEOM_ELLIPSOID), is_(GEOM_CYLINDER), is_(GEOM_BOX),
-                     is_(GEOM_CAPSULE)],
-                    [one, z / (s2 * s2 + _EPS), jnp.where(on_cap, jnp.sign(z), zero),
-                     jnp.where(fz, jnp.sign(z), zero), zc], z)
+
+    def pick(plane, ellipsoid, cylinder, box, capsule, default):
+        # nested where, not jnp.select (which lowers to an argmax reduce over the conditions)
+        out = jnp.where(is_(GEOM_CAPSULE), capsule, default)
+        out = jnp.where(is_(GEOM_BOX), box, out)
+        out = jnp.where(is_(GEOM_CYLINDER), cylinder, out)
+        out = jnp.where(is_(GEOM_ELLIPSOID), ellipsoid, out)
+        return jnp.where(is_(GEOM_PLANE), plane, out)
+
+    # sphere: p itself (the default); capsule: p minus its projection on the axis segment
+    nx = pick(zero, x / (s0 * s0 + _EPS), jnp.where(on_cap, zero, x), jnp.where(fx, jnp.sign(x), zero), x, x)
+    ny = pick(zero, y / (s1 * s1 + _EPS), jnp.where(on_cap, zero, y), jnp.where(fy, jnp.sign(y), zero), y, y)
+    nz = pick(one, z / (s2 * s2 + _EPS), jnp.where(on_cap, jnp.sign(z), zero), jnp.where(fz, jnp.sign(z), zero),
+              zc, z)
     return nx, ny, nz
 
 
