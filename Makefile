@@ -17,3 +17,8 @@ test-slow:
 
 bench:
 	$(PY) -m benchmarks.env_throughput
+
+.PHONY: train-policy
+# feedback-driven policy (IDM) at the CPU default on synthetic data; PRESET=tiny|cpu|paper, ARGS=--model bc ...
+train-policy:
+	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/policy) $(ARGS)

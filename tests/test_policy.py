@@ -60,13 +60,14 @@ def test_bc_shapes(bc, idm):
 def test_embed_matches_forward_and_self_distance_is_zero(idm):
     _, policy, params, data = idm
     batch = data.batch_at(1)
-    out = policy.apply(params, batch)
-    e_cur = policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "cur")
-    e_goal = policy.embed(params, batch["rgb_goal"], batch["depth_goal"], "goal")
+    out = jax.jit(policy.apply)(params, batch)
+    embed = jax.jit(policy.embed, static_argnums=3)
+    e_cur = embed(params, batch["rgb_cur"], batch["depth_cur"], "cur")
+    e_goal = embed(params, batch["rgb_goal"], batch["depth_goal"], "goal")
     np.testing.assert_allclose(e_cur, out["e_cur"], atol=1e-5)
     np.testing.assert_allclose(e_goal, out["e_goal"], atol=1e-5)
     np.testing.assert_allclose(cosine_distance(e_cur, e_cur), 0.0, atol=1e-6)
-    e_cg = policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "goal")
+    e_cg = embed(params, batch["rgb_cur"], batch["depth_cur"], "goal")
     np.testing.assert_allclose(cosine_distance(e_cg, e_cg), 0.0, atol=1e-6)
     assert not np.allclose(e_cur, e_cg)  # the two queries are separate parameters
     with pytest.raises(ValueError, match="which must be one of"):
@@ -92,9 +93,9 @@ def test_wrong_image_size_is_rejected_with_expected_shape(idm):
 def test_loss_options_and_gripper_target(idm):
     config, policy, params, data = idm
     batch = data.batch_at(2)
-    out = policy.apply(params, batch)
+    out = jax.jit(policy.apply)(params, batch)
     huber = make_policy_loss(policy, config.loss)
-    loss, m = huber(params, batch, jax.random.PRNGKey(0))
+    loss, m = jax.jit(huber)(params, batch, jax.random.PRNGKey(0))
     err = np.asarray(out["action"]) - batch["action"][:, :6]
     np.testing.assert_allclose(m["action_mse"], np.mean(err ** 2), rtol=1e-5)
     np.testing.assert_allclose(m["action_loss"], np.mean(0.5 * err ** 2), rtol=1e-5)  # |err| < delta = 1
