@@ -133,21 +133,32 @@ def mujoco_renderer_fps(xml: str, res_list, n_frames: int, depth_path: str):
     return results
 
 
-def env_steps(cam: RGBDCamera | None, scene: str, batch: int, n_steps: int) -> tuple[float, float]:
-    """(steps/s, compile s) of the lead's BatchedEnv.step at batch `batch`, optional camera."""
+def env_steps(cams: dict, scene: str, batch: int, n_steps: int, rounds: int = 3) -> dict:
+    """{label: (steps/s, compile s)} of the lead's BatchedEnv.step at batch `batch` for each
+    camera in `cams` (None = no camera); after compiling all, timed in alternating rounds of
+    n_steps (best round kept) so that machine load hits every variant alike."""
     from clover_jax.envs.env import BatchedEnv, EnvConfig, PlayTableEnv
 
-    env = BatchedEnv(PlayTableEnv(scene, EnvConfig(camera=cam)))
-    state = env.reset(jax.random.split(jax.random.PRNGKey(0), batch))
     act = jnp.zeros((batch, 7)).at[:, 0].set(0.3)
-    t0 = time.perf_counter()
-    state = jax.block_until_ready(env.step(state, act))
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(n_steps):
-        state = env.step(state, act)
-    jax.block_until_ready(state)
-    return batch * n_steps / (time.perf_counter() - t0), compile_s
+    envs, states, compile_s = {}, {}, {}
+    for label, cam in cams.items():
+        env = BatchedEnv(PlayTableEnv(scene, EnvConfig(camera=cam)))
+        state = env.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+        t0 = time.perf_counter()
+        states[label] = jax.block_until_ready(env.step(state, act))
+        compile_s[label] = time.perf_counter() - t0
+        envs[label] = env
+    best = {label: 0.0 for label in cams}
+    for _ in range(rounds):
+        for label, env in envs.items():
+            st = states[label]
+            t0 = time.perf_counter()
+            for _ in range(n_steps):
+                st = env.step(st, act)
+            jax.block_until_ready(st)
+            best[label] = max(best[label], batch * n_steps / (time.perf_counter() - t0))
+            states[label] = st
+    return {label: (best[label], compile_s[label]) for label in cams}
 
 
 def main(argv=None):
@@ -158,6 +169,7 @@ def main(argv=None):
     ap.add_argument("--env-batch", type=int, default=16)
     ap.add_argument("--env-steps", type=int, default=10)
     ap.add_argument("--no-mujoco", action="store_true", help="skip mujoco.Renderer")
+    ap.add_argument("--only-env", action="store_true", help="only the env step timing")
     args = ap.parse_args(argv)
 
     xml, desc = scene_xml(args.scene)
@@ -168,6 +180,8 @@ def main(argv=None):
     print(f"scene: {desc}; ngeom {m.ngeom}; backend {jax.default_backend()}, "
           f"{os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}")
 
+    if args.only_env:
+        res_list, batches, args.no_mujoco, args.env = (), (), True, True
     # ---- ray cast
     table = {}
     for res in res_list:
@@ -184,26 +198,43 @@ def main(argv=None):
             print(f"  raycast {res:4d}px B={b:3d}: {b / dt:9.1f} frames/s "
                   f"({dt * 1e3:8.2f} ms/call, compile {compile_s:.1f}s)", flush=True)
 
-    # ---- parts at 64 px, B=16: what costs what
-    cam = RGBDCamera.create(m, "static", 64, 64)
-    cam_nc = RGBDCamera.create(m, "static", 64, 64, static_cache=False)
-    data = stack_data(m, states[:16])
-    mm = mjx.put_model(m)
-    cast = jax.jit(jax.vmap(lambda d: cam.cast(d)[:2]))
-    t, k = cast(data)
-    shade = jax.jit(jax.vmap(lambda d, t_, k_: cam.shade(d, t_, k_, *cam.camera.world_rays(d))))
-    parts = {
-        "cast (static cache)": best_time(cast, data, reps=10),
-        "cast (no static cache)": best_time(jax.jit(jax.vmap(lambda d: cam_nc.cast(d)[:2])), data, reps=10),
-        "shade": best_time(shade, data, t, k, reps=10),
-        "render": best_time(jax.jit(jax.vmap(lambda d: cam.render(None, d))), data, reps=10),
-    }
-    has_cyl = bool(np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER))
-    f_ray = jax.jit(jax.vmap(lambda d: cam.render_mjx_ray(mm, d)))
-    parts["render via mjx.ray" + (" (cylinders invisible)" if has_cyl else "")] = best_time(f_ray, data, reps=3)
-    print("parts at 64 px, B=16 (ms per call):")
-    for name, dt in parts.items():
-        print(f"  {name:40s} {dt * 1e3:8.2f} ms  ({16 / dt:8.1f} frames/s)")
+    # ---- parts at 64 px, B=16: what costs what (alternating rounds, best kept)
+    if not args.only_env:
+        cam = RGBDCamera.create(m, "static", 64, 64)
+        cam_nc = RGBDCamera.create(m, "static", 64, 64, static_cache=False)
+        cam_t4 = RGBDCamera.create(m, "static", 64, 64, tile=8, max_per_tile=4)
+        cam_t8 = RGBDCamera.create(m, "static", 64, 64, tile=8, max_per_tile=8)
+        data = stack_data(m, states[:16])
+        mm = mjx.put_model(m)
+        cast = jax.jit(jax.vmap(lambda d: cam.cast(d)[:2]))
+        t, k = cast(data)
+        vm = lambda f: jax.jit(jax.vmap(f))
+        fns = {
+            "render (default)": (vm(lambda d: cam.render(None, d)), (data,)),
+            "  cast (static cache)": (cast, (data,)),
+            "  shade": (vm(lambda d, t_, k_: cam.shade(d, t_, k_, *cam.camera.world_rays(d))), (data, t, k)),
+            "render, no static cache": (vm(lambda d: cam_nc.render(None, d)), (data,)),
+            "render, tiles 8px, 8/tile": (vm(lambda d: cam_t8.render(None, d)), (data,)),
+            "render, tiles 8px, 4/tile (lossy)": (vm(lambda d: cam_t4.render(None, d)), (data,)),
+        }
+        has_cyl = bool(np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER))
+        fns["render via mjx.ray" + (" (no cylinders)" if has_cyl else "")] = (
+            vm(lambda d: cam.render_mjx_ray(mm, d)), (data,))
+        for f, a in fns.values():
+            jax.block_until_ready(f(*a))
+        parts = {name: np.inf for name in fns}
+        for r in range(5):
+            for name, (f, a) in fns.items():
+                if r >= 2 and "mjx.ray" in name:
+                    continue
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(*a))
+                parts[name] = min(parts[name], time.perf_counter() - t0)
+        ov4 = int(jax.vmap(cam_t4.tile_overflow)(data).max())
+        print(f"parts at 64 px, B=16, alternating rounds (ms per call; 4/tile drops up to {ov4} "
+              f"geoms in the worst tile here):")
+        for name, dt in parts.items():
+            print(f"  {name:40s} {dt * 1e3:8.2f} ms  ({16 / dt:8.1f} frames/s)")
 
     # ---- MuJoCo's renderer
     mj = {}
@@ -245,10 +276,9 @@ def main(argv=None):
         except ImportError as e:
             print(f"env: not available ({e})")
         else:
-            for res in (None, 64):
-                c = None if res is None else RGBDCamera.create(m, "static", res, res)
-                sps, comp = env_steps(c, args.scene, args.env_batch, args.env_steps)
-                label = "physics only" if res is None else f"physics + {res}px RGB-D"
+            cams = {"physics only": None,
+                    "physics + 64px RGB-D": RGBDCamera.create(m, "static", 64, 64)}
+            for label, (sps, comp) in env_steps(cams, args.scene, args.env_batch, args.env_steps).items():
                 print(f"env step B={args.env_batch} {label:24s}: {sps:8.1f} steps/s (compile {comp:.0f}s)",
                       flush=True)
 
