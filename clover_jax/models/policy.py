@@ -270,7 +270,10 @@ class Policy:
         return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["lang_emb"])
 
     def embed(self, params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
-        """State embedding [B,E] of frames rgb [B,S,S,3], depth [B,S,S,1] with query `which`."""
+        """State embedding [B,E] of frames rgb [B,S,S,3], depth [B,S,S,1] with query `which`.
+
+        Jit it with `which` static: jax.jit(policy.embed, static_argnums=3).
+        """
         return self.module.apply(params, rgb, depth, which, method="embed")
 
     def predict_action(self, params, batch: dict, gripper_close_threshold: float = 0.4) -> jax.Array:

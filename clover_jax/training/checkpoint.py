@@ -176,7 +176,7 @@ def load_model_from_checkpoint(directory: str, step: int | None = None, use_ema:
     mngr = _manager(directory, create=False)
     step = meta["step"]
     item = "ema_params" if use_ema else "params"
-    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    sharding = jax.sharding.make_single_device_sharding(jax.local_devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
     params = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))[item]
     mngr.close()
