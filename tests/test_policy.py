@@ -93,9 +93,9 @@ def test_wrong_image_size_is_rejected_with_expected_shape(idm):
 def test_loss_options_and_gripper_target(idm):
     config, policy, params, data = idm
     batch = data.batch_at(2)
-    out = jax.jit(policy.apply)(params, batch)
+    out = policy.apply(params, batch)
     huber = make_policy_loss(policy, config.loss)
-    loss, m = jax.jit(huber)(params, batch, jax.random.PRNGKey(0))
+    loss, m = huber(params, batch, jax.random.PRNGKey(0))
     err = np.asarray(out["action"]) - batch["action"][:, :6]
     np.testing.assert_allclose(m["action_mse"], np.mean(err ** 2), rtol=1e-5)
     np.testing.assert_allclose(m["action_loss"], np.mean(0.5 * err ** 2), rtol=1e-5)  # |err| < delta = 1
