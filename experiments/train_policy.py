@@ -3,7 +3,8 @@
   python -m experiments.train_policy --preset cpu --workdir runs/policy [--model bc] \
       [--data_path DIR] [--stop_at_step N] [--config.train.num_steps=2000 --config.optim.lr=1e-3 ...]
 
-Without --data_path the synthetic moving-squares source (clover_jax.data.synthetic) is used.
+With --data_path DIR it reads the RLDS demonstration dataset there (clover_jax.data.loaders);
+without, the synthetic moving-squares source (clover_jax.data.synthetic) is used.
 Re-running with the same --workdir resumes from its latest checkpoint (same state, same data).
 --stop_at_step N ends this process after step N without changing the schedule (as if killed
 right after a checkpoint); it is how the resume tests interrupt a run.
@@ -33,11 +34,14 @@ EVAL_SEED_OFFSET = 1_000_003
 
 
 def make_data_source(config, split: str):
-    """A policy data source (interface in clover_jax.data.synthetic) for split "train" or "eval"."""
+    """A policy data source (interface in clover_jax.data.synthetic) for split "train" or "eval".
+
+    data.path set: the RLDS demonstration dataset there (clover_jax.data.loaders.policy_data_source,
+    splits "train" / "validation"); empty: synthetic moving squares.
+    """
     if config.data.path:
-        raise NotImplementedError(
-            f"data.path={config.data.path!r}: the demonstration-dataset loader is not available yet; "
-            "leave data.path empty to train on synthetic data")
+        from clover_jax.data.loaders import policy_data_source  # TFDS readers only when needed
+        return policy_data_source(config, split, seed_offset=EVAL_SEED_OFFSET)
     seed = config.train.seed + (EVAL_SEED_OFFSET if split == "eval" else 0)
     return SyntheticMovingSquares(config.model.image_size, config.train.batch_size, seed=seed,
                                   num_distractors=config.data.num_distractors, lang_dim=config.model.lang_dim)
