@@ -187,3 +187,19 @@ def test_tiled_cast_matches_dense_without_overflow():
         out = jax.vmap(cam.render, (None, 0))(mm, batch)
         np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(ref[0]))
         np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), atol=1e-5)
+
+
+def test_render_batch_per_env_colours_and_model_sizes(analytic):
+    from clover_jax.render import render_batch
+
+    cam, m, mm, dd = analytic["cam"], analytic["m"], analytic["mm"], analytic["dd"]
+    led = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "led")
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), dd)
+    rgba = jnp.stack([cam.default_rgba, cam.default_rgba.at[led].set(jnp.array([0.1, 1.0, 0.1, 1.0]))])
+    rgb, depth = render_batch(cam, mm, batch, rgba)
+    np.testing.assert_array_equal(np.asarray(rgb[0]), analytic["rgb"])
+    assert np.any(np.asarray(rgb[1]) != analytic["rgb"])
+    # sizes read from the mjx model (e.g. randomised) give the same picture for the same sizes
+    rgb2, depth2 = jax.jit(lambda a, b: cam.render(a, b, use_model_sizes=True))(mm, dd)
+    np.testing.assert_array_equal(np.asarray(rgb2), analytic["rgb"])
+    np.testing.assert_allclose(np.asarray(depth2), analytic["depth"], atol=1e-5)
