@@ -17,6 +17,17 @@ test-slow:
 
 bench:
 	$(PY) -m benchmarks.env_throughput
+	$(PY) -m benchmarks.expert_success --scenes D --seeds 4 --chains 100
+
+.PHONY: data demo
+# demonstration dataset (RLDS/TFDS) at the CPU default: PRESET=tiny|cpu|paper
+data:
+	$(PY) -m data_pipelines.generate --preset $(or $(PRESET),cpu) --out $(or $(DATA),data/clover_rlds/1.0.0)
+
+# the main job at a small default: expert-driven CALVIN chains on scene D and a rendered rollout
+demo:
+	$(PY) -m benchmarks.expert_success --scenes "" --chains 32 --chain-scene D
+	$(PY) -m experiments.render_rollout --scenes D --steps 90 --out outputs/demo
 
 .PHONY: train-policy
 # feedback-driven policy (IDM) at the CPU default on synthetic data; PRESET=tiny|cpu|paper, ARGS=--model bc ...

@@ -42,7 +42,15 @@ def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0) -> dict
         first = setup.get(name)
         for k in range(seeds):
             color = ("red", "blue", "pink")[k % 3]
-            if first is None:
+            if name.startswith("lift_") and name.endswith("_drawer"):
+                # CALVIN's start states never have a block in the drawer: start with one there
+                loc = [0, 0, 0]
+                loc[tasks.task_index(name) and ("red", "blue", "pink").index(name.split("_")[1])] = 3
+                if k % 2:
+                    loc[(("red", "blue", "pink").index(name.split("_")[1]) + 1) % 3] = 1
+                conds += [InitialCondition.from_numeric(dict(led=k % 2, lightbulb=0, slider="right", drawer="open", block_location=loc))]
+                pre.append(-1)
+            elif first is None:
                 conds += task_start_conditions(name, 1, rng)
                 pre.append(-1)
             elif name == "unstack_block":

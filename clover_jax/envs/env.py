@@ -33,9 +33,9 @@ POS_SCALE = 0.02
 ROT_SCALE = 0.05
 ACTION_DIM = 7
 # target positions are kept inside this box (world, m) and within MAX_TARGET_LEAD of the tcp
-WORKSPACE = np.array([[-0.50, 0.45], [-0.52, 0.30], [-0.13, 0.50]])
+WORKSPACE = np.array([[-0.55, 0.58], [-0.62, 0.30], [-0.13, 0.50]])
 MAX_TARGET_LEAD = 0.08
-HOME_TCP = np.array([0.0, -0.08, 0.28])
+HOME_TCP = np.array([0.0, -0.10, 0.28])
 HOME_EULER = np.array([np.pi, 0.0, 0.0])
 
 # Location codes of a block in an initial condition.
@@ -98,7 +98,8 @@ class State:
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    n_substeps: int = 8
+    n_substeps: int = 4  # physics steps per 30 Hz control step (timestep = 1 / (30 n_substeps))
+    max_geom_pairs: int = 12  # MJX broad phase: nearest pairs per collision function (-1: all 40)
     ik_damping: float = 0.05
     ik_nullspace_gain: float = 0.3
     ik_max_dq: float = 0.25
@@ -106,7 +107,9 @@ class EnvConfig:
     block_yaw_range: float = 0.45  # rad, table blocks get a yaw in [-r, r]
     min_block_gap: float = 0.015  # m, minimum clearance between table blocks at reset
     contact_dist: float = 0.002  # m, a contact slot with dist below this counts as touching
-    camera: Any = None  # an object with render(mjx_model, mjx_data, geom_rgba) -> (rgb, depth)
+    image_size: int = 0  # RGB-D camera resolution (square); 0 = no images in the observations
+    camera_name: str = "static"
+    camera: Any = None  # a prebuilt camera (render(mjx_model, mjx_data, geom_rgba) -> (rgb, depth)); overrides image_size
 
 
 class PlayTableEnv:
@@ -116,9 +119,17 @@ class PlayTableEnv:
         self.config = config or EnvConfig()
         self.variant = scene.get_scene(scene_name)
         self.scene_name = scene_name
-        self.mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(self.variant))
+        self.mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(
+            self.variant, max_geom_pairs=self.config.max_geom_pairs, timestep=1.0 / (30.0 * self.config.n_substeps)))
         self.mjx_model = mjx.put_model(self.mj_model)
         self._build_tables()
+        self.camera = self.config.camera
+        if self.camera is None and self.config.image_size:
+            from clover_jax.render import RGBDCamera
+
+            if self.config.image_size < 0:
+                raise ValueError(f"image_size must be positive (or 0 for no camera), got {self.config.image_size}")
+            self.camera = RGBDCamera.create(self.mj_model, self.config.camera_name, self.config.image_size, self.config.image_size)
 
     # ------------------------------------------------------------------ construction tables
     def _build_tables(self) -> None:
@@ -139,9 +150,8 @@ class PlayTableEnv:
         self._home_qpos = self._solve_home().astype(np.float32)
 
         # Contact slot -> (block row, category column) tables, from the static pair list.
-        # MJX fills the contact slots' geom ids in collision(); their order is static per model.
-        d = jax.jit(mjx.collision)(self.mjx_model, mjx.make_data(self.mjx_model))
-        geom = np.asarray(d._impl.contact.geom)
+        # geom id -> contact category / block index (-1: neither); contacts are mapped through
+        # these tables every step because MJX's broad phase (max_geom_pairs) fills slots dynamically.
         category = np.full(m.ngeom, -1)
         for g in ("finger_left_geom", "finger_right_geom"):
             category[m.geom(g).id] = layout.CONTACT_ROBOT
@@ -153,20 +163,8 @@ class PlayTableEnv:
         for i, c in enumerate(layout.BLOCKS):
             block_of_geom[m.geom(f"{c}_block").id] = i
             category[m.geom(f"{c}_block").id] = layout.CONTACT_BLOCK0 + i
-        rows, cols, slots = [], [], []
-        for s, (g1, g2) in enumerate(geom):
-            for a, b in ((g1, g2), (g2, g1)):
-                if block_of_geom[a] >= 0 and category[b] >= 0:
-                    rows.append(block_of_geom[a])
-                    cols.append(category[b])
-                    slots.append(s)
-        self._contact_rows = np.array(rows, np.int32)
-        self._contact_cols = np.array(cols, np.int32)
-        self._contact_slots = np.array(slots, np.int32)
-        self._finger_mech_slots = np.array(
-            [s for s, (g1, g2) in enumerate(geom) if {category[g1], category[g2]} == {layout.CONTACT_ROBOT, -1}],
-            np.int32,
-        )
+        self._geom_category = category.astype(np.int32)
+        self._geom_block = block_of_geom.astype(np.int32)
         self._geom_rgba = np.asarray(m.geom_rgba, np.float32)
 
     def _solve_home(self) -> np.ndarray:
@@ -322,7 +320,9 @@ class PlayTableEnv:
         jjt = j @ j.T + cfg.ik_damping**2 * jnp.eye(6)
         q = data.qpos[self._arm_qadr]
         dq = j.T @ jnp.linalg.solve(jjt, err)
-        null = jnp.eye(7) - j.T @ jnp.linalg.solve(jjt, j)
+        # The posture term uses an exact (undamped) null-space projector: a damped one would leak
+        # the pull towards the home posture into the task and leave a steady tcp offset.
+        null = jnp.eye(7) - j.T @ jnp.linalg.solve(j @ j.T + 1e-6 * jnp.eye(6), j)
         dq = dq + cfg.ik_nullspace_gain * null @ (jnp.asarray(self._home_qpos) - q)
         dq = jnp.clip(dq, -cfg.ik_max_dq, cfg.ik_max_dq)
         return jnp.clip(q + dq, self._arm_limits[:, 0], self._arm_limits[:, 1])
@@ -347,10 +347,19 @@ class PlayTableEnv:
 
     def _oracle_info(self, data: mjx.Data, info: dict) -> dict:
         """What the task oracle compares between start and end (see envs/tasks.py)."""
-        dist = data._impl.contact.dist
-        touching = dist[self._contact_slots] < self.config.contact_dist
-        contacts = jnp.zeros((3, layout.N_CONTACT_CATEGORIES), bool)
-        contacts = contacts.at[self._contact_rows, self._contact_cols].max(touching)
+        con = data._impl.contact
+        touching = con.dist < self.config.contact_dist
+        g1, g2 = con.geom[:, 0], con.geom[:, 1]
+        valid = (g1 >= 0) & (g2 >= 0)
+        blk, cat = jnp.asarray(self._geom_block), jnp.asarray(self._geom_category)
+        # both orientations of each contact; rows/cols out of range (-1 -> dump cell) are dropped
+        rows = jnp.concatenate([blk[g1], blk[g2]])
+        cols = jnp.concatenate([cat[g2], cat[g1]])
+        hit = jnp.concatenate([touching & valid] * 2) & (rows >= 0) & (cols >= 0)
+        rows = jnp.where(hit, rows, 3)
+        cols = jnp.where(hit, cols, layout.N_CONTACT_CATEGORIES)
+        grid = jnp.zeros((4, layout.N_CONTACT_CATEGORIES + 1), bool).at[rows, cols].max(hit)
+        contacts = grid[:3, : layout.N_CONTACT_CATEGORIES]
         quat = jnp.stack([data.qpos[a + 3 : a + 7] for a in self._block_qadr])
         vel = jnp.stack([data.qvel[a : a + 3] for a in self._block_dadr])
         return {
@@ -372,8 +381,8 @@ class PlayTableEnv:
 
     def _observe(self, data: mjx.Data, info: dict) -> dict:
         obs = {"robot_obs": info["robot_obs"], "scene_obs": info["scene_obs"]}
-        if self.config.camera is not None:
-            rgb, depth = self.config.camera.render(self.mjx_model, data, self.geom_rgba(info))
+        if self.camera is not None:
+            rgb, depth = self.camera.render(self.mjx_model, data, self.geom_rgba(info))
             obs["rgb"], obs["depth"] = rgb, depth
         return obs
 

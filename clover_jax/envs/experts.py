@@ -34,7 +34,7 @@ from clover_jax.envs import env as env_lib
 from clover_jax.envs import layout, scene, tasks
 from clover_jax.envs.rotations import quat_to_mat, wrap_angle
 
-N_PHASES = 8
+N_PHASES = 10
 WP_DIM = 9
 X, Y, Z, YAW, GRIP, TOL, MIN_STEPS, MAX_STEPS, SPEED = range(WP_DIM)
 OPEN, CLOSE = 1.0, -1.0
@@ -64,11 +64,11 @@ def _wp(pos, yaw, grip, tol=0.012, min_steps=0, max_steps=60, speed=0.5):
 
 
 def _finish(rows):
-    """Pad a list of waypoint rows to N_PHASES by holding the last one (forever)."""
+    """Append a copy of the last row that holds forever, and pad to N_PHASES with it."""
+    if len(rows) >= N_PHASES:
+        raise ValueError(f"a plan has {len(rows)} phases; at most {N_PHASES - 1} fit")
     last = rows[-1].at[MAX_STEPS].set(1e6).at[MIN_STEPS].set(1e6)
     rows = list(rows) + [last] * (N_PHASES - len(rows))
-    if len(rows) != N_PHASES:
-        raise ValueError(f"a plan has more than {N_PHASES} phases")
     return jnp.stack(rows)
 
 

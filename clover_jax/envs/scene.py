@@ -25,16 +25,16 @@ _FINGER = 4
 _MECHANISM = 8  # handles, button, switch knob: touched by fingers only
 _DESK = 16  # the desk top is also touched by fingers
 
-ROBOT_BASE = np.array([0.0, -0.40, 0.0])
-DESK_HALF = np.array([0.50, 0.23, 0.02])  # desk top box half sizes; centred at y=+0.01
+ROBOT_BASE = np.array([0.0, -0.46, 0.0])
+DESK_HALF = np.array([0.56, 0.23, 0.02])  # desk top box half sizes; centred at y=+0.01
 DESK_CENTER = np.array([0.0, 0.01, -0.02])
 DESK_FRONT_Y = DESK_CENTER[1] - DESK_HALF[1]  # -0.22
 
 # Table region where blocks are placed at reset (block centres), [x_lo, x_hi], [y_lo, y_hi].
-TABLE_REGION = np.array([[-0.22, 0.14], [-0.17, -0.03]])
+TABLE_REGION = np.array([[-0.20, 0.16], [-0.17, -0.03]])
 BUTTON_Y = 0.12
 LED_Y = 0.05
-SWITCH_Y = 0.10
+SWITCH_Y = 0.03
 SHELF_TOP_Z = 0.04  # floor of the slider compartments
 SHELF_Y = (0.08, 0.23)
 COMPARTMENT_HALF_WIDTH = 0.09
@@ -96,10 +96,10 @@ class SceneVariant:
 
 
 SCENES = {
-    "A": SceneVariant("A", (0.78, 0.63, 0.45, 1.0), -0.12, 0.29, -0.40, 0.31, ("middle", "big", "small")),
-    "B": SceneVariant("B", (0.55, 0.60, 0.68, 1.0), -0.06, 0.25, -0.36, 0.27, ("small", "big", "middle")),
-    "C": SceneVariant("C", (0.62, 0.70, 0.55, 1.0), -0.15, 0.31, -0.42, 0.33, ("big", "small", "middle")),
-    "D": SceneVariant("D", (0.70, 0.68, 0.62, 1.0), -0.09, 0.27, -0.38, 0.29, ("middle", "small", "big")),
+    "A": SceneVariant("A", (0.78, 0.63, 0.45, 1.0), -0.04, 0.36, -0.34, 0.31, ("middle", "big", "small")),
+    "B": SceneVariant("B", (0.55, 0.60, 0.68, 1.0), 0.02, 0.33, -0.28, 0.34, ("small", "big", "middle")),
+    "C": SceneVariant("C", (0.62, 0.70, 0.55, 1.0), -0.07, 0.38, -0.36, 0.28, ("big", "small", "middle")),
+    "D": SceneVariant("D", (0.70, 0.68, 0.62, 1.0), 0.0, 0.35, -0.31, 0.32, ("middle", "small", "big")),
 }
 
 
@@ -204,7 +204,7 @@ def _world_xml(v: SceneVariant) -> str:
     # Desk top (blocks rest on it; fingers may touch it) and a visual front skirt/legs.
     g.append(_box("desk", DESK_CENTER, DESK_HALF, v.desk_rgba, _SURFACE | _DESK, 0, 'material="matte"'))
     for sx in (-1, 1):
-        g.append(_box(f"desk_leg_{sx}", (sx * 0.47, -0.19, -0.35), (0.025, 0.025, 0.33), wood))
+        g.append(_box(f"desk_leg_{sx}", (sx * 0.53, -0.19, -0.35), (0.025, 0.025, 0.33), wood))
     # Shelf (slider compartments) at the back: floor platform collides; walls are visual.
     sy0, sy1 = SHELF_Y
     shelf_w = 2 * COMPARTMENT_HALF_WIDTH + 0.03
@@ -217,7 +217,6 @@ def _world_xml(v: SceneVariant) -> str:
     for sx in (-1, 1):
         g.append(_box(f"shelf_side_{sx}", (v.slider_x + sx * shelf_w, 0.5 * (sy0 + sy1), 0.1),
                       (0.01, 0.5 * (sy1 - sy0) + 0.01, 0.1), wood))
-    g.append(_box("shelf_top", (v.slider_x, 0.5 * (sy0 + sy1) + 0.01, 0.205), (shelf_w + 0.01, 0.5 * (sy1 - sy0) + 0.02, 0.01), wood))
     # Sliding door in front of the shelf: q=0 door covers the right compartment, +q moves it left.
     door_x0 = v.slider_x + COMPARTMENT_HALF_WIDTH + 0.01
     g.append(
@@ -265,8 +264,8 @@ def _world_xml(v: SceneVariant) -> str:
         + _box("switch_knob", (0, 0, 0.035), (0.014, 0.014, 0.035), (0.95, 0.95, 0.95, 1.0), _MECHANISM, 0)
         + "</body>"
     )
-    g.append(_box("bulb_post", (v.switch_x, 0.19, 0.06), (0.01, 0.01, 0.06), grey))
-    g.append(f'<geom name="bulb" type="sphere" pos="{_fmt((v.switch_x, 0.19, 0.15))}" size="0.035" '
+    g.append(_box("bulb_post", (v.switch_x, SWITCH_Y + 0.09, 0.06), (0.01, 0.01, 0.06), grey))
+    g.append(f'<geom name="bulb" type="sphere" pos="{_fmt((v.switch_x, SWITCH_Y + 0.09, 0.15))}" size="0.035" '
              f'rgba="{_fmt(BULB_OFF_RGBA)}" contype="0" conaffinity="0"/>')
     # Blocks: free bodies; initial poses are set at reset.
     halves = block_half_sizes(v)
@@ -282,9 +281,10 @@ def _world_xml(v: SceneVariant) -> str:
 
 
 def _camera_xml() -> str:
-    """A static third-person camera in front of and above the desk, looking at its centre."""
-    pos = np.array([0.0, -0.95, 0.85])
-    target = np.array([0.0, 0.02, -0.02])
+    """A static third-person camera above the desk's front-right corner, looking at its centre, so
+    that the arm (standing at the front) hides as little of the desk as possible."""
+    pos = np.array([0.55, -0.75, 1.25])
+    target = np.array([-0.05, 0.0, 0.0])
     fwd = target - pos
     fwd /= np.linalg.norm(fwd)
     right = np.cross(fwd, np.array([0.0, 0.0, 1.0]))
@@ -293,8 +293,12 @@ def _camera_xml() -> str:
     return f'<camera name="static" pos="{_fmt(pos)}" xyaxes="{_fmt(right)} {_fmt(up)}" fovy="50"/>'
 
 
-def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | None = None) -> str:
-    """MJCF text of the whole scene for a variant (A, B, C or D)."""
+def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | None = None,
+                    max_geom_pairs: int = -1, timestep: float = 1.0 / 240.0) -> str:
+    """MJCF text of the whole scene for a variant (A, B, C or D).
+
+    max_geom_pairs > 0 turns on MJX's broad phase: per collision function only the that many
+    nearest geom pairs get a narrow phase and contact slots (native MuJoCo ignores it)."""
     v = get_scene(variant) if isinstance(variant, str) else variant
     if hand_quat is None:
         hand_quat = HAND_QUAT
@@ -311,7 +315,8 @@ def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | N
     )
     return f"""<mujoco model="clover_play_table_{v.name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{1.0 / 240.0:.8f}" integrator="implicitfast" cone="pyramidal" iterations="8" ls_iterations="8">
+  <custom><numeric name="max_geom_pairs" data="{int(max_geom_pairs)}"/></custom>
+  <option timestep="{timestep:.8f}" integrator="implicitfast" cone="pyramidal" iterations="8" ls_iterations="8">
     <flag eulerdamp="disable"/>
   </option>
   <visual><global offwidth="256" offheight="256"/></visual>

@@ -1,0 +1,181 @@
+"""The MJX play-table env: construction, reset conditions, control, bad actions, determinism."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from clover_jax.envs import layout, scene
+from clover_jax.envs.env import LOC_DRAWER, LOC_SLIDER_LEFT, LOC_SLIDER_RIGHT, LOC_TABLE, InitialCondition, PlayTableEnv
+
+
+@pytest.fixture(scope="session")
+def env():
+    return PlayTableEnv("A")
+
+
+@pytest.fixture(scope="session")
+def batched(env):
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    return reset, step
+
+
+@pytest.fixture(scope="session")
+def scan_random(env):
+    """jit of a lax.scan of random actions (scaled by `scale`) over a batch of envs."""
+
+    def run(states, rng, scale, n):
+        def body(st, k):
+            a = scale * jax.random.uniform(k, (st.obs["robot_obs"].shape[0], 7), minval=-1, maxval=1)
+            return jax.vmap(env.step)(st, a), st.obs["robot_obs"][:, :3]
+
+        return jax.lax.scan(body, states, jax.random.split(rng, n))
+
+    return jax.jit(run, static_argnums=3)
+
+
+def _cond(**kw):
+    base = dict(led=0, lightbulb=0, slider="right", drawer="closed", block_location=[0, 0, 0])
+    base.update(kw)
+    return InitialCondition.from_numeric(base)
+
+
+def _stack(conds):
+    return jax.tree.map(lambda *x: jnp.stack(x), *conds)
+
+
+def test_unknown_scene_lists_valid():
+    with pytest.raises(ValueError, match=r"valid scenes are \['A', 'B', 'C', 'D'\]"):
+        PlayTableEnv("E")
+
+
+def test_scenes_differ_as_calvin():
+    sizes = {n: scene.get_scene(n).block_sizes for n in "ABCD"}
+    assert sizes["A"] == ("middle", "big", "small") and sizes["D"] == ("middle", "small", "big")
+    xs = {n: (scene.get_scene(n).slider_x, scene.get_scene(n).drawer_x) for n in "ABCD"}
+    assert len(set(xs.values())) == 4
+
+
+def test_reset_follows_condition(env, batched):
+    reset, _ = batched
+    conds = [
+        _cond(),
+        _cond(led=1, lightbulb=1, slider="left", drawer="open", block_location=[LOC_TABLE, LOC_SLIDER_LEFT, LOC_TABLE]),
+        _cond(block_location=[LOC_SLIDER_RIGHT, LOC_TABLE, LOC_SLIDER_LEFT]),
+        _cond(drawer="open", block_location=[LOC_TABLE, LOC_TABLE, LOC_DRAWER]),
+    ]
+    st = reset(jax.random.split(jax.random.PRNGKey(0), 4), _stack(conds))
+    so = np.asarray(st.obs["scene_obs"])
+    ro = np.asarray(st.obs["robot_obs"])
+    assert so.shape == (4, layout.SCENE_OBS_DIM) and ro.shape == (4, layout.ROBOT_OBS_DIM)
+    assert so[0, layout.SLIDER] < 0.05 and so[1, layout.SLIDER] > 0.2
+    assert so[0, layout.DRAWER] < 0.05 and so[1, layout.DRAWER] > 0.15
+    np.testing.assert_array_equal(so[:2, layout.LED], [0, 1])
+    np.testing.assert_array_equal(so[:2, layout.LIGHTBULB], [0, 1])
+    z = lambda row, i: so[row, layout.block_slice(i)][2]
+    half = scene.block_half_sizes(env.variant)[:, 2]
+    assert abs(z(1, 1) - (scene.SHELF_TOP_Z + half[1])) < 0.005  # blue in the shelf
+    comp = scene.compartment_centers(env.variant)
+    assert abs(so[2, layout.block_slice(0)][0] - comp[1, 0]) < 0.03  # red in the right compartment
+    assert abs(so[2, layout.block_slice(2)][0] - comp[0, 0]) < 0.03  # pink in the left one
+    assert abs(z(3, 2) - (scene.DRAWER_FLOOR_Z + half[2])) < 0.005  # pink in the drawer
+    contacts = np.asarray(st.info["block_contacts"])
+    assert contacts[0, :, layout.CONTACT_TABLE].all()  # all three on the table
+    assert contacts[1, 1, layout.CONTACT_SLIDER] and contacts[3, 2, layout.CONTACT_DRAWER]
+    # table blocks keep their clearance
+    for row in range(4):
+        loc = np.asarray(conds[row].block_location)
+        xy = np.stack([so[row, layout.block_slice(i)][:2] for i in range(3)])
+        for i in range(3):
+            for j in range(i + 1, 3):
+                if loc[i] == loc[j] == LOC_TABLE:
+                    assert np.linalg.norm(xy[i] - xy[j]) > 0.06
+    # gripper starts open, pointing down
+    np.testing.assert_allclose(ro[:, layout.GRIPPER_WIDTH], 2 * scene.FINGER_RANGE, atol=2e-3)
+    assert np.all(np.abs(np.abs(ro[:, 3]) - np.pi) < 0.05)
+
+
+def test_bad_initial_condition():
+    with pytest.raises(ValueError, match="misses keys"):
+        InitialCondition.from_numeric({"led": 0})
+    with pytest.raises(ValueError, match="block_location"):
+        _cond(block_location=[0, 7, 0])
+
+
+def test_action_moves_tcp_and_gripper(env, batched):
+    reset, step = batched
+    st = reset(jax.random.split(jax.random.PRNGKey(1), 2), _stack([_cond(), _cond()]))
+    p0 = np.asarray(st.obs["robot_obs"][:, :3])
+    a = jnp.array([[1.0, 0, 0, 0, 0, 0, 1], [0, 0, 1.0, 0, 0, 0, -1]])
+    for _ in range(10):
+        st = step(st, a)
+    p1 = np.asarray(st.obs["robot_obs"][:, :3])
+    d = p1 - p0
+    assert d[0, 0] > 0.12 and abs(d[0, 1]) < 0.02 and abs(d[0, 2]) < 0.02  # +x, 10 x 0.02 m commanded
+    assert d[1, 2] > 0.12 and abs(d[1, 0]) < 0.02
+    width = np.asarray(st.obs["robot_obs"][:, layout.GRIPPER_WIDTH])
+    assert width[0] > 0.07 and width[1] < 0.01
+    np.testing.assert_array_equal(np.asarray(st.obs["robot_obs"][:, layout.GRIPPER_ACTION]), [1, -1])
+
+
+def test_wrong_action_shape_is_an_error(env):
+    st = env.reset(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"action must have shape \(7,\)"):
+        jax.eval_shape(env.step, st, jnp.zeros(6))
+
+
+def test_nonfinite_and_out_of_range_actions(env, batched):
+    reset, step = batched
+    st0 = reset(jax.random.split(jax.random.PRNGKey(2), 2), _stack([_cond(), _cond()]))
+    a = jnp.array([[jnp.nan, 0, 0, 0, 0, jnp.inf, 1], [5.0, 0, 0, 0, 0, 0, 1]])
+    st = step(st0, a)
+    assert np.isfinite(np.asarray(st.data.qpos)).all()
+    np.testing.assert_array_equal(np.asarray(st.metrics["nonfinite_actions"]), [1, 0])
+    np.testing.assert_array_equal(np.asarray(st.metrics["clipped_actions"]), [0, 1])
+    t0, t1 = np.asarray(st0.info["target_pos"]), np.asarray(st.info["target_pos"])
+    # the NaN step is "no motion": the target pose did not move
+    np.testing.assert_allclose(t1[0], t0[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(st.info["target_euler"][0]), np.asarray(st0.info["target_euler"][0]))
+    # the out-of-range step moved the target by exactly one full step (0.02 m), not 5 x 0.02
+    np.testing.assert_allclose(t1[1] - t0[1], [0.02, 0, 0], atol=1e-6)
+
+
+def test_same_seed_same_trajectory(env, batched, scan_random):
+    reset, _ = batched
+    conds = _stack([_cond()] * 2)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    a = scan_random(reset(keys, conds), jax.random.PRNGKey(4), 1.0, 20)
+    b = scan_random(reset(keys, conds), jax.random.PRNGKey(4), 1.0, 20)
+    np.testing.assert_array_equal(np.asarray(a[0].data.qpos), np.asarray(b[0].data.qpos))
+    np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
+    c = scan_random(reset(keys, conds), jax.random.PRNGKey(5), 1.0, 20)
+    assert not np.allclose(np.asarray(a[0].data.qpos), np.asarray(c[0].data.qpos))
+
+
+def _random_stress(env, batched, scan_random, n_steps, batch):
+    reset, _ = batched
+    conds = _stack([
+        _cond(drawer="open", slider="left", block_location=[LOC_TABLE, LOC_SLIDER_RIGHT, LOC_TABLE]),
+        _cond(block_location=[LOC_SLIDER_LEFT, LOC_TABLE, LOC_TABLE]),
+    ] * (batch // 2))
+    st = reset(jax.random.split(jax.random.PRNGKey(6), batch), conds)
+    chunk = 100
+    for k in range(n_steps // chunk):
+        st, tcp = scan_random(st, jax.random.PRNGKey(100 + k), 1.0, chunk)
+        assert np.isfinite(np.asarray(st.data.qpos)).all() and np.isfinite(np.asarray(st.data.qvel)).all()
+        assert np.isfinite(np.asarray(st.obs["scene_obs"])).all()
+    return st
+
+
+def test_random_actions_stay_finite(env, batched, scan_random):
+    st = _random_stress(env, batched, scan_random, 200, 2)
+    # blocks stay on or near the desk (none tunnels through or flies off)
+    for i in range(3):
+        z = np.asarray(st.obs["scene_obs"][:, layout.block_slice(i)][:, 2])
+        assert np.all(z > -0.2) and np.all(z < 0.6)
+
+
+@pytest.mark.slow
+def test_random_actions_stay_finite_10k(env, batched, scan_random):
+    _random_stress(env, batched, scan_random, 10_000, 4)
