@@ -33,3 +33,8 @@ demo:
 # feedback-driven policy (IDM) at the CPU default on synthetic data; PRESET=tiny|cpu|paper, ARGS=--model bc ...
 train-policy:
 	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/policy) $(ARGS)
+
+.PHONY: embedding-distance
+# paper Fig. 3: cosine distance to future frames for IDM / raw-pixel / BC embeddings on scene D validation
+embedding-distance:
+	$(PY) -m experiments.embedding_distance --idm $(or $(IDM),runs/policy) --bc $(or $(BC),runs/policy_bc) --data $(or $(DATA),data/clover_rlds/1.0.0) --split validation --out $(or $(OUT),outputs/embedding_distance) $(ARGS)

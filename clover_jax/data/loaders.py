@@ -308,6 +308,21 @@ def _norm_stats(table: FrameTable, stats: dict | None, norm_split: str | None) -
     return dataset_statistics(table)
 
 
+def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, depth_mean: float,
+                            depth_std: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frames as the policy sees them: the normalisation of :class:`PolicyPairLoader` batches.
+
+    rgb uint8 [..., H, W, 3] -> float32 in [-1, 1] (x / 127.5 - 1); depth metres [..., H, W] ->
+    float32 [..., H, W, 1] = (depth - depth_mean) / max(depth_std, 1e-6), in float32 arithmetic
+    (bit-identical to the loader's rgb_cur / depth_cur for the same statistics).
+    """
+    mean = np.float32(depth_mean)
+    std = np.float32(max(float(depth_std), 1e-6))
+    rgb_n = np.asarray(rgb).astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
+    dep = ((np.asarray(depth, dtype=np.float32) - mean) / std)[..., None]
+    return rgb_n, dep
+
+
 class PlannerClipLoader(_IndexedLoader):
     """Batches of planner clips (see module docstring).
 

@@ -1,0 +1,202 @@
+"""experiments.embedding_distance (paper Fig. 3): Spearman, raw-pixel distances, sampling, errors,
+and the analysis end to end on a 16 px synthetic RLDS dataset with tiny IDM / BC checkpoints
+trained for a few steps through experiments.train_policy."""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+pytest.importorskip("tensorflow_datasets")
+pytest.importorskip("matplotlib")
+
+from clover_jax.configs.policy import get_config  # noqa: E402
+from clover_jax.data.loaders import FrameTable, PolicyPairLoader, normalize_policy_frames  # noqa: E402
+from clover_jax.data.rlds_format import DatasetFormatError  # noqa: E402
+from clover_jax.training.checkpoint import CheckpointMismatchError  # noqa: E402
+from data_pipelines.rlds_dataset import write_split  # noqa: E402
+from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episodes  # noqa: E402
+from experiments import embedding_distance as ed  # noqa: E402
+from experiments.train_policy import run  # noqa: E402
+
+H = W = 16
+T = 24
+OFFSETS = (2, 4, 6)
+
+
+def _write(path, split, n, scene):
+    write_split(path, split, synthetic_episodes(n, height=H, width=W, num_steps=T, scene=scene),
+                height=H, width=W, episodes_per_shard=2, encoder=HashEncoder(), progress=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("ed_data") / "clover_rlds" / "1.0.0")
+    _write(path, "train", 4, "A")
+    _write(path, "validation", 3, "D")  # episode 2 is a 2-task sequence: 4 segments
+    return path
+
+
+def _train(dataset, workdir, kind):
+    c = get_config("tiny")
+    c.model.kind = kind
+    c.data.path = dataset
+    c.train.update(dict(num_steps=4, steps_per_call=2, batch_size=8, log_every=2, eval_every=4, eval_batches=1,
+                        ckpt_every=4))
+    run(c, workdir, progress=False, tensorboard=False)
+    return workdir
+
+
+@pytest.fixture(scope="module")
+def checkpoints(dataset, tmp_path_factory):
+    base = tmp_path_factory.mktemp("ed_runs")
+    return {"idm": _train(dataset, str(base / "policy"), "idm"), "bc": _train(dataset, str(base / "policy_bc"), "bc")}
+
+
+@pytest.fixture(scope="module")
+def report(dataset, checkpoints, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ed_out"))
+    ed.main(["--idm", checkpoints["idm"], "--bc", checkpoints["bc"], "--data", dataset, "--split", "validation",
+             "--out", out, "--offsets", ",".join(map(str, OFFSETS)), "--anchors_per_segment", "2",
+             "--batch_size", "32", "--no_progress"])
+    with open(os.path.join(out, "embedding_distance.json")) as f:
+        return out, json.load(f)
+
+
+# ---------------------------------------------------------------------------------------------- unit
+
+def test_spearman_known_values():
+    # scipy.stats.spearmanr([1, 2, 3, 4, 5], [5, 6, 7, 8, 7]) (its documented example, one tie)
+    assert ed.spearman([1, 2, 3, 4, 5], [5, 6, 7, 8, 7]) == pytest.approx(0.8207826816681233, abs=1e-12)
+    assert ed.spearman([0, 1, 2, 3], [1, 10, 100, 1000]) == pytest.approx(1.0)
+    assert ed.spearman([0, 1, 2, 3], [3, 2, 1, 0]) == pytest.approx(-1.0)
+    assert math.isnan(ed.spearman([0, 1, 2], [5, 5, 5]))  # constant: undefined
+    np.testing.assert_array_equal(ed.rankdata([10, 20, 20, 5]), [2, 3.5, 3.5, 1])
+
+
+def test_spearman_matches_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(0)
+    for n in (3, 7, 21):
+        for _ in range(20):
+            x = np.arange(n)[::-1].astype(float)
+            y = np.round(rng.normal(size=n), 1)  # rounding makes ties
+            want = stats.spearmanr(x, y).statistic
+            got = ed.spearman(x, y)
+            assert (math.isnan(want) and math.isnan(got)) or got == pytest.approx(want, abs=1e-12)
+
+
+def test_monotone_sequence_gives_rho_one():
+    curves = [{"segment": 0, "anchor": 0, "offset": k, "goal": k} for k in (3, 5)]
+    # distance indexed by t' = t..g; steps-to-goal falls as t' grows, so does the distance
+    dists = [np.array([0.9, 0.5, 0.2, 0.0]), np.array([1.0, 0.8, 0.6, 0.3, 0.1, 0.0]) ** 2]
+    s = ed.summarize(curves, dists)
+    assert s["spearman_mean"] == pytest.approx(1.0) and s["spearman_median"] == pytest.approx(1.0)
+    assert s["frac_rho_gt_0.8"] == 1.0 and s["n_undefined"] == 0
+    assert s["dist_at_start_mean"] == pytest.approx((0.9 + 1.0) / 2) and s["dist_at_goal_mean"] == 0.0
+    assert s["per_offset"]["3"]["n_curves"] == 1
+    rev = ed.summarize(curves, [d[::-1] for d in dists])
+    assert rev["spearman_mean"] == pytest.approx(-1.0) and rev["frac_rho_gt_0.8"] == 0.0
+
+
+def test_raw_pixel_distance_of_a_frame_to_itself_is_zero():
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, size=(3, H, W, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 1.5, size=(3, H, W)).astype(np.float32)
+    x = ed.raw_pixel_vectors(rgb, depth, 1.0, 0.3)
+    assert x.shape == (3, H * W * 4) and x.dtype == np.float32
+    np.testing.assert_allclose(ed.cosine_distance_np(x, x), 0.0, atol=1e-12)
+    assert np.all(ed.cosine_distance_np(x[:1], x[1:]) > 1e-3)
+
+
+def test_normalisation_is_the_policy_loaders(dataset):
+    table = FrameTable.load(dataset, "validation", height=H, width=W)
+    ld = PolicyPairLoader(table, 4, seed=3, prefetch=0)
+    b = ld.batch_at(0)
+    t = ld.anchors[ld.sample_ids(0)[0]]
+    st = ld.statistics()
+    rgb, dep = normalize_policy_frames(table.rgb[t], table.depth[t], st["depth_mean"], st["depth_std"])
+    np.testing.assert_array_equal(rgb, b["rgb_cur"])
+    np.testing.assert_array_equal(dep, b["depth_cur"])
+
+
+def test_sample_curves_stay_inside_segments(dataset):
+    table = FrameTable.load(dataset, "validation", height=H, width=W)
+    curves = ed.sample_curves(table, scene="D", offsets=OFFSETS, num_segments=0, anchors_per_segment=3, seed=0)
+    assert curves and {c["offset"] for c in curves} == set(OFFSETS)
+    for c in curves:
+        assert c["goal"] == c["anchor"] + c["offset"]
+        assert table.seg_start[c["segment"]] <= c["anchor"] and c["goal"] < table.seg_end[c["segment"]]
+    again = ed.sample_curves(table, scene="D", offsets=OFFSETS, num_segments=0, anchors_per_segment=3, seed=0)
+    assert again == curves
+    with pytest.raises(DatasetFormatError, match="no episode on scene 'A'"):
+        ed.sample_curves(table, scene="A", offsets=OFFSETS, num_segments=0, anchors_per_segment=3, seed=0)
+    with pytest.raises(DatasetFormatError, match="frames the smallest offset needs"):
+        ed.sample_curves(table, scene="D", offsets=(T,), num_segments=0, anchors_per_segment=3, seed=0)
+
+
+def test_scene_filter_on_a_mixed_split(tmp_path):
+    path = str(tmp_path / "mixed")
+    eps = itertools.chain(synthetic_episodes(3, height=H, width=W, num_steps=T, scene="A"),
+                          synthetic_episodes(3, height=H, width=W, num_steps=T, scene="D"))
+    write_split(path, "validation", eps, height=H, width=W, episodes_per_shard=2, encoder=HashEncoder(),
+                progress=False)
+    table = FrameTable.load(path, "validation", height=H, width=W)
+    np.testing.assert_array_equal(ed.segment_episodes(table), [0, 1, 2, 2, 3, 4, 5, 5])
+    curves = ed.sample_curves(table, scene="D", offsets=OFFSETS, num_segments=0, anchors_per_segment=2, seed=0)
+    assert {c["segment"] for c in curves} == {4, 5, 6, 7}
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+
+def _finite_numbers(tree):
+    if isinstance(tree, dict):
+        return all(_finite_numbers(v) for v in tree.values())
+    if isinstance(tree, (int, float)) and not isinstance(tree, bool):
+        return math.isfinite(tree)
+    return True
+
+
+def test_end_to_end(report):
+    out, rep = report
+    for name in ("embedding_distance.png", "embedding_distance_idm_queries.png", "curves.npz"):
+        assert os.path.getsize(os.path.join(out, name)) > 0
+    with open(os.path.join(out, "embedding_distance.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    emb = rep["embeddings"]
+    assert set(emb) == {"idm", "idm_goal_goal", "idm_cur_cur", "raw_pixels", "bc"}
+    assert rep["settings"]["num_curves"] > 0 and rep["settings"]["offsets"] == list(OFFSETS)
+    for name, s in emb.items():
+        assert _finite_numbers(s), name
+        for key in ("spearman_mean", "spearman_median", "dist_at_start_mean", "dist_at_goal_mean"):
+            assert s[key] is not None and math.isfinite(s[key]), (name, key)
+        assert -1 <= s["spearman_mean"] <= 1 and 0 <= s["frac_rho_gt_0.8"] <= 1
+        assert s["n_curves"] == rep["settings"]["num_curves"] and set(s["per_offset"]) == {str(k) for k in OFFSETS}
+    # same-embedding variants are 0 at the goal; the raw-pixel curves of moving boxes rise with distance
+    for name in ("raw_pixels", "idm_goal_goal", "idm_cur_cur", "bc"):
+        assert emb[name]["dist_at_goal_mean"] == pytest.approx(0.0, abs=1e-5), name
+    assert emb["raw_pixels"]["spearman_mean"] > 0
+    assert emb["idm"]["query_current"] == "cur" and emb["idm"]["query_goal"] == "goal"
+    assert rep["checkpoints"]["idm"]["depth_norm"]["source"].startswith("checkpoint")
+    z = np.load(os.path.join(out, "curves.npz"))
+    assert len(z["idm_distance"]) == int(np.sum(z["offset"] + 1))
+
+
+def test_clear_errors(dataset, checkpoints, tmp_path):
+    out = str(tmp_path / "out")
+    with pytest.raises(FileNotFoundError, match="--idm: no checkpoint directory at .*nope"):
+        ed.analyse(str(tmp_path / "nope"), checkpoints["bc"], dataset, out=out, progress=False)
+    with pytest.raises(FileNotFoundError, match="no checkpoint steps"):
+        os.makedirs(tmp_path / "empty")
+        ed.analyse(str(tmp_path / "empty"), None, dataset, out=out, progress=False)
+    with pytest.raises(CheckpointMismatchError, match="kind 'bc', expected kind 'idm'"):
+        ed.analyse(checkpoints["bc"], None, dataset, out=out, progress=False)
+    with pytest.raises(DatasetFormatError, match="does not exist"):
+        ed.analyse(checkpoints["idm"], checkpoints["bc"], str(tmp_path / "no_data"), out=out, progress=False)
+    with pytest.raises(DatasetFormatError, match="no split 'test'"):
+        ed.analyse(checkpoints["idm"], None, dataset, split="test", out=out, progress=False)
+    assert not os.path.exists(out)
