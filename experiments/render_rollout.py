@@ -29,7 +29,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from clover_jax.render import RGBDCamera  # noqa: E402
 
 DEFAULT_TASKS = ("open_drawer", "turn_on_led", "lift_red_block_table", "turn_on_lightbulb")
 
@@ -130,9 +129,8 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     for i, scene_name in enumerate(args.scenes):
         task = args.tasks[i % len(args.tasks)]
-        base = PlayTableEnv(scene_name)
-        cam = RGBDCamera.create(base.mj_model, "static", args.res, args.res)
-        env = PlayTableEnv(scene_name, EnvConfig(camera=cam))
+        env = PlayTableEnv(scene_name, EnvConfig(image_size=args.res))
+        cam = env.camera
         source = ACTION_SOURCES[args.actions](env, task)
         t0 = time.perf_counter()
         rgb, depth, lit = jax.device_get(rollout_frames(env, source, args.steps, args.seed))

@@ -99,6 +99,7 @@ class State:
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     n_substeps: int = 4  # physics steps per 30 Hz control step (timestep = 1 / (30 n_substeps))
+    finger_speed: float = 0.006  # m per control step that each finger's target may move
     max_geom_pairs: int = 12  # MJX broad phase: nearest pairs per collision function (-1: all 40)
     ik_damping: float = 0.05
     ik_nullspace_gain: float = 0.3
@@ -281,7 +282,11 @@ class PlayTableEnv:
         grip = jnp.where(action[6] >= 0, 1.0, -1.0).astype(jnp.float32)
 
         q_cmd = self._ik(data, target_pos, target_euler)
-        finger = jnp.where(grip > 0, scene.FINGER_RANGE, 0.0)
+        # The finger servo target moves at a limited speed (like the Panda hand's ~0.2 m/s):
+        # snapping shut in one control step would tunnel the thin fingers through a block.
+        finger_goal = jnp.where(grip > 0, scene.FINGER_RANGE, 0.0)
+        prev = data.ctrl[7]
+        finger = prev + jnp.clip(finger_goal - prev, -self.config.finger_speed, self.config.finger_speed)
         data = data.replace(ctrl=jnp.concatenate([q_cmd, jnp.stack([finger, finger])]))
 
         def substep(d, _):

@@ -13,7 +13,7 @@ Programs (per task family):
     place:     (holding) over target -> down -> open -> up
     stack:     place onto another table block
     unstack:   grasp the top block -> up -> place on a free table spot
-    rotate:    grasp -> up 4 cm -> turn yaw by +-90 deg -> down -> open -> up
+    rotate:    grasp -> up 7 cm -> turn yaw by +-95 deg -> down -> open -> up
     push:      closed gripper beside the block -> down -> push 16 cm along x -> up
     slider:    closed gripper beside the door handle -> down -> push 21 cm along x -> up
     drawer:    open: grasp the handle and pull; close: push the handle with the closed gripper
@@ -114,7 +114,7 @@ class ScriptedExpert:
         return [
             _wp(pos.at[2].set(pos[2] + ABOVE), yaw, OPEN, tol=0.02, speed=0.6),
             _wp(pos.at[2].set(z), yaw, OPEN, tol=0.008, speed=0.35, max_steps=40),
-            _wp(pos.at[2].set(z), yaw, CLOSE, tol=1.0, min_steps=10, max_steps=10),
+            _wp(pos.at[2].set(z), yaw, CLOSE, tol=1.0, min_steps=12, max_steps=12),
             _wp(pos.at[2].set(lift_z), yaw, CLOSE, tol=0.015, speed=0.4),
         ]
 
@@ -122,7 +122,7 @@ class ScriptedExpert:
         return [
             _wp(target.at[2].set(carry_z), yaw, CLOSE, tol=0.02, speed=0.5, max_steps=80),
             _wp(target.at[2].set(target[2] + 0.008), yaw, CLOSE, tol=0.01, speed=0.3, max_steps=40),
-            _wp(target.at[2].set(target[2] + 0.008), yaw, OPEN, tol=1.0, min_steps=8, max_steps=8),
+            _wp(target.at[2].set(target[2] + 0.008), yaw, OPEN, tol=1.0, min_steps=10, max_steps=10),
             _wp(target.at[2].set(target[2] + ABOVE), yaw, OPEN, tol=0.02, speed=0.5),
         ]
 
@@ -152,13 +152,13 @@ class ScriptedExpert:
                 pos = self._block_pos(info)[i]
                 yaw = self._grasp_yaw(self._block_yaw(info)[i], prefer=-sign * 0.785)
                 turned = yaw + sign * 1.65
-                up = pos.at[2].set(pos[2] + 0.04)
+                up = pos.at[2].set(pos[2] + 0.07)  # clear of the neighbouring blocks while turning
                 down = pos.at[2].set(pos[2] + 0.006)
-                return self._grasp(pos, yaw, pos[2] + 0.04)[:3] + [
+                return self._grasp(pos, yaw, pos[2] + 0.07)[:3] + [
                     _wp(up, yaw, CLOSE, tol=0.01, speed=0.4),
                     _wp(up, turned, CLOSE, tol=0.01, speed=0.4, max_steps=60),
                     _wp(down, turned, CLOSE, tol=0.008, speed=0.3, max_steps=30),
-                    _wp(down, turned, OPEN, tol=1.0, min_steps=8, max_steps=8),
+                    _wp(down, turned, OPEN, tol=1.0, min_steps=10, max_steps=10),
                     _wp(down.at[2].set(pos[2] + ABOVE), turned, OPEN, tol=0.02),
                 ]
         elif name.startswith("push_") and color is not None:
@@ -187,9 +187,9 @@ class ScriptedExpert:
                 return [
                     _wp(h.at[2].add(ABOVE), 0.0, OPEN, tol=0.02, speed=0.6, max_steps=80),
                     _wp(h, 0.0, OPEN, tol=0.008, speed=0.35, max_steps=40),
-                    _wp(h, 0.0, CLOSE, tol=1.0, min_steps=10, max_steps=10),
+                    _wp(h, 0.0, CLOSE, tol=1.0, min_steps=12, max_steps=12),
                     _wp(pulled, 0.0, CLOSE, tol=0.012, speed=0.3, max_steps=60),
-                    _wp(pulled, 0.0, OPEN, tol=1.0, min_steps=8, max_steps=8),
+                    _wp(pulled, 0.0, OPEN, tol=1.0, min_steps=10, max_steps=10),
                     _wp(pulled.at[2].add(ABOVE), 0.0, OPEN, tol=0.02),
                 ]
         elif name == "close_drawer":
