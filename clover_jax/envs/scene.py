@@ -177,19 +177,19 @@ def _arm_xml(hand_quat: np.ndarray) -> str:
         + _box("hand_geom", (0, 0, 0.045), (0.025, 0.1, 0.028), dark)
         + f'<site name="tcp" pos="0 0 {PANDA_TCP}" size="0.005"/>'
         + f'<body name="finger_left" pos="0 0 0" gravcomp="1">'
-        '<inertial pos="0 0 0.1" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
+        '<inertial pos="0 0 0.1" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
         f'<joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_RANGE}" armature="0.01" damping="5"/>'
         + _box(
             "finger_left_geom", (0, finger_half[1], finger_z), finger_half, dark,
-            _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1"',
+            _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1" solref="0.017 1" solimp="0.95 0.99 0.001"',
         )
         + "</body>"
         + f'<body name="finger_right" pos="0 0 0" gravcomp="1">'
-        '<inertial pos="0 0 0.1" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
+        '<inertial pos="0 0 0.1" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
         f'<joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_RANGE}" armature="0.01" damping="5"/>'
         + _box(
             "finger_right_geom", (0, -finger_half[1], finger_z), finger_half, dark,
-            _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1"',
+            _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1" solref="0.017 1" solimp="0.95 0.99 0.001"',
         )
         + "</body></body>"
     )
@@ -310,13 +310,13 @@ def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | N
         for i in range(7)
     )
     actuators += "".join(
-        f'<position name="{n}" joint="{n}" kp="1200" kv="20" ctrlrange="0 {FINGER_RANGE}" forcerange="-45 45"/>'
+        f'<position name="{n}" joint="{n}" kp="1000" kv="30" ctrlrange="0 {FINGER_RANGE}" forcerange="-30 30"/>'
         for n in ("finger_left", "finger_right")
     )
     return f"""<mujoco model="clover_play_table_{v.name}">
   <compiler angle="radian" autolimits="true"/>
   <custom><numeric name="max_geom_pairs" data="{int(max_geom_pairs)}"/></custom>
-  <option timestep="{timestep:.8f}" integrator="implicitfast" cone="pyramidal" iterations="8" ls_iterations="8">
+  <option timestep="{timestep:.8f}" integrator="implicitfast" cone="pyramidal" impratio="10" iterations="8" ls_iterations="8">
     <flag eulerdamp="disable"/>
   </option>
   <visual><global offwidth="256" offheight="256"/></visual>
