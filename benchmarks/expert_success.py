@@ -58,7 +58,8 @@ def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0) -> dict
                 pre.append(tasks.task_index(f"lift_{color}_block_table"))
             else:
                 drawer = "open" if name == "place_in_drawer" else "closed"
-                loc = [0, 0, 0] if name == "stack_block" else [0, 0, 1 if k % 2 else 2]
+                # the other block sits in the compartment the door covers, leaving the open one free
+                loc = [0, 0, 0] if name == "stack_block" else [0, 0, 2 if k % 2 else 1]
                 loc[k % 3] = 0
                 conds += [InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right" if k % 2 else "left", drawer=drawer, block_location=loc))]
                 pre.append(tasks.task_index(first.format(c=color)))
