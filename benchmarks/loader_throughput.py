@@ -44,7 +44,10 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--batches", type=int, default=30)
     p.add_argument("--workdir", default=None)
+    p.add_argument("--data", default=None, help="time the loaders on this existing dataset (train split) instead")
     a = p.parse_args(argv)
+    if a.data:
+        return real_data(a.data, a.batches)
     root = a.workdir or tempfile.mkdtemp(prefix="loader_bench_")
     path = os.path.join(root, "clover_rlds", "1.0.0")
     shutil.rmtree(path, ignore_errors=True)
@@ -90,6 +93,21 @@ def main(argv=None):
         out["grain_per_record_policy_B128_batches_per_s"] = round(_rate(it, 3), 2)
     if a.workdir is None:
         shutil.rmtree(root, ignore_errors=True)
+    print(json.dumps(out))
+
+
+def real_data(path: str, batches: int) -> None:
+    """Decode time and loader batches/s on an existing dataset (e.g. the generated one)."""
+    t = time.perf_counter()
+    table = FrameTable.load(path, "train")
+    dt = time.perf_counter() - t
+    n_frames = len(table.rgb)
+    out = {"path": path, "frames": n_frames, "decode_s": round(dt, 1), "decode_frames_per_s": round(n_frames / dt, 1),
+           "table_mb": round((table.rgb.nbytes + table.depth.nbytes) / 2**20, 1)}
+    planner = PlannerClipLoader(table, 32, num_frames=8, stride=5)
+    policy = PolicyPairLoader(table, 64, k_max=5)
+    out["planner_B32_batches_per_s"] = round(_rate(planner.batches_from(0), batches), 1)
+    out["policy_B64_batches_per_s"] = round(_rate(policy.batches_from(0), batches), 1)
     print(json.dumps(out))
 
 
