@@ -178,4 +178,6 @@ def test_random_actions_stay_finite(env, batched, scan_random):
 
 @pytest.mark.slow
 def test_random_actions_stay_finite_10k(env, batched, scan_random):
-    _random_stress(env, batched, scan_random, 10_000, 4)
+    st = _random_stress(env, batched, scan_random, 10_000, 4)
+    # the divergence guard is a last resort, not the normal path
+    assert np.asarray(st.metrics["diverged_steps"]).max() <= 10, np.asarray(st.metrics["diverged_steps"])

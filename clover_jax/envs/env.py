@@ -227,7 +227,7 @@ class PlayTableEnv:
             "step": jnp.int32(0),
         }
         info.update(self._oracle_info(data, info))
-        metrics = {"nonfinite_actions": jnp.int32(0), "clipped_actions": jnp.int32(0)}
+        metrics = {"nonfinite_actions": jnp.int32(0), "clipped_actions": jnp.int32(0), "diverged_steps": jnp.int32(0)}
         return State(data=data, obs=self._observe(data, info), info=info, metrics=metrics)
 
     def _sample_block_poses(self, k_table, k_yaw, k_comp, condition, drawer_q):
@@ -292,7 +292,10 @@ class PlayTableEnv:
         def substep(d, _):
             return mjx.step(self.mjx_model, d), None
 
-        data, _ = jax.lax.scan(substep, data, None, length=self.config.n_substeps)
+        new_data, _ = jax.lax.scan(substep, data, None, length=self.config.n_substeps)
+        # Never hand out NaN physics: a diverged step keeps the previous state (and is counted).
+        diverged = ~(jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel)))
+        data = jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new_data, data)
 
         button_q = data.qpos[self._mech_qadr[2]]
         down = button_q > 0.5 * layout.BUTTON_RANGE
@@ -309,6 +312,7 @@ class PlayTableEnv:
         metrics = {
             "nonfinite_actions": state.metrics["nonfinite_actions"] + (~finite).astype(jnp.int32),
             "clipped_actions": state.metrics["clipped_actions"] + clipped.astype(jnp.int32),
+            "diverged_steps": state.metrics["diverged_steps"] + diverged.astype(jnp.int32),
         }
         return State(data=data, obs=self._observe(data, info), info=info, metrics=metrics)
 
@@ -327,9 +331,10 @@ class PlayTableEnv:
         dq = j.T @ jnp.linalg.solve(jjt, err)
         # The posture term uses an exact (undamped) null-space projector: a damped one would leak
         # the pull towards the home posture into the task and leave a steady tcp offset.
-        null = jnp.eye(7) - j.T @ jnp.linalg.solve(j @ j.T + 1e-6 * jnp.eye(6), j)
+        # (1e-4 keeps it bounded at singular arm poses, where 1e-6 overflowed into NaN physics)
+        null = jnp.eye(7) - j.T @ jnp.linalg.solve(j @ j.T + 1e-4 * jnp.eye(6), j)
         dq = dq + cfg.ik_nullspace_gain * null @ (jnp.asarray(self._home_qpos) - q)
-        dq = jnp.clip(dq, -cfg.ik_max_dq, cfg.ik_max_dq)
+        dq = jnp.clip(jnp.where(jnp.isfinite(dq), dq, 0.0), -cfg.ik_max_dq, cfg.ik_max_dq)
         return jnp.clip(q + dq, self._arm_limits[:, 0], self._arm_limits[:, 1])
 
     # ------------------------------------------------------------------ observations
