@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from clover_jax.envs import chains, tasks
+from clover_jax.envs import chains, layout, tasks
 from clover_jax.envs.env import InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.rollout import evaluate_chains, run_subtask
@@ -41,13 +41,14 @@ def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0) -> dict
     for name in tasks.TASK_NAMES:
         first = setup.get(name)
         for k in range(seeds):
-            color = ("red", "blue", "pink")[k % 3]
+            color = layout.BLOCKS[k % 3]
             if name.startswith("lift_") and name.endswith("_drawer"):
                 # CALVIN's start states never have a block in the drawer: start with one there
+                target = layout.BLOCKS.index(name.split("_")[1])
                 loc = [0, 0, 0]
-                loc[tasks.task_index(name) and ("red", "blue", "pink").index(name.split("_")[1])] = 3
+                loc[target] = 3
                 if k % 2:
-                    loc[(("red", "blue", "pink").index(name.split("_")[1]) + 1) % 3] = 1
+                    loc[(target + 1) % 3] = 1
                 conds += [InitialCondition.from_numeric(dict(led=k % 2, lightbulb=0, slider="right", drawer="open", block_location=loc))]
                 pre.append(-1)
             elif first is None:
