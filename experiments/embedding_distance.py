@@ -16,7 +16,8 @@ goal s = g - t' (k, ..., 0). Embeddings compared:
   idm_goal_goal the IDM with the "goal" query on both sides (how sub-goals are compared with
                 each other for replanning, SPEC section 3); 0 at s = 0 by construction
   idm_cur_cur   the IDM with the "cur" query on both sides; 0 at s = 0 by construction
-  raw_pixels    the normalised RGB-D frame flattened (RGB in [-1, 1], depth (d - mean) / std):
+  raw_pixels    the normalised RGB-D frame flattened (RGB in [-1, 1], depth clipped at 2 m, then
+                (d - mean) / std):
                 the "no learned metric" baseline
   bc            the behaviour-cloning baseline's embedding ("cur" query, its only one)
 
@@ -47,7 +48,7 @@ import time
 
 import numpy as np
 
-from clover_jax.data.loaders import FrameTable, _norm_stats, normalize_policy_frames
+from clover_jax.data.loaders import FrameTable, _norm_stats, normalize_policy_frames, policy_depth_norm
 from clover_jax.data.rlds_format import DatasetFormatError, open_split
 from clover_jax.training.checkpoint import CheckpointMismatchError, load_model_from_checkpoint
 
@@ -114,9 +115,10 @@ def cosine_distance_np(a: np.ndarray, b: np.ndarray, eps: float = 1e-8) -> np.nd
     return 1.0 - num / np.maximum(den, eps)
 
 
-def raw_pixel_vectors(rgb: np.ndarray, depth: np.ndarray, depth_mean: float, depth_std: float) -> np.ndarray:
-    """rgb uint8 [N,H,W,3], depth metres [N,H,W] -> normalised RGB-D flattened, float32 [N, H*W*4]."""
-    r, d = normalize_policy_frames(rgb, depth, depth_mean, depth_std)
+def raw_pixel_vectors(rgb: np.ndarray, depth: np.ndarray, norm: dict) -> np.ndarray:
+    """rgb uint8 [N,H,W,3], depth metres [N,H,W] -> normalised RGB-D flattened, float32 [N, H*W*4]
+    (`norm`: loaders.policy_depth_norm output)."""
+    r, d = normalize_policy_frames(rgb, depth, norm)
     return np.concatenate([r, d], axis=-1).reshape(r.shape[0], -1)
 
 
@@ -199,15 +201,13 @@ def load_policy(path: str, kind: str, flag: str, use_ema: bool = True):
 
 
 def depth_normalisation(meta: dict, table: FrameTable) -> dict:
-    """The depth mean/std the checkpoint was trained with (its dataset_stats), else the dataset's
-    train-split statistics."""
+    """The depth normalisation (loaders.policy_depth_norm) the checkpoint was trained with (its
+    dataset_stats), else the dataset's train-split statistics; plus where it came from."""
     st = meta.get("dataset_stats") or {}
     if "depth_mean" in st and "depth_std" in st:
-        return {"depth_mean": float(st["depth_mean"]), "depth_std": float(st["depth_std"]),
-                "source": f"checkpoint ({st.get('source', '?')})"}
+        return {**policy_depth_norm(st), "source": f"checkpoint ({st.get('source', '?')})"}
     st = _norm_stats(table, None, "train")
-    return {"depth_mean": float(st["depth_mean"]), "depth_std": float(st["depth_std"]),
-            "source": f"dataset {st.get('split', '?')} split"}
+    return {**policy_depth_norm(st), "source": f"dataset {st.get('split', '?')} split"}
 
 
 def embed_frames(policy, params, table: FrameTable, frames: np.ndarray, queries, norm: dict, *,
@@ -237,7 +237,7 @@ def embed_frames(policy, params, table: FrameTable, frames: np.ndarray, queries,
         pad = bs - len(idx)
         if pad:
             idx = np.r_[idx, np.full(pad, idx[-1])]
-        rgb, dep = normalize_policy_frames(table.rgb[idx], table.depth[idx], norm["depth_mean"], norm["depth_std"])
+        rgb, dep = normalize_policy_frames(table.rgb[idx], table.depth[idx], norm)
         outs.append((fn(params, rgb, dep), bs - pad))  # dispatch is async; gathered below
     res = {q: [] for q in queries}
     for out, keep in outs:
@@ -269,7 +269,7 @@ def raw_curve_distances(curves: list[dict], table: FrameTable, norm: dict, progr
     out = []
     for c in it:
         idx = np.arange(c["anchor"], c["goal"] + 1)
-        x = raw_pixel_vectors(table.rgb[idx], table.depth[idx], norm["depth_mean"], norm["depth_std"])
+        x = raw_pixel_vectors(table.rgb[idx], table.depth[idx], norm)
         out.append(cosine_distance_np(x, x[-1][None]))
     return out
 

@@ -166,6 +166,32 @@ def test_statistics_cached(dataset, table):
     assert ld.stats["split"] == "train"
 
 
+def test_background_depth_is_clipped_before_statistics_and_normalisation(table):
+    """Rays that hit nothing read the renderer's far plane (~90 m); they must not swamp the depth
+    statistics (they once set the policy's depth mean to 58 m) and must normalise like DEPTH_FAR."""
+    import dataclasses
+
+    from clover_jax.data.loaders import DEPTH_FAR, normalize_policy_frames, policy_depth_norm
+
+    depth = table.depth.copy()
+    depth[:, :4] = 90.19  # a background band on every frame
+    bg = dataclasses.replace(table, depth=depth, fingerprint=table.fingerprint + "-bg")
+    st = dataset_statistics(bg, cache=False)
+    assert st["depth_far"] == DEPTH_FAR and st["depth_max"] <= DEPTH_FAR and st["depth_raw_max"] > 90
+    assert st["depth_far_fraction"] >= 4 / H
+    assert st["depth_mean"] < DEPTH_FAR and st["depth_percentiles"]["99.9"] <= DEPTH_FAR
+    norm = policy_depth_norm(st)
+    _, a = normalize_policy_frames(table.rgb[:2], np.full((2, H, W), 90.19, np.float32), norm)
+    _, b = normalize_policy_frames(table.rgb[:2], np.full((2, H, W), DEPTH_FAR, np.float32), norm)
+    np.testing.assert_array_equal(a, b)
+    pol = PolicyPairLoader(bg, 3, stats=st).batch_at(0)
+    assert np.abs(pol["depth_cur"]).max() < 20  # standardised, not 90 m outliers
+    clip = PlannerClipLoader(bg, 2, stats=st, encoder=HashEncoder()).batch_at(0)["cond_rgbd"][..., 3]
+    assert clip.min() >= -1 and clip.max() <= 1 and np.all(clip[:, :4] == 1.0)
+    with pytest.raises(ValueError, match="depth_mean"):
+        policy_depth_norm({"depth_std": 1.0})
+
+
 _KILL_SCRIPT = textwrap.dedent("""
     import sys, time
     from data_pipelines.rlds_dataset import write_split

@@ -107,7 +107,7 @@ def test_raw_pixel_distance_of_a_frame_to_itself_is_zero():
     rng = np.random.default_rng(1)
     rgb = rng.integers(0, 256, size=(3, H, W, 3), dtype=np.uint8)
     depth = rng.uniform(0.5, 1.5, size=(3, H, W)).astype(np.float32)
-    x = ed.raw_pixel_vectors(rgb, depth, 1.0, 0.3)
+    x = ed.raw_pixel_vectors(rgb, depth, {"depth_mean": 1.0, "depth_std": 0.3, "depth_far": 2.0})
     assert x.shape == (3, H * W * 4) and x.dtype == np.float32
     np.testing.assert_allclose(ed.cosine_distance_np(x, x), 0.0, atol=1e-12)
     assert np.all(ed.cosine_distance_np(x[:1], x[1:]) > 1e-3)
@@ -119,7 +119,7 @@ def test_normalisation_is_the_policy_loaders(dataset):
     b = ld.batch_at(0)
     t = ld.anchors[ld.sample_ids(0)[0]]
     st = ld.statistics()
-    rgb, dep = normalize_policy_frames(table.rgb[t], table.depth[t], st["depth_mean"], st["depth_std"])
+    rgb, dep = normalize_policy_frames(table.rgb[t], table.depth[t], st)
     np.testing.assert_array_equal(rgb, b["rgb_cur"])
     np.testing.assert_array_equal(dep, b["depth_cur"])
 

@@ -25,12 +25,13 @@ frame t + k and the action is action[t].
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
+  * Depth is first clipped at DEPTH_FAR (2 m; the background reads the renderer's far plane).
   * Planner depth: a fixed metric range [d_lo, d_hi] = train-split depth percentiles 0.1 / 99.9,
     mapped linearly to [-1, 1] and clipped. Chosen over the official release's per-clip min-max
     because a fixed map keeps depth metric (the same value means the same distance in every clip,
     depth RMSE is in one unit, and planned depth can be mapped back to metres for the policy),
     while per-clip min-max rescales every clip differently and blows up sensor noise in flat clips.
-  * Policy depth: (depth - depth_mean) / depth_std (the interface of clover_jax.data.synthetic
+  * Policy depth: (depth - depth_mean) / depth_std (:func:`normalize_policy_frames`; the interface of clover_jax.data.synthetic
     that experiments/train_policy.py consumes).
 """
 from __future__ import annotations
@@ -46,8 +47,14 @@ import numpy as np
 
 from clover_jax.data.rlds_format import DatasetFormatError, open_split, read_json, write_json_atomic
 
-STATS_VERSION = 1
+STATS_VERSION = 2
 DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
+# Depth beyond this many metres is clipped to it before any statistic or normalisation. The scene
+# has no floor, so rays that miss everything read the renderer's far plane (~90 m): about 60% of
+# the static camera's pixels at 64 px, while every surface lies within 0.7-1.9 m. Unclipped, the
+# background dominated the moments (mean 58 m, std 43 m) and squeezed the whole workspace into
+# 0.03 standard deviations of the policy's depth input.
+DEPTH_FAR = 2.0
 
 
 def _text(v) -> str:
@@ -154,14 +161,25 @@ class FrameTable:
 def compute_statistics(table: FrameTable) -> dict:
     """Dataset statistics (JSON-able): action mean/std/min/max [7], depth min/max/mean/std/percentiles, counts.
 
-    Depth moments are exact (float64 accumulation); percentiles use every pixel of every 4th frame.
+    Depth figures are of the depth clipped at DEPTH_FAR (``depth_far``; ``depth_far_fraction`` is
+    the share of pixels at or beyond it, ``depth_raw_max`` the unclipped maximum). Moments are exact
+    (float64 accumulation, in chunks); percentiles use every pixel of every 4th frame.
     """
     d = table.depth
     n = d.size
-    s1 = float(np.sum(d, dtype=np.float64))
-    s2 = float(np.sum(np.square(d, dtype=np.float64)))
+    s1 = s2 = 0.0
+    n_far = 0
+    raw_max, d_min, d_max = -np.inf, np.inf, -np.inf
+    for i in range(0, d.shape[0], 4096):
+        raw = d[i:i + 4096]
+        raw_max = max(raw_max, float(raw.max()))
+        c = np.minimum(raw, np.float32(DEPTH_FAR), dtype=np.float64)
+        s1 += float(c.sum())
+        s2 += float(np.square(c).sum())
+        n_far += int(np.count_nonzero(raw >= DEPTH_FAR))
+        d_min, d_max = min(d_min, float(c.min())), max(d_max, float(c.max()))
     mean = s1 / n
-    sub = d[::4].ravel()
+    sub = np.minimum(d[::4].ravel(), np.float32(DEPTH_FAR))
     pct = np.percentile(sub, DEPTH_PERCENTILES)
     a = table.action.astype(np.float64)
     seg_len = table.seg_end - table.seg_start
@@ -180,7 +198,8 @@ def compute_statistics(table: FrameTable) -> dict:
         "num_sentences": len(table.sentences),
         "action_mean": a.mean(0).tolist(), "action_std": a.std(0).tolist(),
         "action_min": a.min(0).tolist(), "action_max": a.max(0).tolist(),
-        "depth_min": float(d.min()), "depth_max": float(d.max()), "depth_mean": mean,
+        "depth_far": float(DEPTH_FAR), "depth_far_fraction": n_far / n, "depth_raw_max": raw_max,
+        "depth_min": d_min, "depth_max": d_max, "depth_mean": mean,
         "depth_std": float(np.sqrt(max(s2 / n - mean * mean, 0.0))),
         "depth_percentiles": {str(p): float(v) for p, v in zip(DEPTH_PERCENTILES, pct)},
     }
@@ -308,19 +327,45 @@ def _norm_stats(table: FrameTable, stats: dict | None, norm_split: str | None) -
     return dataset_statistics(table)
 
 
-def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, depth_mean: float,
-                            depth_std: float) -> tuple[np.ndarray, np.ndarray]:
+def policy_depth_norm(stats: dict) -> dict:
+    """The policy's depth normalisation {depth_mean, depth_std, depth_far} from a statistics dict
+    (dataset_statistics output, or a checkpoint's dataset_stats). Statistics without depth_far
+    (synthetic data) get no clip (depth_far None)."""
+    missing = [k for k in ("depth_mean", "depth_std") if k not in stats]
+    if missing:
+        raise ValueError(f"normalisation statistics lack {missing} (pass dataset_statistics(...) output or a "
+                         "checkpoint's dataset_stats)")
+    far = stats.get("depth_far")
+    return {"depth_mean": float(stats["depth_mean"]), "depth_std": float(max(float(stats["depth_std"]), 1e-6)),
+            "depth_far": None if far is None else float(far)}
+
+
+def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, norm: dict) -> tuple[np.ndarray, np.ndarray]:
     """Frames as the policy sees them: the normalisation of :class:`PolicyPairLoader` batches.
 
     rgb uint8 [..., H, W, 3] -> float32 in [-1, 1] (x / 127.5 - 1); depth metres [..., H, W] ->
-    float32 [..., H, W, 1] = (depth - depth_mean) / max(depth_std, 1e-6), in float32 arithmetic
-    (bit-identical to the loader's rgb_cur / depth_cur for the same statistics).
+    float32 [..., H, W, 1] = (min(depth, depth_far) - depth_mean) / depth_std, in float32 arithmetic.
+    `norm` is :func:`policy_depth_norm` output (or any dict it accepts). Works on numpy and jax arrays
+    (the closed-loop controller normalises env observations with it inside jit).
     """
-    mean = np.float32(depth_mean)
-    std = np.float32(max(float(depth_std), 1e-6))
-    rgb_n = np.asarray(rgb).astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
-    dep = ((np.asarray(depth, dtype=np.float32) - mean) / std)[..., None]
+    n = policy_depth_norm(norm)
+    xp = _jnp() if _is_jax(rgb) or _is_jax(depth) else np
+    rgb_n = xp.asarray(rgb).astype(xp.float32) * xp.float32(1 / 127.5) - xp.float32(1.0)
+    d = xp.asarray(depth, dtype=xp.float32)
+    if n["depth_far"] is not None:
+        d = xp.minimum(d, xp.float32(n["depth_far"]))
+    dep = ((d - xp.float32(n["depth_mean"])) / xp.float32(n["depth_std"]))[..., None]
     return rgb_n, dep
+
+
+def _is_jax(x) -> bool:
+    return type(x).__module__.startswith("jax")  # jax.Array or a tracer; numpy needs no jax import
+
+
+def _jnp():
+    import jax.numpy as jnp
+
+    return jnp
 
 
 class PlannerClipLoader(_IndexedLoader):
@@ -352,6 +397,7 @@ class PlannerClipLoader(_IndexedLoader):
         self.depth_hi = float(self.stats["depth_percentiles"]["99.9"])
         if not self.depth_hi > self.depth_lo:
             self.depth_hi = self.depth_lo + 1e-3
+        self.depth_far = np.float32(self.stats.get("depth_far", np.inf))
         if encoder is None:
             from data_pipelines.rlds_dataset import default_encoder
 
@@ -369,7 +415,7 @@ class PlannerClipLoader(_IndexedLoader):
     def _rgbd(self, idx: np.ndarray) -> np.ndarray:
         rgb = self.table.rgb[idx].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
         scale = np.float32(2.0 / (self.depth_hi - self.depth_lo))
-        d = (self.table.depth[idx] - np.float32(self.depth_lo)) * scale - np.float32(1.0)
+        d = (np.minimum(self.table.depth[idx], self.depth_far) - np.float32(self.depth_lo)) * scale - np.float32(1.0)
         np.clip(d, -1.0, 1.0, out=d)
         return np.concatenate([rgb, d[..., None]], axis=-1)
 
@@ -407,13 +453,12 @@ class PolicyPairLoader(_IndexedLoader):
         if self.num_anchors == 0:
             raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment has two frames")
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_mean", "depth_std"))
-        self.depth_mean = np.float32(self.stats["depth_mean"])
-        self.depth_std = np.float32(max(self.stats["depth_std"], 1e-6))
+        self.norm = policy_depth_norm(self.stats)
 
     def statistics(self) -> dict:
         s = self.stats
         return {"source": "rlds_policy_pairs", "path": self.table.path, "split": self.table.split,
-                "depth_mean": float(self.depth_mean), "depth_std": float(self.depth_std), "k_max": self.k_max,
+                **self.norm, "k_max": self.k_max,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -429,9 +474,9 @@ class PolicyPairLoader(_IndexedLoader):
         t = self.anchors[rows]
         g = t + self.goal_offsets(rows, epochs)
         tb = self.table
-        rgb = lambda i: tb.rgb[i].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
-        dep = lambda i: ((tb.depth[i] - self.depth_mean) / self.depth_std)[..., None]
-        return {"rgb_cur": rgb(t), "depth_cur": dep(t), "rgb_goal": rgb(g), "depth_goal": dep(g),
+        rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
+        rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
+        return {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
                 "action": tb.action[t].copy(), "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]]}
 
 

@@ -1,0 +1,168 @@
+"""Offline evaluation of a trained policy (IDM or BC) on demonstration pairs of a split.
+
+    python -m experiments.eval_policy --ckpt runs/policy --data data/clover_rlds/1.0.0 \
+        --split validation --scene D [--out outputs/eval_policy/idm.json]
+
+Pairs: every frame t of every task segment (on --scene) that has a later frame in its segment,
+with *every* goal offset k in 1..min(k_max, frames left) (the training distribution of k is
+uniform on the same range, so each k is weighted equally per anchor). Frames are normalised as in
+training with the depth statistics stored in the checkpoint.
+
+Figures (JSON on stdout and in --out):
+  action_mse          mean over pairs and the 6 dims of (pred - recorded)^2 (actions in [-1, 1])
+  action_mse_per_dim  the same per dim (x, y, z, roll, pitch, yaw)
+  gripper_acc         sign of the gripper logit == recorded gripper command (open = +1)
+  gripper_acc_at_threshold  the controller's rule (close when 1 - sigmoid > control threshold)
+  per_k               action_mse and gripper_acc per goal offset k
+  baselines           the same MSE for predicting 0 and for predicting the train split's mean
+                      action, and the majority-class gripper accuracy, to read the figures against
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from clover_jax.data.loaders import FrameTable, normalize_policy_frames
+from experiments.embedding_distance import depth_normalisation, resolve_checkpoint_dir
+
+DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+def enumerate_pairs(table: FrameTable, k_max: int, scene: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(anchor frame t [P], goal frame g [P]): all pairs g = t + k, 1 <= k <= k_max, inside a segment."""
+    if k_max < 1:
+        raise ValueError(f"k_max must be >= 1, got {k_max}")
+    last = table.seg_end[table.frame_seg] - 1
+    keep = np.arange(table.num_frames) < last
+    if scene:
+        from experiments.embedding_distance import segment_episodes
+
+        seg_scene = np.asarray(table.episode_scene)[segment_episodes(table)]
+        if not np.any(seg_scene == scene):
+            raise ValueError(f"split {table.split!r} has no episode on scene {scene!r} "
+                             f"(scenes: {sorted(set(table.episode_scene))})")
+        keep &= seg_scene[table.frame_seg] == scene
+    t_all = np.flatnonzero(keep)
+    room = np.minimum(last[t_all] - t_all, k_max)
+    ts, gs = [], []
+    for k in range(1, k_max + 1):
+        sel = t_all[room >= k]
+        ts.append(sel)
+        gs.append(sel + k)
+    return np.concatenate(ts), np.concatenate(gs)
+
+
+def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | None = "D", batch_size: int = 256,
+             use_ema: bool = True, progress: bool = True, max_pairs: int = 0, seed: int = 0) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.training.checkpoint import load_model_from_checkpoint
+
+    t0 = time.time()
+    d = resolve_checkpoint_dir(ckpt, "--ckpt")
+    policy, params, meta = load_model_from_checkpoint(d, use_ema=use_ema)
+    cfg = meta["config"]
+    k_max = int(cfg["data"]["k_max"])
+    threshold = float(cfg["control"]["gripper_close_threshold"])
+    size = int(policy.image_size)
+    table = FrameTable.load(data, split, height=size, width=size, progress=progress)
+    t, g = enumerate_pairs(table, k_max, scene)
+    if max_pairs and max_pairs < len(t):
+        sel = np.sort(np.random.default_rng(seed).choice(len(t), size=max_pairs, replace=False))
+        t, g = t[sel], g[sel]
+    norm = depth_normalisation(meta, table)
+
+    @jax.jit
+    def predict(p, batch):
+        out = policy.apply(p, batch)
+        return out["action"], out["gripper_logit"]
+
+    n = len(t)
+    bs = min(batch_size, n)
+    pred_a = np.empty((n, 6), np.float32)
+    pred_l = np.empty((n,), np.float32)
+    starts = range(0, n, bs)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc="eval pairs", unit="batch", file=sys.stderr)
+    for i in starts:
+        idx = np.arange(i, min(i + bs, n))
+        pad = bs - len(idx)
+        idx_p = np.r_[idx, np.full(pad, idx[-1])] if pad else idx
+        rc, dc = normalize_policy_frames(table.rgb[t[idx_p]], table.depth[t[idx_p]], norm)
+        batch = {"rgb_cur": rc, "depth_cur": dc}
+        if policy.kind == "idm":
+            rg, dg = normalize_policy_frames(table.rgb[g[idx_p]], table.depth[g[idx_p]], norm)
+            batch.update(rgb_goal=rg, depth_goal=dg)
+        else:
+            batch["lang_emb"] = table.sentence_emb[table.seg_sentence[table.frame_seg[t[idx_p]]]]
+        a, lg = predict(params, jax.tree.map(jnp.asarray, batch))
+        pred_a[idx] = np.asarray(a)[:len(idx)]
+        pred_l[idx] = np.asarray(lg)[:len(idx)]
+    if not (np.all(np.isfinite(pred_a)) and np.all(np.isfinite(pred_l))):
+        raise FloatingPointError(f"{d}: the policy produced non-finite outputs on {split} pairs")
+
+    target = table.action[t]
+    err2 = (pred_a - target[:, :6]) ** 2
+    open_t = target[:, 6] > 0
+    acc = (pred_l > 0) == open_t
+    p_close = 1.0 - 1.0 / (1.0 + np.exp(-pred_l.astype(np.float64)))
+    acc_thr = (p_close <= threshold) == open_t
+    k = g - t
+    st = meta.get("dataset_stats") or {}
+    mean_a = np.asarray(st.get("action_mean") or np.zeros(7), np.float32)[:6]
+    report = {
+        "checkpoint": os.path.abspath(d), "step": meta.get("step"), "kind": policy.kind, "use_ema": use_ema,
+        "data": os.path.abspath(data), "split": split, "scene": scene, "num_pairs": int(n),
+        "num_segments": int(len(np.unique(table.frame_seg[t]))),
+        "action_mse": float(err2.mean()),
+        "action_mse_per_dim": {nm: float(v) for nm, v in zip(DIM_NAMES, err2.mean(0))},
+        "gripper_acc": float(acc.mean()),
+        "gripper_acc_at_threshold": float(acc_thr.mean()), "gripper_close_threshold": threshold,
+        "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
+                                 "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
+        "baselines": {
+            "zero_action_mse": float((target[:, :6] ** 2).mean()),
+            "train_mean_action_mse": float(((target[:, :6] - mean_a) ** 2).mean()),
+            "gripper_majority_acc": float(max(open_t.mean(), 1 - open_t.mean())),
+        },
+        "wall_s": round(time.time() - t0, 2),
+    }
+    return report
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--ckpt", default="runs/policy", help="training workdir or its checkpoints/ folder")
+    p.add_argument("--data", default="data/clover_rlds/1.0.0")
+    p.add_argument("--split", default="validation")
+    p.add_argument("--scene", default="D", help="only episodes on this scene ('' for all)")
+    p.add_argument("--batch_size", type=int, default=256)
+    p.add_argument("--max_pairs", type=int, default=0, help="evaluate a random subset of this many pairs (0: all)")
+    p.add_argument("--raw_params", action="store_true", help="evaluate the raw instead of the EMA parameters")
+    p.add_argument("--out", default="", help="also write the JSON report here")
+    p.add_argument("--no_progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    a = parse_args(sys.argv[1:] if argv is None else argv)
+    rep = evaluate(a.ckpt, a.data, split=a.split, scene=a.scene or None, batch_size=a.batch_size,
+                   use_ema=not a.raw_params, progress=not a.no_progress, max_pairs=a.max_pairs)
+    text = json.dumps(rep, indent=1)
+    if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:
+            f.write(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
