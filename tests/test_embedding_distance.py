@@ -200,3 +200,42 @@ def test_clear_errors(dataset, checkpoints, tmp_path):
     with pytest.raises(DatasetFormatError, match="no split 'test'"):
         ed.analyse(checkpoints["idm"], None, dataset, split="test", out=out, progress=False)
     assert not os.path.exists(out)
+
+
+# ---------------------------------------------------------------------------------------------- eval_policy
+
+def test_eval_policy_enumerates_every_in_segment_pair(dataset):
+    from experiments.eval_policy import enumerate_pairs
+
+    table = FrameTable.load(dataset, "validation", height=H, width=W)
+    t, g = enumerate_pairs(table, 5, "D")
+    assert np.all(table.frame_seg[t] == table.frame_seg[g]) and set((g - t).tolist()) == {1, 2, 3, 4, 5}
+    want = sum(min(5, e - 1 - a) for s, e in zip(table.seg_start, table.seg_end) for a in range(s, e - 1))
+    assert len(t) == want and len(set(zip(t.tolist(), g.tolist()))) == want
+    with pytest.raises(ValueError, match="scene 'A'"):
+        enumerate_pairs(table, 5, "A")
+
+
+@pytest.mark.parametrize("kind", ["idm", "bc"])
+def test_eval_policy_report_matches_a_direct_computation(dataset, checkpoints, kind):
+    from clover_jax.training.checkpoint import load_model_from_checkpoint
+    from experiments.eval_policy import enumerate_pairs, evaluate
+
+    rep = evaluate(checkpoints[kind], dataset, split="validation", scene="D", batch_size=16, progress=False)
+    table = FrameTable.load(dataset, "validation", height=H, width=W)
+    t, g = enumerate_pairs(table, 5, "D")
+    assert rep["kind"] == kind and rep["num_pairs"] == len(t)
+    policy, params, meta = load_model_from_checkpoint(os.path.join(checkpoints[kind], "checkpoints"))
+    norm = ed.depth_normalisation(meta, table)
+    i = np.arange(len(t))
+    rc, dc = normalize_policy_frames(table.rgb[t[i]], table.depth[t[i]], norm)
+    rg, dg = normalize_policy_frames(table.rgb[g[i]], table.depth[g[i]], norm)
+    batch = {"rgb_cur": rc, "depth_cur": dc, "rgb_goal": rg, "depth_goal": dg,
+             "lang_emb": table.sentence_emb[table.seg_sentence[table.frame_seg[t[i]]]]}
+    out = policy.apply(params, batch)
+    mse = float(np.mean((np.asarray(out["action"]) - table.action[t, :6]) ** 2))
+    acc = float(np.mean((np.asarray(out["gripper_logit"]) > 0) == (table.action[t, 6] > 0)))
+    assert rep["action_mse"] == pytest.approx(mse, rel=1e-4) and rep["gripper_acc"] == pytest.approx(acc)
+    assert 0 <= rep["gripper_acc"] <= 1 and set(rep["per_k"]) == {"1", "2", "3", "4", "5"}
+    assert sum(v["n"] for v in rep["per_k"].values()) == len(t)
+    assert rep["baselines"]["zero_action_mse"] == pytest.approx(float(np.mean(table.action[t, :6] ** 2)), rel=1e-5)

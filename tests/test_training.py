@@ -12,8 +12,8 @@ import pytest
 
 from clover_jax.configs.policy import get_config
 from clover_jax.models.policy import Policy, build_policy, cosine_distance
-from clover_jax.training.checkpoint import (CheckpointMismatchError, Checkpointer, load_model_from_checkpoint,
-                                            read_meta)
+from clover_jax.training.checkpoint import (CheckpointMismatchError, Checkpointer, export_model,
+                                            load_model_from_checkpoint, read_meta)
 from clover_jax.training.train_state import create_train_state, ema_update, make_optimizer, make_schedule
 from experiments.train_policy import BUILDER, run
 
@@ -151,6 +151,24 @@ def test_load_model_from_checkpoint(runs):
     d = jnp.zeros((2, 16, 16, 1))
     e = jax.jit(policy.embed, static_argnums=3)(params, x, d, "goal")
     np.testing.assert_allclose(cosine_distance(e, e), 0.0, atol=1e-6)
+
+
+def test_exported_model_is_self_describing_and_smaller(runs, tmp_path):
+    src = os.path.join(runs["b"], "checkpoints")
+    dst = str(tmp_path / "export")
+    assert export_model(src, dst) == 16
+    policy, params, meta = load_model_from_checkpoint(dst)
+    assert policy.kind == "idm" and meta["exported"] and meta["dataset_stats"] == read_meta(src)["dataset_stats"]
+    _assert_trees_equal(jax.device_get(params), runs["state_b16"].ema_params)
+
+    def size(d):
+        return sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
+
+    assert size(dst) < 0.5 * size(os.path.join(src, "16"))
+    with pytest.raises(ValueError, match="only the EMA parameters"):
+        load_model_from_checkpoint(dst, use_ema=False)
+    with pytest.raises(FileExistsError, match="not empty"):
+        export_model(src, dst)
 
 
 def test_mismatched_checkpoint_is_a_clear_error(runs):

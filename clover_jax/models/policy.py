@@ -83,8 +83,8 @@ class AttentionPool(nn.Module):
         return MlpBlock(int(d * self.mlp_ratio), self.out_dim, name="mlp")(pooled)
 
 
-class StateEncoder(nn.Module):
-    """RGB-D frames -> state embedding for query "cur" or "goal". See the module docstring."""
+class BackboneFields(nn.Module):
+    """The backbone hyper-parameters shared by the encoder and both policies (config.model names)."""
 
     image_size: int
     patch_size: int
@@ -99,6 +99,11 @@ class StateEncoder(nn.Module):
     agg_heads: int
     agg_mlp_ratio: float
     embed_dim: int
+
+
+class StateEncoder(BackboneFields):
+    """RGB-D frames -> state embedding for query "cur" or "goal". See the module docstring."""
+
     num_queries: int = 2
 
     def setup(self):
@@ -142,11 +147,11 @@ class ActionHeads(nn.Module):
 
 
 def _encoder_kwargs(m) -> dict:
-    names = [f.name for f in dataclasses.fields(StateEncoder) if f.name not in ("parent", "name", "num_queries")]
+    names = [f.name for f in dataclasses.fields(BackboneFields) if f.name not in ("parent", "name")]
     return {k: getattr(m, k) for k in names}
 
 
-class FeedbackPolicy(nn.Module):
+class FeedbackPolicy(BackboneFields):
     """Inverse-dynamics policy pi(a | O_cur, O_goal) acting on the embedding error e_goal - e_cur.
 
     __call__(rgb_cur, depth_cur, rgb_goal, depth_goal) -> dict
@@ -154,19 +159,6 @@ class FeedbackPolicy(nn.Module):
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
     """
 
-    image_size: int
-    patch_size: int
-    rgb_dim: int
-    rgb_layers: int
-    rgb_heads: int
-    depth_dim: int
-    depth_layers: int
-    depth_heads: int
-    mlp_ratio: float
-    se_reduction: int
-    agg_heads: int
-    agg_mlp_ratio: float
-    embed_dim: int
     head_hidden: tuple
 
     def setup(self):
@@ -197,26 +189,13 @@ class FeedbackPolicy(nn.Module):
         return {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal}
 
 
-class BCPolicy(nn.Module):
+class BCPolicy(BackboneFields):
     """Behaviour-cloning baseline pi(a | O_cur, instruction) on the same backbone (no goal frame).
 
     __call__(rgb_cur, depth_cur, lang_emb [B, lang_dim]) -> dict action [B,6], gripper_logit [B], e_cur [B,E]
     embed(rgb, depth, which="cur") -> [B,E] (only the "cur" query exists)
     """
 
-    image_size: int
-    patch_size: int
-    rgb_dim: int
-    rgb_layers: int
-    rgb_heads: int
-    depth_dim: int
-    depth_layers: int
-    depth_heads: int
-    mlp_ratio: float
-    se_reduction: int
-    agg_heads: int
-    agg_mlp_ratio: float
-    embed_dim: int
     head_hidden: tuple
     lang_dim: int = 384
 

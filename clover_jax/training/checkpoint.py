@@ -176,8 +176,32 @@ def load_model_from_checkpoint(directory: str, step: int | None = None, use_ema:
     mngr = _manager(directory, create=False)
     step = meta["step"]
     item = "ema_params" if use_ema else "params"
+    if meta.get("exported") and item != "ema_params":
+        mngr.close()
+        raise ValueError(f"{os.path.abspath(directory)} is an exported checkpoint holding only the EMA parameters "
+                         "(use_ema=True); the raw parameters are in the training run it was exported from "
+                         f"({meta.get('exported_from')})")
     sharding = jax.sharding.make_single_device_sharding(jax.local_devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
     params = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))[item]
     mngr.close()
     return model, params, meta
+
+
+def export_model(src: str, dst: str, step: int | None = None) -> str:
+    """Write a compact, self-describing copy of a training checkpoint for inference and the demo:
+    the EMA parameters and the metadata (config, builder, param shapes, dataset statistics) of step
+    `step` (latest when None), without raw parameters or optimizer state (about 1/4 of the size).
+    `load_model_from_checkpoint(dst)` rebuilds the model from it. Returns the step exported."""
+    meta = read_meta(src, step)
+    model, params, _ = load_model_from_checkpoint(src, meta["step"], use_ema=True)
+    del model
+    if os.path.exists(dst) and os.listdir(dst):
+        raise FileExistsError(f"export target {os.path.abspath(dst)} exists and is not empty")
+    meta = {**meta, "exported": True, "exported_from": os.path.abspath(src)}
+    mngr = _manager(dst, create=True, max_to_keep=1)
+    mngr.save(meta["step"], args=ocp.args.Composite(ema_params=ocp.args.StandardSave(params),
+                                                    meta=ocp.args.JsonSave(meta)), force=True)
+    mngr.wait_until_finished()
+    mngr.close()
+    return int(meta["step"])
