@@ -22,19 +22,38 @@ bench:
 .PHONY: data demo
 # demonstration dataset (RLDS/TFDS) at the CPU default: PRESET=tiny|cpu|paper
 data:
-	$(PY) -m data_pipelines.generate --preset $(or $(PRESET),cpu) --out $(or $(DATA),data/clover_rlds/1.0.0)
+	$(PY) -m data_pipelines.generate --preset $(or $(PRESET),cpu) --out $(DATA_DIR)
 
 # the main job at a small default: expert-driven CALVIN chains on scene D and a rendered rollout
 demo:
 	$(PY) -m benchmarks.expert_success --scenes "" --chains 32 --chain-scene D
 	$(PY) -m experiments.render_rollout --scenes D --steps 90 --out outputs/demo
 
-.PHONY: train-policy
-# feedback-driven policy (IDM) at the CPU default on synthetic data; PRESET=tiny|cpu|paper, ARGS=--model bc ...
+.PHONY: train train-policy train-policy-bc eval-policy
+DATA_DIR = $(or $(DATA),data/clover_rlds/1.0.0)
+# everything trained so far at the CPU default: demonstration data (if absent), IDM policy, BC baseline;
+# each step resumes from its checkpoint when re-run
+train: $(DATA_DIR)/dataset_info.json
+	$(MAKE) train-policy
+	$(MAKE) train-policy-bc
+
+$(DATA_DIR)/dataset_info.json:
+	$(MAKE) data
+
+# feedback-driven policy (IDM) on the demonstration data; PRESET=tiny|cpu|paper, ARGS="--config.train.num_steps=2000"
 train-policy:
-	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/policy) $(ARGS)
+	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/policy) --data_path $(DATA_DIR) $(ARGS)
+
+# the behaviour-cloning baseline (paper Fig. 7a) with the same backbone and machinery
+train-policy-bc:
+	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --model bc --workdir $(or $(WORKDIR),runs/policy_bc) --data_path $(DATA_DIR) $(ARGS)
+
+# action MSE / gripper accuracy of both on every scene-D validation pair
+eval-policy:
+	$(PY) -m experiments.eval_policy --ckpt $(or $(IDM),runs/policy) --data $(DATA_DIR) --out outputs/eval_policy/idm.json --no_progress
+	$(PY) -m experiments.eval_policy --ckpt $(or $(BC),runs/policy_bc) --data $(DATA_DIR) --out outputs/eval_policy/bc.json --no_progress
 
 .PHONY: embedding-distance
 # paper Fig. 3: cosine distance to future frames for IDM / raw-pixel / BC embeddings on scene D validation
 embedding-distance:
-	$(PY) -m experiments.embedding_distance --idm $(or $(IDM),runs/policy) --bc $(or $(BC),runs/policy_bc) --data $(or $(DATA),data/clover_rlds/1.0.0) --split validation --out $(or $(OUT),outputs/embedding_distance) $(ARGS)
+	$(PY) -m experiments.embedding_distance --idm $(or $(IDM),runs/policy) --bc $(or $(BC),runs/policy_bc) --data $(DATA_DIR) --split validation --out $(or $(OUT),outputs/embedding_distance) $(ARGS)
