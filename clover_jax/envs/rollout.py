@@ -1,9 +1,14 @@
 """Subtask rollouts and CALVIN's chain protocol, for any controller.
 
-A controller has `init(task_id, state) -> cstate` and `act(cstate, state) -> (action [7], cstate)`
-(the scripted experts do; so will the CLOVER closed loop). A subtask runs until the oracle reports
-success or the step budget (CALVIN: 360) runs out; a chain of 5 subtasks stops at its first
-failure, and nothing is reset between subtasks.
+A per-episode controller has `init(task_id, state) -> cstate` and `act(cstate, state) ->
+(action [7], cstate)` (the scripted experts); the rollouts vmap it. A *batched* controller
+(attribute `batched = True`, e.g. clover_jax.control.closed_loop.FeedbackController) has
+`init(task_ids [B], states [B], rng)` and `act(cstate, states [B], active [B]) -> (actions [B, 7],
+cstate)` and is called on the whole batch, so it can branch on batch-level conditions (plan only
+when some still-running episode needs a plan) instead of computing both sides of every
+per-episode branch.
+A subtask runs until the oracle reports success or the step budget (CALVIN: 360) runs out; a chain
+of 5 subtasks stops at its first failure, and nothing is reset between subtasks.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ class SubtaskResult:
     success: jax.Array
     steps: jax.Array
     final: State
+    controller: Any = None  # the batched controller's final state (run_subtask_batched)
 
 
 def run_subtask(env: PlayTableEnv, controller: Controller, task_id, state: State, budget: int = 360,
@@ -57,6 +63,42 @@ def run_subtask(env: PlayTableEnv, controller: Controller, task_id, state: State
 
     final, _, done, steps = jax.lax.while_loop(cond, body, (state, cstate, jnp.bool_(False), jnp.int32(0)))
     return SubtaskResult(success=done & active, steps=steps, final=final)
+
+
+def run_subtask_batched(env: PlayTableEnv, controller, task_ids: jax.Array, states: State, budget: int = 360,
+                        active: jax.Array | bool = True, rng: jax.Array | None = None) -> SubtaskResult:
+    """run_subtask for a batched controller: one `lax.while_loop` over the batch [B] that runs while
+    any active episode is neither done nor out of budget; finished episodes are frozen (their state,
+    controller state and step count stop changing), so the result per episode equals a run alone."""
+    task_ids = jnp.asarray(task_ids, jnp.int32)
+    b = task_ids.shape[0]
+    active = jnp.broadcast_to(jnp.asarray(active), (b,))
+    rng = jax.random.PRNGKey(0) if rng is None else rng
+    cstate = controller.init(task_ids, states, rng)
+    start = jax.vmap(env.oracle_info)(states)
+    step = jax.vmap(env.step)
+    success = jax.vmap(tasks.task_success)
+
+    def running(done, steps):
+        return active & ~done & (steps < budget)
+
+    def cond(carry):
+        _, _, done, steps = carry
+        return jnp.any(running(done, steps))
+
+    def body(carry):
+        st, cs, done, steps = carry
+        run = running(done, steps)
+        action, cs_new = controller.act(cs, st, run)
+        st_new = step(st, action)
+        ok = success(task_ids, start, jax.vmap(env.oracle_info)(st_new))
+        keep = lambda new, old: jax.tree.map(
+            lambda a, o: jnp.where(run.reshape((b,) + (1,) * (a.ndim - 1)), a, o), new, old)
+        return keep(st_new, st), keep(cs_new, cs), done | (run & ok), steps + run.astype(jnp.int32)
+
+    init = (states, cstate, jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32))
+    final, cs, done, steps = jax.lax.while_loop(cond, body, init)
+    return SubtaskResult(success=done & active, steps=steps, final=final, controller=cs)
 
 
 def record_subtask(env: PlayTableEnv, controller: Controller, task_id, state: State, budget: int = 360):
@@ -87,7 +129,11 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
     from tqdm import tqdm
 
     reset = jax.jit(jax.vmap(env.reset))
-    sub = jax.jit(jax.vmap(lambda tid, st, act: run_subtask(env, controller, tid, st, budget, act)))
+    if getattr(controller, "batched", False):
+        sub = jax.jit(lambda tid, st, act, key: run_subtask_batched(env, controller, tid, st, budget, act, key))
+    else:
+        vsub = jax.jit(jax.vmap(lambda tid, st, act: run_subtask(env, controller, tid, st, budget, act)))
+        sub = lambda tid, st, act, key: vsub(tid, st, act)
     task_ids = chains_lib.chain_task_ids(chains)
     n, length = task_ids.shape
     conds = [InitialCondition.from_numeric(chains_lib.numeric_state(c.initial_state)) for c in chains]
@@ -104,7 +150,7 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
         alive = np.ones(batch_size, bool)
         alive[len(idx):] = False
         for k in range(length):
-            res = sub(jnp.asarray(task_ids[pad, k]), st, jnp.asarray(alive))
+            res = sub(jnp.asarray(task_ids[pad, k]), st, jnp.asarray(alive), jax.random.fold_in(rng, lo * length + k))
             ok = np.asarray(res.success)
             steps[idx, k] = np.where(alive[: len(idx)], np.asarray(res.steps)[: len(idx)], 0)
             alive = alive & ok

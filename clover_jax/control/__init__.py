@@ -1,0 +1,1 @@
+"""Closed-loop execution (paper Algorithm 1): sub-goal planners and the feedback controller."""

@@ -1,0 +1,188 @@
+"""CLOVER's closed-loop controller (paper Algorithm 1, SPEC section 3) as masked batch operations.
+
+Every control step, for a batch of B episodes at once:
+  1. Episodes whose replan flag is set, or that passed their last sub-goal (index == K), get a new
+     plan of K sub-goal frames from the planner (one planner call for the batch, under `lax.cond`
+     on "any episode needs one", new plans taken where the mask is set). Each sub-goal is embedded
+     with the policy's "goal" query; if max_k D(g(O_k), g(O_k+1)) > D_R the plan is unreachable and
+     a replan is requested for the next step (this step still acts on it, as the release does).
+  2. If D(g_cur(O_now), g_goal(O_sub)) < D_S the sub-goal index advances (optionally also after
+     `subgoal_timeout` steps on one sub-goal, the release's rule the paper does not mention).
+  3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1).
+D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
+threshold sweep is one batch of (episode, threshold) pairs.
+
+The controller follows the batched protocol of `clover_jax.envs.rollout` (`batched = True`):
+  init(task_ids int32 [B], states State [B], rng) -> LoopState
+  act(loop_state, states, active bool [B] = all) -> (actions float32 [B, 7], loop_state)
+Inactive episodes (finished, or padding) never trigger a planner call; their outputs are
+computed but meant to be discarded by the caller.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
+from clover_jax.models.policy import Policy, cosine_distance
+
+
+@struct.dataclass
+class LoopState:
+    """Per-episode controller memory, every field with leading axis [B].
+
+    plan_rgb uint8 [B,K,H,W,3], plan_depth float32 [B,K,H,W]: the current sub-goals (metres);
+    plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
+    the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
+    thresholds; distance float32: D(now, sub-goal) at the last step; plan_consistency float32: max
+    consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
+    (plans rejected by D_R), num_transitions. rng: the planner's key (one, shared by the batch).
+    """
+
+    task_id: jax.Array
+    plan_rgb: jax.Array
+    plan_depth: jax.Array
+    plan_emb: jax.Array
+    index: jax.Array
+    steps_on_subgoal: jax.Array
+    replan: jax.Array
+    d_s: jax.Array
+    d_r: jax.Array
+    distance: jax.Array
+    plan_consistency: jax.Array
+    num_plans: jax.Array
+    num_unreachable: jax.Array
+    num_transitions: jax.Array
+    rng: jax.Array
+
+
+def _where(mask, new, old):
+    """Per-episode select of two pytrees with leading axis [B]."""
+    def sel(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim)), a, b)
+
+    return jax.tree.map(sel, new, old)
+
+
+class FeedbackController:
+    """Algorithm 1 over a batch; see the module docstring.
+
+    policy/params: a trained IDM (clover_jax.models.policy, kind "idm"); depth_norm: the depth
+    statistics it was trained with (its checkpoint's dataset_stats); planner: `.plan(task_ids,
+    states, rng)` (clover_jax.control.oracle_planner); num_subgoals: the planner's K.
+    """
+
+    batched = True
+
+    def __init__(self, policy: Policy, params: Any, depth_norm: dict, planner: Any, num_subgoals: int, *,
+                 d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
+                 gripper_close_threshold: float = 0.4):
+        if policy.kind != "idm":
+            raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
+        if num_subgoals < 1:
+            raise ValueError(f"num_subgoals must be >= 1, got {num_subgoals}")
+        if subgoal_timeout < 0:
+            raise ValueError(f"subgoal_timeout must be >= 0 (0 disables it), got {subgoal_timeout}")
+        self.policy, self.params, self.planner = policy, params, planner
+        self.norm = policy_depth_norm(depth_norm)
+        self.K = int(num_subgoals)
+        self.d_s, self.d_r = float(d_s), float(d_r)
+        self.subgoal_timeout = int(subgoal_timeout)
+        self.gripper_close_threshold = float(gripper_close_threshold)
+
+    # ------------------------------------------------------------------ pieces
+    def embed(self, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
+        """rgb uint8 [N,H,W,3], depth metres [N,H,W] -> embeddings [N,E] with query `which`."""
+        r, d = normalize_policy_frames(rgb, depth, self.norm)
+        return self.policy.embed(self.params, r, d, which)
+
+    def _check_obs(self, states) -> tuple[jax.Array, jax.Array]:
+        obs = states.obs
+        if "rgb" not in obs or "depth" not in obs:
+            raise ValueError("the controller needs RGB-D observations: build the env with EnvConfig(image_size=...)")
+        s = self.policy.image_size
+        if obs["rgb"].ndim != 4 or obs["rgb"].shape[1:] != (s, s, 3):
+            raise ValueError(f"observations must be batched rgb [B, {s}, {s}, 3] (the policy's image size), "
+                             f"got {tuple(obs['rgb'].shape)}")
+        return obs["rgb"], obs["depth"]
+
+    # ------------------------------------------------------------------ protocol
+    def init(self, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None) -> LoopState:
+        """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r: scalars or [B] arrays
+        (default: the controller's)."""
+        rgb, _ = self._check_obs(states)
+        b, s = rgb.shape[0], self.policy.image_size
+        e = jax.eval_shape(lambda: self.embed(rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
+        full = lambda v, default: jnp.broadcast_to(jnp.asarray(default if v is None else v, jnp.float32), (b,))
+        zi = jnp.zeros((b,), jnp.int32)
+        return LoopState(
+            task_id=jnp.broadcast_to(jnp.asarray(task_ids, jnp.int32), (b,)),
+            plan_rgb=jnp.zeros((b, self.K, s, s, 3), jnp.uint8),
+            plan_depth=jnp.zeros((b, self.K, s, s), jnp.float32),
+            plan_emb=jnp.zeros((b, self.K, e), jnp.float32),
+            index=zi, steps_on_subgoal=zi, replan=jnp.ones((b,), bool),
+            d_s=full(d_s, self.d_s), d_r=full(d_r, self.d_r),
+            distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
+            num_plans=zi, num_unreachable=zi, num_transitions=zi, rng=rng)
+
+    def _replan(self, ls: LoopState, states, need: jax.Array) -> LoopState:
+        rng, key = jax.random.split(ls.rng)
+        plan = self.planner.plan(ls.task_id, states, key)
+        b, k = plan["rgb"].shape[:2]
+        if k != self.K:
+            raise ValueError(f"the planner returned {k} sub-goals, the controller was built for {self.K}")
+        emb = self.embed(plan["rgb"].reshape((b * k,) + plan["rgb"].shape[2:]),
+                         plan["depth"].reshape((b * k,) + plan["depth"].shape[2:]), "goal").reshape(b, k, -1)
+        if k > 1:
+            consistency = jnp.max(cosine_distance(emb[:, :-1], emb[:, 1:]), axis=-1)
+        else:
+            consistency = jnp.zeros((b,), jnp.float32)
+        unreachable = consistency > ls.d_r
+        new = ls.replace(plan_rgb=plan["rgb"], plan_depth=plan["depth"], plan_emb=emb,
+                         index=jnp.zeros_like(ls.index), steps_on_subgoal=jnp.zeros_like(ls.index),
+                         replan=unreachable, plan_consistency=consistency, num_plans=ls.num_plans + 1,
+                         num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32))
+        out = _where(need, new.replace(rng=None), ls.replace(rng=None))  # rng is the batch's, not per episode
+        return out.replace(rng=rng)
+
+    def act(self, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
+        rgb, depth = self._check_obs(states)
+        need = ls.replan | (ls.index >= self.K)
+        if active is not None:
+            need &= jnp.asarray(active)
+        ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(l, states, need), lambda l: l, ls)
+
+        b = rgb.shape[0]
+        rows = jnp.arange(b)
+        e_cur = self.embed(rgb, depth, "cur")
+        idx = jnp.minimum(ls.index, self.K - 1)
+        d = cosine_distance(e_cur, ls.plan_emb[rows, idx])
+        advance = d < ls.d_s
+        if self.subgoal_timeout:
+            advance |= ls.steps_on_subgoal + 1 >= self.subgoal_timeout
+        index = ls.index + advance.astype(jnp.int32)
+        goal = jnp.minimum(index, self.K - 1)
+        r_now, d_now = normalize_policy_frames(rgb, depth, self.norm)
+        r_goal, d_goal = normalize_policy_frames(ls.plan_rgb[rows, goal], ls.plan_depth[rows, goal], self.norm)
+        action = self.policy.predict_action(self.params, {"rgb_cur": r_now, "depth_cur": d_now, "rgb_goal": r_goal,
+                                                          "depth_goal": d_goal}, self.gripper_close_threshold)
+        ls = ls.replace(index=index, steps_on_subgoal=jnp.where(advance, 0, ls.steps_on_subgoal + 1), distance=d,
+                        num_transitions=ls.num_transitions + advance.astype(jnp.int32))
+        return action, ls
+
+
+def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, **kwargs) -> FeedbackController:
+    """A FeedbackController around the IDM checkpoint at `path` (a training workdir, its
+    checkpoints/ folder, or an exported model folder); kwargs go to FeedbackController."""
+    import os
+
+    from clover_jax.training.checkpoint import load_model_from_checkpoint
+
+    d = os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) else path
+    policy, params, meta = load_model_from_checkpoint(d)
+    kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
+    return FeedbackController(policy, params, meta.get("dataset_stats") or {}, planner, num_subgoals, **kwargs)
+

@@ -1,0 +1,204 @@
+"""Closed-loop controller (Algorithm 1) as masked batch operations, and the oracle planner.
+
+Unit tests drive FeedbackController with a tiny random IDM and a fake planner on fake states
+(no physics); one integration test runs it with the oracle planner in a 16 px MJX env.
+"""
+from __future__ import annotations
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from clover_jax.configs.policy import get_config
+from clover_jax.control.closed_loop import FeedbackController
+from clover_jax.models.policy import build_policy
+
+S, K, B = 16, 4, 3
+NORM = {"depth_mean": 1.2, "depth_std": 0.3, "depth_far": 2.0}
+
+
+class FakePlanner:
+    """Plans are random frames; counts calls and which episodes asked (under jit: trace-time only)."""
+
+    def __init__(self, seed=0):
+        self.seed = seed
+
+    def plan(self, task_ids, states, rng):
+        b = task_ids.shape[0]
+        k1, k2 = jax.random.split(rng)
+        rgb = jax.random.randint(k1, (b, K, S, S, 3), 0, 256).astype(jnp.uint8)
+        depth = 0.8 + jax.random.uniform(k2, (b, K, S, S))
+        return {"rgb": rgb, "depth": depth}
+
+
+@struct.dataclass
+class FakeStates:
+    obs: dict
+
+
+def fake_states(seed, b=B):
+    r = np.random.default_rng(seed)
+    obs = {"rgb": jnp.asarray(r.integers(0, 256, (b, S, S, 3)), jnp.uint8),
+           "depth": jnp.asarray(0.8 + r.random((b, S, S)), jnp.float32)}
+    return FakeStates(obs=obs)
+
+
+@pytest.fixture(scope="module")
+def idm():
+    cfg = get_config("tiny")
+    policy = build_policy(cfg)
+    return policy, policy.init(jax.random.PRNGKey(0))
+
+
+def _controller(idm, **kw):
+    policy, params = idm
+    return FeedbackController(policy, params, NORM, FakePlanner(), K, **kw)
+
+
+def _run(ctrl, steps, d_s=None, d_r=None, b=B):
+    """`steps` controller steps on fixed fake observations; returns (actions [T,B,7], states list)."""
+    st = fake_states(1, b)
+    ls = ctrl.init(jnp.zeros((b,), jnp.int32), st, jax.random.PRNGKey(3), d_s=d_s, d_r=d_r)
+    act = jax.jit(ctrl.act)
+    acts, hist = [], []
+    for _ in range(steps):
+        a, ls = act(ls, st)
+        acts.append(np.asarray(a))
+        hist.append(jax.device_get(ls))
+    return np.stack(acts), hist
+
+
+def test_first_step_plans_and_actions_are_valid(idm):
+    acts, hist = _run(_controller(idm, d_s=-1.0, d_r=10.0), 3)
+    assert acts.shape == (3, B, 7) and np.all(np.isfinite(acts))
+    assert np.all(np.abs(acts[..., :6]) <= 1) and set(np.unique(acts[..., 6])) <= {-1.0, 1.0}
+    h = hist[-1]
+    np.testing.assert_array_equal(h.num_plans, 1)  # planned once, at the first step
+    np.testing.assert_array_equal(h.index, 0)  # D_S < 0: never advances
+    assert np.all(h.plan_rgb.any(axis=(1, 2, 3, 4)))  # a plan was stored
+    assert np.all((h.distance >= 0) & (h.distance <= 2))
+
+
+def test_reaching_every_subgoal_advances_then_replans_after_the_last(idm):
+    _, hist = _run(_controller(idm, d_s=3.0, d_r=10.0), 2 * K + 1)  # D < 3 always: advance every step
+    idx = np.stack([h.index for h in hist])[:, 0]
+    plans = np.stack([h.num_plans for h in hist])[:, 0]
+    # step 1 plans (index 0 -> 1), ..., step K passes the last sub-goal, step K+1 replans
+    np.testing.assert_array_equal(idx[:K + 1], [1, 2, 3, 4, 1])
+    np.testing.assert_array_equal(plans[:K + 1], [1, 1, 1, 1, 2])
+    assert hist[-1].num_transitions[0] == 2 * K + 1
+
+
+def test_unreachable_plans_replan_every_step(idm):
+    _, hist = _run(_controller(idm, d_s=-1.0, d_r=-1.0), 4)  # every plan fails D_R
+    np.testing.assert_array_equal(hist[-1].num_plans, 4)
+    np.testing.assert_array_equal(hist[-1].num_unreachable, 4)
+    assert np.all(hist[-1].plan_consistency > 0)
+
+
+def test_thresholds_are_per_episode(idm):
+    ctrl = _controller(idm)
+    d_s = jnp.asarray([-1.0, 3.0, -1.0])
+    d_r = jnp.asarray([10.0, 10.0, -1.0])
+    _, hist = _run(ctrl, 3, d_s=d_s, d_r=d_r)
+    h = hist[-1]
+    np.testing.assert_array_equal(h.index, [0, 3, 0])
+    np.testing.assert_array_equal(h.num_plans, [1, 1, 3])
+
+
+def test_subgoal_timeout_advances(idm):
+    _, hist = _run(_controller(idm, d_s=-1.0, d_r=10.0, subgoal_timeout=2), 4)
+    np.testing.assert_array_equal(np.stack([h.index for h in hist])[:, 0], [0, 1, 1, 2])
+
+
+def test_bad_inputs_are_clear_errors(idm):
+    policy, params = idm
+    with pytest.raises(ValueError, match="num_subgoals"):
+        FeedbackController(policy, params, NORM, FakePlanner(), 0)
+    with pytest.raises(ValueError, match="depth_mean"):
+        FeedbackController(policy, params, {}, FakePlanner(), K)
+    ctrl = _controller(idm)
+    bad = types.SimpleNamespace(obs={"rgb": jnp.zeros((2, 32, 32, 3), jnp.uint8), "depth": jnp.zeros((2, 32, 32))})
+    with pytest.raises(ValueError, match=r"rgb \[B, 16, 16, 3\]"):
+        ctrl.init(jnp.zeros((2,), jnp.int32), bad, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="RGB-D observations"):
+        ctrl.init(jnp.zeros((2,), jnp.int32), types.SimpleNamespace(obs={}), jax.random.PRNGKey(0))
+    cfg = get_config("tiny")
+    cfg.model.kind = "bc"
+    bc = build_policy(cfg)
+    with pytest.raises(ValueError, match="IDM"):
+        FeedbackController(bc, None, NORM, FakePlanner(), K)
+
+
+# ---------------------------------------------------------------------------------------------- with the env
+
+@pytest.fixture(scope="module")
+def env16():
+    from clover_jax.envs.env import EnvConfig, PlayTableEnv
+
+    return PlayTableEnv("A", EnvConfig(image_size=S))
+
+
+def test_oracle_planner_frames_are_the_experts_future(env16):
+    from clover_jax.control.oracle_planner import OraclePlanner
+    from clover_jax.envs import tasks
+    from clover_jax.envs.env import InitialCondition
+    from clover_jax.envs.experts import ScriptedExpert
+    from clover_jax.envs.rollout import record_subtask
+
+    planner = OraclePlanner(env16, num_frames=3, stride=2)
+    cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
+                                              block_location=[0, 0, 0]))
+    st = env16.reset(jax.random.PRNGKey(0), cond)
+    tid = jnp.int32(tasks.task_index("open_drawer"))
+    plan = jax.jit(planner.plan)(tid[None], jax.tree.map(lambda x: x[None], st))
+    _, (obs, _, _) = jax.jit(lambda s: record_subtask(env16, ScriptedExpert(env16), tid, s, budget=6))(st)
+    # record_subtask's obs[i] is the observation *before* step i; the plan's frame j is after step 2(j+1)
+    assert plan["rgb"].shape == (1, 3, S, S, 3) and plan["depth"].shape == (1, 3, S, S)
+    np.testing.assert_array_equal(np.asarray(plan["rgb"][0, :2]), np.asarray(obs["rgb"][jnp.array([2, 4])]))
+    np.testing.assert_allclose(np.asarray(plan["depth"][0, :2]), np.asarray(obs["depth"][jnp.array([2, 4])]), atol=1e-5)
+    assert not np.array_equal(np.asarray(plan["rgb"][0, 0]), np.asarray(st.obs["rgb"]))  # the future, not now
+    with pytest.raises(ValueError, match="camera"):
+        from clover_jax.envs.env import PlayTableEnv
+
+        OraclePlanner(types.SimpleNamespace(camera=None))
+    del PlayTableEnv
+
+
+def test_closed_loop_subtask_in_the_env(env16, idm):
+    """A whole batched subtask with the oracle planner: runs, stays finite, counts plans; an
+    inactive episode takes no step."""
+    from clover_jax.control.oracle_planner import OraclePlanner
+    from clover_jax.envs import tasks
+    from clover_jax.envs.env import InitialCondition
+    from clover_jax.envs.rollout import run_subtask_batched
+
+    policy, params = idm
+    planner = OraclePlanner(env16, num_frames=2, stride=2)
+    ctrl = FeedbackController(policy, params, NORM, planner, 2, d_s=3.0, d_r=10.0)
+    cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
+                                              block_location=[0, 0, 0]))
+    st = jax.vmap(env16.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2), cond)
+    tid = jnp.full((2,), tasks.task_index("open_drawer"), jnp.int32)
+    res = jax.jit(lambda s: run_subtask_batched(env16, ctrl, tid, s, budget=5, active=jnp.array([True, False])))(st)
+    np.testing.assert_array_equal(np.asarray(res.steps), [5, 0])
+    assert not bool(res.success[1])
+    cs = jax.device_get(res.controller)
+    # advance every step with K = 2: plans at steps 1, 3, 5
+    assert int(cs.num_plans[0]) == 3 and int(cs.num_plans[1]) == 0
+    assert np.all(np.isfinite(np.asarray(res.final.obs["depth"])))
+    assert int(res.final.metrics["nonfinite_actions"][0]) == 0
+
+
+def test_inactive_episodes_never_plan(idm):
+    ctrl = _controller(idm, d_s=-1.0, d_r=-1.0)
+    st = fake_states(2)
+    ls = ctrl.init(jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(0))
+    act = jax.jit(ctrl.act)
+    for _ in range(3):
+        _, ls = act(ls, st, jnp.array([True, False, True]))
+    np.testing.assert_array_equal(np.asarray(ls.num_plans), [3, 0, 3])
