@@ -123,9 +123,12 @@ def record_subtask(env: PlayTableEnv, controller: Controller, task_id, state: St
 
 
 def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chains_lib.Chain], rng: jax.Array,
-                    budget: int = 360, batch_size: int = 64, progress: bool = True) -> dict:
+                    budget: int = 360, batch_size: int = 64, progress: bool = True, on_subtask=None) -> dict:
     """CALVIN's protocol over `chains`, batched. Returns dict(num_successes int[N], sr [5],
-    avg_len, steps int[N, 5] (0 for subtasks never reached))."""
+    avg_len, steps int[N, 5] (0 for subtasks never reached)).
+
+    on_subtask(result, alive): called after every batched subtask with its SubtaskResult (padded
+    batch) and alive bool [batch] (which rows ran it), e.g. to collect controller statistics."""
     from tqdm import tqdm
 
     reset = jax.jit(jax.vmap(env.reset))
@@ -152,6 +155,8 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
         for k in range(length):
             res = sub(jnp.asarray(task_ids[pad, k]), st, jnp.asarray(alive), jax.random.fold_in(rng, lo * length + k))
             ok = np.asarray(res.success)
+            if on_subtask is not None:
+                on_subtask(res, alive.copy())
             steps[idx, k] = np.where(alive[: len(idx)], np.asarray(res.steps)[: len(idx)], 0)
             alive = alive & ok
             successes[idx] += alive[: len(idx)]
