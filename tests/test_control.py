@@ -28,11 +28,14 @@ class FakePlanner:
         self.seed = seed
 
     def plan(self, task_ids, states, rng):
-        b = task_ids.shape[0]
-        k1, k2 = jax.random.split(rng)
-        rgb = jax.random.randint(k1, (b, K, S, S, 3), 0, 256).astype(jnp.uint8)
-        depth = 0.8 + jax.random.uniform(k2, (b, K, S, S))
-        return {"rgb": rgb, "depth": depth}
+        assert rng.shape == (task_ids.shape[0], 2)  # one key per episode
+
+        def one(key):
+            k1, k2 = jax.random.split(key)
+            rgb = jax.random.randint(k1, (K, S, S, 3), 0, 256).astype(jnp.uint8)
+            return {"rgb": rgb, "depth": 0.8 + jax.random.uniform(k2, (K, S, S))}
+
+        return jax.vmap(one)(rng)
 
 
 @struct.dataclass
@@ -182,16 +185,19 @@ def test_closed_loop_subtask_in_the_env(env16, idm):
     ctrl = FeedbackController(policy, params, NORM, planner, 2, d_s=3.0, d_r=10.0)
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
-    st = jax.vmap(env16.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2), cond)
-    tid = jnp.full((2,), tasks.task_index("open_drawer"), jnp.int32)
-    res = jax.jit(lambda s: run_subtask_batched(env16, ctrl, tid, s, budget=5, active=jnp.array([True, False])))(st)
-    np.testing.assert_array_equal(np.asarray(res.steps), [5, 0])
+    # B = 3: not 2, the size of a PRNG key, so a batch-level leaf in the loop state cannot pass unnoticed
+    st = jax.vmap(env16.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), cond)
+    tid = jnp.full((3,), tasks.task_index("open_drawer"), jnp.int32)
+    active = jnp.array([True, False, True])
+    res = jax.jit(lambda s: run_subtask_batched(env16, ctrl, tid, s, budget=5, active=active))(st)
+    np.testing.assert_array_equal(np.asarray(res.steps), [5, 0, 5])
     assert not bool(res.success[1])
     cs = jax.device_get(res.controller)
     # advance every step with K = 2: plans at steps 1, 3, 5
-    assert int(cs.num_plans[0]) == 3 and int(cs.num_plans[1]) == 0
+    np.testing.assert_array_equal(cs.num_plans, [3, 0, 3])
+    np.testing.assert_array_equal(np.asarray(res.final.obs["rgb"][1]), np.asarray(st.obs["rgb"][1]))  # never moved
     assert np.all(np.isfinite(np.asarray(res.final.obs["depth"])))
-    assert int(res.final.metrics["nonfinite_actions"][0]) == 0
+    np.testing.assert_array_equal(np.asarray(res.final.metrics["nonfinite_actions"]), 0)
 
 
 def test_inactive_episodes_never_plan(idm):

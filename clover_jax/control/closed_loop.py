@@ -39,7 +39,8 @@ class LoopState:
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
     thresholds; distance float32: D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
-    (plans rejected by D_R), num_transitions. rng: the planner's key (one, shared by the batch).
+    (plans rejected by D_R), num_transitions; rng [B, 2]: each episode's planner key (an episode's
+    plans do not depend on its batch-mates).
     """
 
     task_id: jax.Array
@@ -126,11 +127,11 @@ class FeedbackController:
             index=zi, steps_on_subgoal=zi, replan=jnp.ones((b,), bool),
             d_s=full(d_s, self.d_s), d_r=full(d_r, self.d_r),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
-            num_plans=zi, num_unreachable=zi, num_transitions=zi, rng=rng)
+            num_plans=zi, num_unreachable=zi, num_transitions=zi, rng=jax.random.split(rng, b))
 
     def _replan(self, ls: LoopState, states, need: jax.Array) -> LoopState:
-        rng, key = jax.random.split(ls.rng)
-        plan = self.planner.plan(ls.task_id, states, key)
+        keys = jax.vmap(jax.random.split)(ls.rng)  # [B, 2, 2]
+        plan = self.planner.plan(ls.task_id, states, keys[:, 1])
         b, k = plan["rgb"].shape[:2]
         if k != self.K:
             raise ValueError(f"the planner returned {k} sub-goals, the controller was built for {self.K}")
@@ -144,9 +145,8 @@ class FeedbackController:
         new = ls.replace(plan_rgb=plan["rgb"], plan_depth=plan["depth"], plan_emb=emb,
                          index=jnp.zeros_like(ls.index), steps_on_subgoal=jnp.zeros_like(ls.index),
                          replan=unreachable, plan_consistency=consistency, num_plans=ls.num_plans + 1,
-                         num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32))
-        out = _where(need, new.replace(rng=None), ls.replace(rng=None))  # rng is the batch's, not per episode
-        return out.replace(rng=rng)
+                         num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32), rng=keys[:, 0])
+        return _where(need, new, ls)
 
     def act(self, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
         rgb, depth = self._check_obs(states)

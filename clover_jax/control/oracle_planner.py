@@ -3,8 +3,8 @@
 The planner interface the closed-loop controller uses (the video-diffusion planner implements the
 same one):
 
-    plan(task_ids int32 [B], states State [B], rng) -> {"rgb": uint8 [B, K, H, W, 3],
-                                                         "depth": float32 [B, K, H, W]}
+    plan(task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
+        -> {"rgb": uint8 [B, K, H, W, 3], "depth": float32 [B, K, H, W] (metres)}
 
 `OraclePlanner` rolls a copy of each episode's env state forward with the task's scripted expert
 for K * stride control steps and keeps the frames at steps stride, 2 stride, ..., K stride (the
