@@ -41,6 +41,7 @@ def main(argv=None):
     from clover_jax.control.closed_loop import controller_from_checkpoint
     from clover_jax.control.oracle_planner import OraclePlanner
     from clover_jax.envs import chains as chains_lib
+    from clover_jax.envs import tasks
     from clover_jax.envs.env import EnvConfig, PlayTableEnv
     from clover_jax.envs.rollout import evaluate_chains
     from clover_jax.training.checkpoint import read_meta
@@ -56,13 +57,21 @@ def main(argv=None):
     t0 = time.time()
     res = evaluate_chains(env, ctrl, chains, jax.random.PRNGKey(a.seed), budget=a.budget, batch_size=a.batch,
                           progress=not a.no_progress, on_subtask=lambda r, alive: stats.append(
-                              (np.asarray(alive), jax.device_get(r.controller), np.asarray(r.steps))))
+                              (np.asarray(alive), jax.device_get(r.controller), np.asarray(r.steps),
+                               np.asarray(r.success))))
     wall = time.time() - t0
     # controller figures over the subtasks that ran (alive before the subtask)
-    plans = np.concatenate([c.num_plans[m] for m, c, _ in stats])
-    unreach = np.concatenate([c.num_unreachable[m] for m, c, _ in stats])
-    trans = np.concatenate([c.num_transitions[m] for m, c, _ in stats])
-    steps = np.concatenate([s[m] for m, _, s in stats])
+    plans = np.concatenate([c.num_plans[m] for m, c, _, _ in stats])
+    unreach = np.concatenate([c.num_unreachable[m] for m, c, _, _ in stats])
+    trans = np.concatenate([c.num_transitions[m] for m, c, _, _ in stats])
+    steps = np.concatenate([s[m] for m, _, s, _ in stats])
+    ok = np.concatenate([o[m] for m, _, _, o in stats])
+    tids = np.concatenate([c.task_id[m] for m, c, _, _ in stats])
+    by_task = {}
+    for t, o in zip(tids, ok):
+        name = tasks.TASK_NAMES[int(t)]
+        n, k = by_task.get(name, (0, 0))
+        by_task[name] = (n + 1, k + int(o))
     report = {
         "checkpoint": os.path.abspath(ckpt), "scene": a.scene, "num_chains": a.chains, "seed": a.seed,
         "budget": a.budget, "d_s": a.d_s, "d_r": a.d_r, "subgoal_timeout": a.timeout,
@@ -71,6 +80,7 @@ def main(argv=None):
         "subtasks_run": int(len(plans)), "plans_per_subtask": float(plans.mean()),
         "unreachable_plan_share": float(unreach.sum() / max(plans.sum(), 1)),
         "transitions_per_subtask": float(trans.mean()), "steps_per_subtask": float(steps.mean()),
+        "success_by_task": {n: {"attempts": v[0], "successes": v[1]} for n, v in sorted(by_task.items())},
         "wall_s": round(wall, 1),
     }
     text = json.dumps(report, indent=1)

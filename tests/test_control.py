@@ -62,11 +62,19 @@ def _controller(idm, **kw):
     return FeedbackController(policy, params, NORM, FakePlanner(), K, **kw)
 
 
+@pytest.fixture(scope="module")
+def ctrl(idm):
+    """One controller (one compiled act) for the tests that only vary D_S / D_R (loop-state arrays)."""
+    c = _controller(idm)
+    c.jit_act = jax.jit(c.act)
+    return c
+
+
 def _run(ctrl, steps, d_s=None, d_r=None, b=B):
     """`steps` controller steps on fixed fake observations; returns (actions [T,B,7], states list)."""
     st = fake_states(1, b)
     ls = ctrl.init(jnp.zeros((b,), jnp.int32), st, jax.random.PRNGKey(3), d_s=d_s, d_r=d_r)
-    act = jax.jit(ctrl.act)
+    act = getattr(ctrl, "jit_act", None) or jax.jit(ctrl.act)
     acts, hist = [], []
     for _ in range(steps):
         a, ls = act(ls, st)
@@ -75,8 +83,8 @@ def _run(ctrl, steps, d_s=None, d_r=None, b=B):
     return np.stack(acts), hist
 
 
-def test_first_step_plans_and_actions_are_valid(idm):
-    acts, hist = _run(_controller(idm, d_s=-1.0, d_r=10.0), 3)
+def test_first_step_plans_and_actions_are_valid(ctrl):
+    acts, hist = _run(ctrl, 3, d_s=-1.0, d_r=10.0)
     assert acts.shape == (3, B, 7) and np.all(np.isfinite(acts))
     assert np.all(np.abs(acts[..., :6]) <= 1) and set(np.unique(acts[..., 6])) <= {-1.0, 1.0}
     h = hist[-1]
@@ -86,8 +94,8 @@ def test_first_step_plans_and_actions_are_valid(idm):
     assert np.all((h.distance >= 0) & (h.distance <= 2))
 
 
-def test_reaching_every_subgoal_advances_then_replans_after_the_last(idm):
-    _, hist = _run(_controller(idm, d_s=3.0, d_r=10.0), 2 * K + 1)  # D < 3 always: advance every step
+def test_reaching_every_subgoal_advances_then_replans_after_the_last(ctrl):
+    _, hist = _run(ctrl, 2 * K + 1, d_s=3.0, d_r=10.0)  # D < 3 always: advance every step
     idx = np.stack([h.index for h in hist])[:, 0]
     plans = np.stack([h.num_plans for h in hist])[:, 0]
     # step 1 plans (index 0 -> 1), ..., step K passes the last sub-goal, step K+1 replans
@@ -96,15 +104,14 @@ def test_reaching_every_subgoal_advances_then_replans_after_the_last(idm):
     assert hist[-1].num_transitions[0] == 2 * K + 1
 
 
-def test_unreachable_plans_replan_every_step(idm):
-    _, hist = _run(_controller(idm, d_s=-1.0, d_r=-1.0), 4)  # every plan fails D_R
+def test_unreachable_plans_replan_every_step(ctrl):
+    _, hist = _run(ctrl, 4, d_s=-1.0, d_r=-1.0)  # every plan fails D_R
     np.testing.assert_array_equal(hist[-1].num_plans, 4)
     np.testing.assert_array_equal(hist[-1].num_unreachable, 4)
     assert np.all(hist[-1].plan_consistency > 0)
 
 
-def test_thresholds_are_per_episode(idm):
-    ctrl = _controller(idm)
+def test_thresholds_are_per_episode(ctrl):
     d_s = jnp.asarray([-1.0, 3.0, -1.0])
     d_r = jnp.asarray([10.0, 10.0, -1.0])
     _, hist = _run(ctrl, 3, d_s=d_s, d_r=d_r)
@@ -146,6 +153,7 @@ def env16():
     return PlayTableEnv("A", EnvConfig(image_size=S))
 
 
+@pytest.mark.slow
 def test_oracle_planner_frames_are_the_experts_future(env16):
     from clover_jax.control.oracle_planner import OraclePlanner
     from clover_jax.envs import tasks
@@ -200,11 +208,10 @@ def test_closed_loop_subtask_in_the_env(env16, idm):
     np.testing.assert_array_equal(np.asarray(res.final.metrics["nonfinite_actions"]), 0)
 
 
-def test_inactive_episodes_never_plan(idm):
-    ctrl = _controller(idm, d_s=-1.0, d_r=-1.0)
+def test_inactive_episodes_never_plan(ctrl):
     st = fake_states(2)
-    ls = ctrl.init(jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(0))
-    act = jax.jit(ctrl.act)
+    ls = ctrl.init(jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(0), d_s=-1.0, d_r=-1.0)
+    act = ctrl.jit_act
     for _ in range(3):
         _, ls = act(ls, st, jnp.array([True, False, True]))
     np.testing.assert_array_equal(np.asarray(ls.num_plans), [3, 0, 3])
