@@ -24,10 +24,12 @@ bench:
 data:
 	$(PY) -m data_pipelines.generate --preset $(or $(PRESET),cpu) --out $(DATA_DIR)
 
-# the main job at a small default: expert-driven CALVIN chains on scene D and a rendered rollout
+# the main job at a small default: expert-driven CALVIN chains on scene D, a rendered rollout, and the
+# committed trained IDM policy in closed loop (Algorithm 1) with oracle sub-goals on 8 chains of scene D
 demo:
 	$(PY) -m benchmarks.expert_success --scenes "" --chains 32 --chain-scene D
 	$(PY) -m experiments.render_rollout --scenes D --steps 90 --out outputs/demo
+	$(PY) -m experiments.closed_loop_oracle --ckpt checkpoints/policy_idm_cpu --chains 8 --batch 8 --timeout 10 --out outputs/demo/closed_loop_oracle.json
 
 .PHONY: train train-policy train-policy-bc eval-policy
 DATA_DIR = $(or $(DATA),data/clover_rlds/1.0.0)
