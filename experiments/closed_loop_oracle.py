@@ -12,13 +12,14 @@ plans rejected by D_R) as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import jax
 import numpy as np
+
+from experiments.reporting import emit_report
 
 
 def main(argv=None):
@@ -83,12 +84,7 @@ def main(argv=None):
         "success_by_task": {n: {"attempts": v[0], "successes": v[1]} for n, v in sorted(by_task.items())},
         "wall_s": round(wall, 1),
     }
-    text = json.dumps(report, indent=1)
-    if a.out:
-        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        with open(a.out, "w") as f:
-            f.write(text + "\n")
-    print(text)
+    emit_report(report, a.out)
     print(f"{a.chains} chains on scene {a.scene} in {wall:.0f} s", file=sys.stderr)
 
 

@@ -20,7 +20,6 @@ Figures (JSON on stdout and in --out):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -29,6 +28,7 @@ import numpy as np
 
 from clover_jax.data.loaders import FrameTable, normalize_policy_frames
 from experiments.embedding_distance import depth_normalisation, resolve_checkpoint_dir
+from experiments.reporting import emit_report
 
 DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -156,12 +156,7 @@ def main(argv=None):
     a = parse_args(sys.argv[1:] if argv is None else argv)
     rep = evaluate(a.ckpt, a.data, split=a.split, scene=a.scene or None, batch_size=a.batch_size,
                    use_ema=not a.raw_params, progress=not a.no_progress, max_pairs=a.max_pairs)
-    text = json.dumps(rep, indent=1)
-    if a.out:
-        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        with open(a.out, "w") as f:
-            f.write(text + "\n")
-    print(text)
+    emit_report(rep, a.out)
 
 
 if __name__ == "__main__":

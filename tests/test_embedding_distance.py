@@ -239,3 +239,14 @@ def test_eval_policy_report_matches_a_direct_computation(dataset, checkpoints, k
     assert 0 <= rep["gripper_acc"] <= 1 and set(rep["per_k"]) == {"1", "2", "3", "4", "5"}
     assert sum(v["n"] for v in rep["per_k"].values()) == len(t)
     assert rep["baselines"]["zero_action_mse"] == pytest.approx(float(np.mean(table.action[t, :6] ** 2)), rel=1e-5)
+
+
+def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsys):
+    from experiments import eval_policy
+
+    out = str(tmp_path / "r" / "idm.json")
+    eval_policy.main(["--ckpt", checkpoints["idm"], "--data", dataset, "--batch_size", "16", "--out", out,
+                      "--no_progress"])
+    with open(out) as f:
+        rep = json.load(f)
+    assert json.loads(capsys.readouterr().out) == rep and rep["kind"] == "idm" and rep["num_pairs"] > 0
