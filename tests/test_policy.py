@@ -72,6 +72,13 @@ def test_embed_matches_forward_and_self_distance_is_zero(idm):
     assert not np.allclose(e_cur, e_cg)  # the two queries are separate parameters
     with pytest.raises(ValueError, match="which must be one of"):
         policy.embed(params, batch["rgb_cur"], batch["depth_cur"], "next")
+    # the controller's path: heads on the embeddings == the full forward pass
+    a_full = policy.predict_action(params, batch, 0.4)
+    a_emb = policy.predict_action_from_embeddings(params, e_cur, e_goal, 0.4)
+    np.testing.assert_allclose(a_emb[:, :6], a_full[:, :6], atol=1e-5)
+    logit = np.asarray(out["gripper_logit"])
+    clear = np.abs(1 - 1 / (1 + np.exp(-logit)) - 0.4) > 1e-4  # away from the threshold the sign must agree
+    np.testing.assert_array_equal(np.asarray(a_emb[clear, 6]), np.asarray(a_full[clear, 6]))
 
 
 def test_cosine_distance_values():

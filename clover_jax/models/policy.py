@@ -188,6 +188,11 @@ class FeedbackPolicy(BackboneFields):
         action, gripper = self.heads(e_goal - e_cur)
         return {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal}
 
+    def from_embeddings(self, e_cur, e_goal):
+        """The heads alone on precomputed embeddings [B,E] (cur query, goal query)."""
+        action, gripper = self.heads(e_goal - e_cur)
+        return {"action": action, "gripper_logit": gripper}
+
 
 class BCPolicy(BackboneFields):
     """Behaviour-cloning baseline pi(a | O_cur, instruction) on the same backbone (no goal frame).
@@ -260,10 +265,24 @@ class Policy:
 
         The gripper closes when 1 - sigmoid(gripper_logit) > gripper_close_threshold.
         """
-        out = self.apply(params, batch)
-        p_close = 1.0 - jax.nn.sigmoid(out["gripper_logit"])
-        grip = jnp.where(p_close > gripper_close_threshold, -1.0, 1.0)
-        return jnp.concatenate([out["action"], grip[:, None]], axis=-1)
+        return _to_action(self.apply(params, batch), gripper_close_threshold)
+
+    def predict_action_from_embeddings(self, params, e_cur: jax.Array, e_goal: jax.Array,
+                                       gripper_close_threshold: float = 0.4) -> jax.Array:
+        """predict_action of the IDM from embeddings already computed with `embed` (e_cur with the
+        "cur" query, e_goal with the "goal" query, [B,E]): the controller embeds every frame once."""
+        if self.kind != "idm":
+            raise ValueError(f"predict_action_from_embeddings needs the IDM, this policy is {self.kind!r}")
+        out = self.module.apply(params, e_cur, e_goal, method="from_embeddings")
+        return _to_action(out, gripper_close_threshold)
+
+
+def _to_action(out: dict, gripper_close_threshold: float) -> jax.Array:
+    """Heads' outputs -> 7-D action: 6-D relative action, gripper -1 (close) when
+    1 - sigmoid(gripper_logit) > threshold, else +1."""
+    p_close = 1.0 - jax.nn.sigmoid(out["gripper_logit"])
+    grip = jnp.where(p_close > gripper_close_threshold, -1.0, 1.0)
+    return jnp.concatenate([out["action"], grip[:, None]], axis=-1)
 
 
 def build_policy(config) -> Policy:
