@@ -180,32 +180,46 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
     del PlayTableEnv
 
 
-def test_closed_loop_subtask_in_the_env(env16, idm):
-    """A whole batched subtask with the oracle planner: runs, stays finite, counts plans; an
-    inactive episode takes no step."""
-    from clover_jax.control.oracle_planner import OraclePlanner
+def _batched_subtask(env16, ctrl, budget=5):
     from clover_jax.envs import tasks
     from clover_jax.envs.env import InitialCondition
     from clover_jax.envs.rollout import run_subtask_batched
 
-    policy, params = idm
-    planner = OraclePlanner(env16, num_frames=2, stride=2)
-    ctrl = FeedbackController(policy, params, NORM, planner, 2, d_s=3.0, d_r=10.0)
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
     # B = 3: not 2, the size of a PRNG key, so a batch-level leaf in the loop state cannot pass unnoticed
     st = jax.vmap(env16.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), cond)
     tid = jnp.full((3,), tasks.task_index("open_drawer"), jnp.int32)
     active = jnp.array([True, False, True])
-    res = jax.jit(lambda s: run_subtask_batched(env16, ctrl, tid, s, budget=5, active=active))(st)
-    np.testing.assert_array_equal(np.asarray(res.steps), [5, 0, 5])
+    res = jax.jit(lambda s: run_subtask_batched(env16, ctrl, tid, s, budget=budget, active=active))(st)
+    np.testing.assert_array_equal(np.asarray(res.steps), [budget, 0, budget])
     assert not bool(res.success[1])
-    cs = jax.device_get(res.controller)
-    # advance every step with K = 2: plans at steps 1, 3, 5
-    np.testing.assert_array_equal(cs.num_plans, [3, 0, 3])
     np.testing.assert_array_equal(np.asarray(res.final.obs["rgb"][1]), np.asarray(st.obs["rgb"][1]))  # never moved
     assert np.all(np.isfinite(np.asarray(res.final.obs["depth"])))
     np.testing.assert_array_equal(np.asarray(res.final.metrics["nonfinite_actions"]), 0)
+    return jax.device_get(res.controller)
+
+
+def test_closed_loop_subtask_in_the_env(env16, idm):
+    """A whole batched subtask in the 16 px env (fake planner: the expert's compile is the slow
+    test below): runs, stays finite, counts plans; an inactive episode takes no step."""
+    policy, params = idm
+    ctrl = FeedbackController(policy, params, NORM, FakePlanner(), K, d_s=3.0, d_r=10.0)
+    cs = _batched_subtask(env16, ctrl, budget=5)
+    # advance every step with K = 4: plans at steps 1 and 5
+    np.testing.assert_array_equal(cs.num_plans, [2, 0, 2])
+    np.testing.assert_array_equal(cs.num_transitions, [5, 0, 5])
+
+
+@pytest.mark.slow
+def test_closed_loop_subtask_with_the_oracle_planner(env16, idm):
+    from clover_jax.control.oracle_planner import OraclePlanner
+
+    policy, params = idm
+    ctrl = FeedbackController(policy, params, NORM, OraclePlanner(env16, num_frames=2, stride=2), 2,
+                              d_s=3.0, d_r=10.0)
+    cs = _batched_subtask(env16, ctrl, budget=5)
+    np.testing.assert_array_equal(cs.num_plans, [3, 0, 3])  # K = 2: plans at steps 1, 3, 5
 
 
 def test_inactive_episodes_never_plan(ctrl):
