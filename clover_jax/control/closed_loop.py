@@ -165,9 +165,14 @@ class FeedbackController:
             advance |= ls.steps_on_subgoal + 1 >= self.subgoal_timeout
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
-        # the plan's goal-query embeddings are the policy's e_goal: no frame is encoded twice
-        action = self.policy.predict_action_from_embeddings(self.params, e_cur, ls.plan_emb[rows, goal],
-                                                            self.gripper_close_threshold)
+        # The full forward pass re-encodes both frames. Acting from the embeddings already at hand
+        # (Policy.predict_action_from_embeddings, equal to 1e-5 on a batch) would halve the encoder
+        # passes, but one 16-chain run with it scored avg. length 0.125 against 0.75 (32 chains)
+        # with this path; unexplained yet (chaotic divergence or a bug), so the measured path stays.
+        r_now, d_now = normalize_policy_frames(rgb, depth, self.norm)
+        r_goal, d_goal = normalize_policy_frames(ls.plan_rgb[rows, goal], ls.plan_depth[rows, goal], self.norm)
+        action = self.policy.predict_action(self.params, {"rgb_cur": r_now, "depth_cur": d_now, "rgb_goal": r_goal,
+                                                          "depth_goal": d_goal}, self.gripper_close_threshold)
         ls = ls.replace(index=index, steps_on_subgoal=jnp.where(advance, 0, ls.steps_on_subgoal + 1), distance=d,
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32))
         return action, ls
