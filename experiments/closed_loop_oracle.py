@@ -45,9 +45,9 @@ def main(argv=None):
     from clover_jax.envs import tasks
     from clover_jax.envs.env import EnvConfig, PlayTableEnv
     from clover_jax.envs.rollout import evaluate_chains
-    from clover_jax.training.checkpoint import read_meta
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
-    ckpt = os.path.join(a.ckpt, "checkpoints") if os.path.isdir(os.path.join(a.ckpt, "checkpoints")) else a.ckpt
+    ckpt = resolve_checkpoint_dir(a.ckpt, "--ckpt")
     size = int(read_meta(ckpt)["config"]["model"]["image_size"])
     env = PlayTableEnv(a.scene, EnvConfig(image_size=size))
     planner = OraclePlanner(env, num_frames=a.num_subgoals, stride=a.stride)

@@ -50,7 +50,7 @@ import numpy as np
 
 from clover_jax.data.loaders import FrameTable, _norm_stats, normalize_policy_frames, policy_depth_norm
 from clover_jax.data.rlds_format import DatasetFormatError, open_split
-from clover_jax.training.checkpoint import CheckpointMismatchError, load_model_from_checkpoint
+from clover_jax.training.checkpoint import CheckpointMismatchError, load_model_from_checkpoint, resolve_checkpoint_dir
 
 DEFAULT_OFFSETS = (5, 10, 15, 20)
 RHO_THRESHOLD = 0.8
@@ -180,15 +180,6 @@ def sample_curves(table: FrameTable, *, scene: str | None, offsets, num_segments
 
 # ----------------------------------------------------------------------------------------------
 # models
-
-def resolve_checkpoint_dir(path: str, flag: str) -> str:
-    """A training workdir (with checkpoints/) or the checkpoints folder itself -> the folder."""
-    if not path or not os.path.isdir(path):
-        raise FileNotFoundError(f"{flag}: no checkpoint directory at {os.path.abspath(path or '.')} (pass a "
-                                "training workdir, e.g. runs/policy, or its checkpoints/ folder)")
-    sub = os.path.join(path, "checkpoints")
-    return sub if os.path.isdir(sub) else path
-
 
 def load_policy(path: str, kind: str, flag: str, use_ema: bool = True):
     """(policy, params, meta, checkpoint dir) of a checkpoint that must hold a `kind` policy."""

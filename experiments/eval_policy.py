@@ -27,7 +27,8 @@ import time
 import numpy as np
 
 from clover_jax.data.loaders import FrameTable, normalize_policy_frames
-from experiments.embedding_distance import depth_normalisation, resolve_checkpoint_dir
+from clover_jax.training.checkpoint import resolve_checkpoint_dir
+from experiments.embedding_distance import depth_normalisation
 from experiments.reporting import emit_report
 
 DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")

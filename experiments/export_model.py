@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from clover_jax.training.checkpoint import export_model
+from clover_jax.training.checkpoint import export_model, resolve_checkpoint_dir
 
 
 def main(argv=None):
@@ -20,7 +20,7 @@ def main(argv=None):
     p.add_argument("--dst", required=True, help="new, empty folder to write")
     p.add_argument("--step", type=int, default=None, help="step to export (default: the latest)")
     a = p.parse_args(argv)
-    src = os.path.join(a.src, "checkpoints") if os.path.isdir(os.path.join(a.src, "checkpoints")) else a.src
+    src = resolve_checkpoint_dir(a.src, "--src")
     step = export_model(src, a.dst, a.step)
     size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(a.dst) for f in fs)
     print(f"exported step {step} of {os.path.abspath(src)} to {os.path.abspath(a.dst)} ({size / 1e6:.1f} MB)")

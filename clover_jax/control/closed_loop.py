@@ -181,11 +181,9 @@ class FeedbackController:
 def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, **kwargs) -> FeedbackController:
     """A FeedbackController around the IDM checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to FeedbackController."""
-    import os
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
-    from clover_jax.training.checkpoint import load_model_from_checkpoint
-
-    d = os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) else path
+    d = resolve_checkpoint_dir(path, "checkpoint")
     policy, params, meta = load_model_from_checkpoint(d)
     kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
     return FeedbackController(policy, params, meta.get("dataset_stats") or {}, planner, num_subgoals, **kwargs)

@@ -79,6 +79,15 @@ def _require_dir(directory: str) -> None:
         raise FileNotFoundError(f"no checkpoint directory at {os.path.abspath(directory)}")
 
 
+def resolve_checkpoint_dir(path: str, flag: str) -> str:
+    """A training workdir (with checkpoints/) or the checkpoints folder itself -> the folder."""
+    if not path or not os.path.isdir(path):
+        raise FileNotFoundError(f"{flag}: no checkpoint directory at {os.path.abspath(path or '.')} (pass a "
+                                "training workdir, e.g. runs/policy, or its checkpoints/ folder)")
+    sub = os.path.join(path, "checkpoints")
+    return sub if os.path.isdir(sub) else path
+
+
 def read_meta(directory: str, step: int | None = None) -> dict:
     """The JSON metadata of the checkpoint at `step` (latest when None)."""
     _require_dir(directory)
