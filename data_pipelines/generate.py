@@ -76,7 +76,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
 def episode_plan(config, scene_index: int, split: str, n: int) -> list[dict]:
     """Deterministic per-episode specs (chain prefix, noise, instructions, seed) for one scene."""
     seed = config.seed * 1000 + scene_index * 10 + (0 if split == "train" else 5)
-    chains = chains_lib.generate_chains(n, seed=seed)
+    # the stratified sampler the existing datasets were generated with (not the evaluation set)
+    chains = chains_lib.sample_stratified_chains(n, seed=seed)
     rng = np.random.default_rng(seed)
     specs = []
     for i, ch in enumerate(chains):

@@ -1,5 +1,6 @@
 """Chain protocol: start states, rules, deterministic generation, numeric states, metrics."""
 import collections
+import hashlib
 import itertools
 
 import numpy as np
@@ -103,6 +104,88 @@ def test_generation_is_deterministic_and_seeded(chains_1000):
     assert other != chains_1000
     assert sum(a == b for a, b in zip(other, chains_1000)) < 50
     assert C.generate_chains(7, seed=3) == C.generate_chains(7, seed=3)
+    assert C.generate_chains(16, seed=2) != C.generate_chains(16, seed=3)
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_generation_is_prefix_stable(seed, chains_1000):
+    full = chains_1000 if seed == 0 else C.generate_chains(1000, seed=seed)
+    c16, c32 = C.generate_chains(16, seed=seed), C.generate_chains(32, seed=seed)
+    assert c16 == c32[:16] == full[:16]
+    assert C.generate_chains(1, seed=seed) == full[:1]
+    assert C.generate_chains(500, seed=seed) == full[:500]
+    # chain i does not depend on the other options' defaults being passed explicitly
+    assert C.generate_chains(16, seed, C.DEFAULT_CHAIN_LEN, True) == c16
+
+
+def test_every_prefix_is_balanced(chains_1000):
+    states = C.admissible_initial_states()
+    s = len(states)
+    assert s == 192 and set(states) == set(C.initial_states())
+    counts = collections.Counter()
+    for m, ch in enumerate(chains_1000, start=1):
+        counts[ch.initial_state] += 1
+        if m >= s:  # every prefix of length >= S covers every admissible state ...
+            assert len(counts) == s
+        # ... and any two states' counts differ by at most 1 in any prefix (exactly k each
+        # after the first k*S chains)
+        lo = min(counts.get(st, 0) for st in states)
+        assert max(counts.values()) - lo <= 1
+        if m % s == 0:
+            assert set(counts.values()) == {m // s}
+
+
+def test_generated_chains_are_valid():
+    for seed in (0, 5):
+        assert all(C.is_valid_chain(ch) for ch in C.generate_chains(200, seed=seed))
+    short = C.generate_chains(50, seed=1, chain_len=3)
+    assert all(len(ch.tasks) == 3 and C.is_valid_chain(ch) for ch in short)
+
+
+def test_generation_errors():
+    with pytest.raises(ValueError, match="1000"):
+        C.generate_chains(1001, seed=0)
+    with pytest.raises(ValueError, match="DEFAULT_NUM_CHAINS=1000"):
+        C.generate_chains(10**9, seed=-1)  # the limit is checked first
+    for bad in (0, -3, 2.5, 16.0, True, None, "16"):
+        with pytest.raises(ValueError, match="num_chains"):
+            C.generate_chains(bad, seed=0)
+    for bad in (-1, 1.5, 2.0, None, "0", True, np.array([1, 2])):
+        with pytest.raises(ValueError, match="seed"):
+            C.generate_chains(4, seed=bad)
+    for bad in (0, 12, 2.5):
+        with pytest.raises(ValueError, match="chain_len"):
+            C.generate_chains(4, seed=0, chain_len=bad)
+    assert C.generate_chains(3, seed=np.int64(4)) == C.generate_chains(3, seed=4)
+
+
+# sha256 of repr(generate_chains(40, seed=3)) computed with the stratified generator before the
+# prefix-stable set replaced it; sample_stratified_chains must keep producing exactly that, since
+# the demonstration dataset was generated with it (data_pipelines.generate.episode_plan).
+_STRATIFIED_40_SEED_3_SHA256 = "9202e90019b483e5cd16b6ae23639f008a21f61e3f511745cc58132936b8588e"
+_STRATIFIED_7_SEED_12345_SHA256 = "56abdbea80a8dd710bcccd420a421ac7711a95400a384b34f68ca3d132387c1f"
+
+
+def test_stratified_sampler_reproduces_the_old_generator():
+    sha = lambda chains: hashlib.sha256(repr(chains).encode()).hexdigest()
+    assert sha(C.sample_stratified_chains(40, seed=3)) == _STRATIFIED_40_SEED_3_SHA256
+    assert sha(C.sample_stratified_chains(7, seed=12345)) == _STRATIFIED_7_SEED_12345_SHA256
+    # stratified, but not prefix-stable, and not limited to 1000
+    big = C.sample_stratified_chains(1500, seed=0)
+    assert set(collections.Counter(ch.initial_state for ch in big).values()) == {7, 8}
+    assert all(C.is_valid_chain(ch) for ch in big[:100])
+    assert C.sample_stratified_chains(16, seed=0) != C.sample_stratified_chains(32, seed=0)[:16]
+
+
+def test_data_generator_uses_the_stratified_sampler():
+    generate = pytest.importorskip("data_pipelines.generate")
+    cfg = generate.get_config("tiny")  # seed 0: scene 0's train plan draws with seed 0
+    specs = generate.episode_plan(cfg, 0, "train", 24)
+    chains = C.sample_stratified_chains(24, seed=cfg.seed * 1000)
+    assert [sp["tasks"] for sp in specs] == [list(ch.tasks[: len(sp["tasks"])]) for sp, ch in zip(specs, chains)]
+    for sp, ch in zip(specs, chains):
+        np.testing.assert_array_equal(sp["condition"]["block_location"], C.numeric_state(ch.initial_state)["block_location"])
+    assert [sp["tasks"] for sp in specs] != [list(ch.tasks[: len(sp["tasks"])]) for sp, ch in zip(specs, C.generate_chains(24, seed=0))]
 
 
 def test_chains_respect_the_protocol(chains_1000):

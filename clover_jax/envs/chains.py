@@ -46,14 +46,25 @@ Deviation from CALVIN's rule table: CALVIN's place_in_slider maps door "right" -
 (door "right" -> block reachable in "slider_left"). Here place_in_slider puts the block in the
 uncovered compartment, consistently with lift, and requires that compartment to be empty.
 
-Chains (`generate_chains`): N chains of `chain_len` (5) tasks; every step executable (exactly one
-rule), the tasks' categories pairwise distinct (hence the tasks too). Initial states: the 192
-CALVIN start states that admit at least one valid chain (all 192 do), each given N // K or
-N // K + 1 chains (CALVIN's balanced split; which states get the extra chain is drawn from the
-seed), then the chain order is shuffled. Given its initial state, a chain is drawn *uniformly*
-among all valid task sequences from that state -- the same distribution as CALVIN's rejection
-sampler (random 5 distinct tasks until `check_sequence` passes), computed exactly by counting
-completions, so it is fast.
+Chains (`generate_chains`): chains of `chain_len` (5) tasks; every step executable (exactly one
+rule), the tasks' categories pairwise distinct (hence the tasks too). Like CALVIN's fixed file of
+1000 evaluation sequences, each seed defines ONE ordered set of DEFAULT_NUM_CHAINS (1000) chains
+and `generate_chains(N, seed)` returns its first N (N <= 1000, else ValueError), so a 16-chain
+run evaluates the first 16 chains of the 1000-chain run and runs of different sizes are
+comparable chain by chain. Initial states: the 192 CALVIN start states that admit at least one
+valid chain (all 192 do, S = 192), dealt round-robin in a fresh random permutation per round
+(chain i starts from perm_r[i mod S], r = i // S, perm_r drawn from (seed, r)), so every prefix
+is balanced: the first k*S chains use each state exactly k times and any prefix uses any two
+states a number of times differing by at most 1 (the 1000 chains: 5 or 6 per state, CALVIN's
+balanced split). Given its initial state, chain i's task sequence is drawn, from an rng seeded
+by (seed, i) alone, *uniformly* among all valid task sequences from that state -- the same
+distribution as CALVIN's rejection sampler (random 5 distinct tasks until `check_sequence`
+passes), computed exactly by counting completions, so it is fast.
+
+`sample_stratified_chains(N, seed)` is the earlier generator, kept byte-for-byte for the
+demonstration data generator (its datasets must stay reproducible): N chains stratified over
+the initial states (N // K or N // K + 1 each), drawn together and shuffled, hence NOT
+prefix-stable (N = 16 and N = 32 share no chain in general), and with no limit on N.
 
 A lift in the last position: CALVIN allows it (its sampler only constrains a task by the tasks
 before it; a final lift is judged by the lift oracle when it happens and leaves the block in the
@@ -341,16 +352,91 @@ def _sample_tasks(
     return tuple(tasks)
 
 
+def _check_chain_len(chain_len) -> int:
+    max_len = len(set(TASK_CATEGORY.values()))
+    if isinstance(chain_len, (bool, np.bool_)) or not isinstance(chain_len, (int, np.integer)) or not 1 <= chain_len <= max_len:
+        raise ValueError(f"chain_len must be in [1, {max_len}], got {chain_len}")
+    return int(chain_len)
+
+
+def admissible_initial_states(
+    chain_len: int = DEFAULT_CHAIN_LEN, allow_final_lift: bool = True
+) -> tuple[SymbolicState, ...]:
+    """The states of `initial_states()` (in that order) from which at least one valid chain of
+    `chain_len` tasks exists: all 192 for the default length."""
+    return tuple(s for s in initial_states() if num_valid_chains(s, chain_len, allow_final_lift) > 0)
+
+
+# Stream tags of the prefix-stable chain set (see generate_chains): the entropy of the per-round
+# permutation is (seed, _PERMUTATION_STREAM, round), of chain i's task sequence (seed, _TASK_STREAM, i).
+_PERMUTATION_STREAM = 0
+_TASK_STREAM = 1
+
+
 def generate_chains(
     num_chains: int = DEFAULT_NUM_CHAINS,
     seed: int = 0,
     chain_len: int = DEFAULT_CHAIN_LEN,
     allow_final_lift: bool = True,
 ) -> tuple[Chain, ...]:
-    """`num_chains` evaluation chains, deterministic in `seed` (see the module docstring).
+    """The first `num_chains` chains of the fixed evaluation set of DEFAULT_NUM_CHAINS (1000)
+    chains of `seed` (see the module docstring): prefix-stable, so
+    generate_chains(16, s) == generate_chains(1000, s)[:16].
 
-    Initial states: those of `initial_states()` admitting a valid chain, each used
-    num_chains // K or num_chains // K + 1 times; chain order shuffled.
+    Chain i starts from perm_r[i mod S], S the number of admissible initial states
+    (`admissible_initial_states`, 192 by default), r = i // S, perm_r a random permutation of
+    them drawn for (seed, r) alone; so every prefix is balanced (the first k*S chains use each
+    state exactly k times, any prefix uses any two states a number of times differing by at most
+    1). Chain i's tasks are drawn uniformly among the valid sequences from its initial state with
+    an rng seeded by (seed, i) alone. The set depends on (seed, chain_len, allow_final_lift).
+
+    ValueError, before anything is computed, for num_chains not an int in [1, 1000] (CALVIN's
+    fixed 1000 sequences; for more, or for the data generator's stratified draw, see
+    `sample_stratified_chains`) or a seed that is not a non-negative int.
+    """
+    if isinstance(num_chains, (bool, np.bool_)) or not isinstance(num_chains, (int, np.integer)) or num_chains < 1:
+        raise ValueError(f"num_chains must be a positive int, got {num_chains!r}")
+    if num_chains > DEFAULT_NUM_CHAINS:
+        raise ValueError(
+            f"num_chains={num_chains} exceeds the fixed chain set of DEFAULT_NUM_CHAINS="
+            f"{DEFAULT_NUM_CHAINS} chains per seed; evaluate at most {DEFAULT_NUM_CHAINS} chains "
+            f"(sample_stratified_chains has no limit)"
+        )
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    chain_len = _check_chain_len(chain_len)
+    num_chains, seed, allow_final_lift = int(num_chains), int(seed), bool(allow_final_lift)
+    states = admissible_initial_states(chain_len, allow_final_lift)
+    if not states:
+        raise ValueError(f"no initial state admits a chain of length {chain_len}")
+    s = len(states)
+    perms = [
+        np.random.default_rng([seed, _PERMUTATION_STREAM, r]).permutation(s)
+        for r in range(-(-num_chains // s))
+    ]
+    chains = []
+    for i in range(num_chains):
+        state = states[int(perms[i // s][i % s])]
+        rng = np.random.default_rng([seed, _TASK_STREAM, i])
+        chains.append(Chain(state, _sample_tasks(state, chain_len, allow_final_lift, rng)))
+    return tuple(chains)
+
+
+def sample_stratified_chains(
+    num_chains: int,
+    seed: int = 0,
+    chain_len: int = DEFAULT_CHAIN_LEN,
+    allow_final_lift: bool = True,
+) -> tuple[Chain, ...]:
+    """`num_chains` chains stratified over the admissible initial states, deterministic in `seed`:
+    the chain generator before the prefix-stable set, kept unchanged (byte-for-byte the same
+    output) for the demonstration data generator (`data_pipelines.generate.episode_plan`), whose
+    datasets must stay reproducible. NOT prefix-stable (a different `num_chains` gives different
+    chains); use `generate_chains` for evaluation.
+
+    Each admissible state gets num_chains // K or num_chains // K + 1 chains (which states get
+    the extra chain is drawn from the seed), the task sequences are drawn from the same rng, then
+    the chain order is shuffled. No upper limit on `num_chains`.
     """
     if int(num_chains) != num_chains or num_chains < 1:
         raise ValueError(f"num_chains must be a positive int, got {num_chains!r}")

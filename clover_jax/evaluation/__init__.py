@@ -1,0 +1,1 @@
+"""Evaluation statistics: CALVIN chain metrics with bootstrap intervals (`stats`)."""
