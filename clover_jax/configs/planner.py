@@ -1,0 +1,127 @@
+"""Configs for the visual planner (text-conditioned RGB-D video diffusion).
+
+`get_config(preset)` returns an `ml_collections.ConfigDict`; presets:
+  tiny   unit tests: 16 px, 2 frames, widths (8, 16), no space-to-depth; seconds per step
+  cpu    the CPU default: 64 px (the policy's image size, so a plan feeds the policy directly),
+         K = 8 frames every 5 steps, computed on a 32x32 grid (space-to-depth 2), widths
+         (32, 64, 96), attention at 8x8 and in the middle, residual (change) prediction;
+         sized to train in about two hours on a 2-core CPU (benchmarks/planner_speed.py)
+  paper  accelerators: 128 px, base 64 with multipliers (1, 2, 3, 4, 5), 2 residual blocks per
+         level, attention at 16x16 and 8x8, no space-to-depth, batch 32, 300k steps
+
+Sections:
+  model      UNet architecture (must match to resume or load a checkpoint) and image size
+  diffusion  schedule length T, min-SNR gamma, condition dropout, residual target
+  flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
+  sample     DDIM steps, guidance weight, sampler loop
+  optim, ema, train  as for the policy (clover_jax.training)
+  data       dataset path, frames K, frame stride
+"""
+from __future__ import annotations
+
+import ml_collections
+
+PRESETS = ("tiny", "cpu", "paper")
+
+
+def _base() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.preset = "cpu"
+
+    c.model = ml_collections.ConfigDict()
+    c.model.image_size = 64
+    c.model.num_frames = 8
+    c.model.channels = (32, 64, 96)
+    c.model.num_res_blocks = 1
+    c.model.attn_levels = (2,)
+    c.model.heads = 4
+    c.model.groups = 8
+    c.model.patch = 2
+    c.model.text_dim = 128
+    c.model.text_latents = 8
+    c.model.text_depth = 1
+    c.model.lang_dim = 384
+    c.model.feature_level = 1  # decoder level whose features the flow head reads (16x16 at 64 px, patch 2)
+    c.model.flow_hidden = 48
+    c.model.flow_context = 32
+    c.model.flow_corr_levels = 3
+    c.model.flow_corr_radius = 3
+    c.model.flow_iters = 4
+
+    c.diffusion = ml_collections.ConfigDict()
+    c.diffusion.num_timesteps = 100
+    c.diffusion.min_snr_gamma = 5.0
+    c.diffusion.cond_drop = 0.1
+    c.diffusion.residual = True
+
+    c.flow = ml_collections.ConfigDict()
+    c.flow.weight = 0.1  # lambda of the warping loss; 0 trains without the regulariser
+    c.flow.pairs_per_clip = 2  # consecutive-frame pairs per clip the flow head runs on (0: all K - 1)
+
+    c.sample = ml_collections.ConfigDict()
+    c.sample.num_steps = 10
+    c.sample.guidance = 4.0
+    c.sample.loop = "unroll"
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.lr = 3e-4
+    c.optim.weight_decay = 0.0
+    c.optim.b1 = 0.9
+    c.optim.b2 = 0.99
+    c.optim.warmup_steps = 200
+    c.optim.decay_at = 0.8
+    c.optim.decay_factor = 0.3
+    c.optim.grad_clip = 1.0
+
+    c.ema = ml_collections.ConfigDict()
+    c.ema.decay = 0.999
+    c.ema.every = 1
+    c.ema.warmup = True
+
+    c.train = ml_collections.ConfigDict()
+    c.train.seed = 0
+    c.train.num_steps = 6000
+    c.train.batch_size = 8
+    c.train.steps_per_call = 1
+    c.train.log_every = 50
+    c.train.eval_every = 500
+    c.train.eval_batches = 2
+    c.train.ckpt_every = 250
+    c.train.max_to_keep = 2
+    c.train.sample_every = 1000  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
+
+    c.data = ml_collections.ConfigDict()
+    c.data.path = ""
+    c.data.stride = 5
+    return c
+
+
+def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
+    """The named preset as a ConfigDict (see the module docstring). Unknown names raise ValueError."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown planner preset {preset!r}; choose one of {PRESETS}")
+    c = _base()
+    c.preset = preset
+    if preset == "tiny":
+        c.model.update(dict(image_size=16, num_frames=2, channels=(8, 16), attn_levels=(1,), heads=2, groups=4,
+                            patch=1, text_dim=16, text_latents=2, feature_level=0, flow_hidden=16,
+                            flow_context=8, flow_corr_levels=2, flow_corr_radius=1, flow_iters=2))
+        c.diffusion.num_timesteps = 20
+        c.sample.num_steps = 4
+        c.optim.update(dict(lr=2e-3, warmup_steps=5))
+        c.ema.decay = 0.9
+        c.train.update(dict(num_steps=20, batch_size=4, log_every=5, eval_every=10, eval_batches=1, ckpt_every=10,
+                            sample_every=0))
+        c.data.stride = 2
+    elif preset == "paper":
+        c.model.update(dict(image_size=128, channels=(64, 128, 192, 256, 320), num_res_blocks=2, attn_levels=(3, 4),
+                            heads=8, groups=32, patch=1, text_dim=256, text_latents=32, text_depth=2,
+                            feature_level=3, flow_hidden=96, flow_context=64, flow_corr_levels=4,
+                            flow_iters=12))
+        c.sample.num_steps = 20
+        c.optim.update(dict(lr=1e-4, warmup_steps=1000, grad_clip=0.1, decay_at=1.0, decay_factor=1.0))
+        c.ema.every = 10
+        c.flow.pairs_per_clip = 0
+        c.train.update(dict(num_steps=300_000, batch_size=32, log_every=200, eval_every=5000, ckpt_every=5000,
+                            sample_every=10_000))
+    return c

@@ -1,0 +1,196 @@
+"""Gaussian diffusion for the visual planner: cosine schedule, v-prediction, min-SNR weights,
+condition dropout, and a batched DDIM sampler with classifier-free guidance.
+
+Schedule: T discrete steps (T = 100 by default), alpha_bar(t) = cos^2(((t/T + s) / (1 + s)) pi / 2)
+normalised so alpha_bar(0) = 1, s = 0.008; the model sees the continuous time t/T in [0, 1].
+    x_t = sqrt(ab) x_0 + sqrt(1 - ab) eps,      v = sqrt(ab) eps - sqrt(1 - ab) x_0
+    x_0 = sqrt(ab) x_t - sqrt(1 - ab) v,        eps = sqrt(1 - ab) x_t + sqrt(ab) v
+Loss: mean over pixels of (v_pred - v)^2 times the min-SNR-gamma weight for v-prediction,
+min(SNR, gamma) / (SNR + 1), SNR = ab / (1 - ab). RGB and depth noise are drawn separately.
+
+The diffusion variable x_0 is either the future frames themselves or, with `residual=True`, half
+their change relative to the conditioning frame, (frames - cond) / 2, which is in [-1, 1] and mostly
+zero (most of the scene is static); `to_frames` maps a sample back.
+
+Classifier-free guidance: training drops the text condition (tokens zeroed, mask all true) with
+probability `cond_drop`; sampling runs the conditional and the null branch in one batched call and
+uses v = (1 + w) v_cond - w v_uncond.
+
+DDIM (eta = 0): `num_steps` <= T evenly spaced times; each step predicts x_0 (clipped to [-1, 1]),
+the implied eps, and moves to the previous time. The loop is selectable: "unroll" (a Python loop
+traced into one program), "scan" (lax.scan), or "python" (one jitted step called from Python; not
+traceable inside another jit). benchmarks/planner_speed.py measures them.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SAMPLER_LOOPS = ("unroll", "scan", "python")
+
+
+def cosine_alpha_bar(num_timesteps: int, s: float = 0.008) -> np.ndarray:
+    """alpha_bar at t = 0..T (float64 [T + 1]), alpha_bar[0] = 1, strictly decreasing, > 0."""
+    t = np.arange(num_timesteps + 1, dtype=np.float64) / num_timesteps
+    f = np.cos((t + s) / (1 + s) * np.pi / 2) ** 2
+    ab = f / f[0]
+    return np.clip(ab, 1e-5, 1.0)
+
+
+def min_snr_weight(alpha_bar: jax.Array, gamma: float) -> jax.Array:
+    """min-SNR-gamma loss weight for v-prediction: min(SNR, gamma) / (SNR + 1)."""
+    snr = alpha_bar / (1.0 - alpha_bar)
+    return jnp.minimum(snr, gamma) / (snr + 1.0)
+
+
+def _bcast(a: jax.Array, x: jax.Array) -> jax.Array:
+    return a.reshape(a.shape + (1,) * (x.ndim - a.ndim))
+
+
+class Diffusion:
+    """Schedule + losses + sampler around a denoiser `apply(params, x_t, cond, t, text, mask)`.
+
+    The denoiser predicts v for x_t [B, K, H, W, C]; cond [B, H, W, C]; t float [B] in [0, 1];
+    text [B, L, D]; mask [B, L].
+    """
+
+    def __init__(self, num_timesteps: int = 100, min_snr_gamma: float = 5.0, cond_drop: float = 0.1,
+                 residual: bool = True, rgb_channels: int = 3):
+        if num_timesteps < 2:
+            raise ValueError(f"num_timesteps must be >= 2, got {num_timesteps}")
+        if not 0.0 <= cond_drop < 1.0:
+            raise ValueError(f"cond_drop must be in [0, 1), got {cond_drop}")
+        if min_snr_gamma <= 0:
+            raise ValueError(f"min_snr_gamma must be > 0, got {min_snr_gamma}")
+        self.T = int(num_timesteps)
+        self.alpha_bar = jnp.asarray(cosine_alpha_bar(self.T), jnp.float32)
+        self.gamma = float(min_snr_gamma)
+        self.cond_drop = float(cond_drop)
+        self.residual = bool(residual)
+        self.rgb_channels = int(rgb_channels)
+
+    # ------------------------------------------------------------------ data <-> diffusion variable
+    def to_x0(self, frames: jax.Array, cond: jax.Array) -> jax.Array:
+        """frames [B,K,H,W,C] in [-1,1], cond [B,H,W,C] -> diffusion variable x_0."""
+        return 0.5 * (frames - cond[:, None]) if self.residual else frames
+
+    def to_frames(self, x0: jax.Array, cond: jax.Array) -> jax.Array:
+        return jnp.clip(2.0 * x0 + cond[:, None], -1.0, 1.0) if self.residual else jnp.clip(x0, -1.0, 1.0)
+
+    # ------------------------------------------------------------------ training
+    def noise(self, rng: jax.Array, shape) -> jax.Array:
+        """Gaussian noise for [..., C]: RGB channels and depth channel from separate draws."""
+        k_rgb, k_depth = jax.random.split(rng)
+        c = self.rgb_channels
+        return jnp.concatenate([jax.random.normal(k_rgb, tuple(shape[:-1]) + (c,)),
+                                jax.random.normal(k_depth, tuple(shape[:-1]) + (shape[-1] - c,))], axis=-1)
+
+    def q_sample(self, x0: jax.Array, t_idx: jax.Array, eps: jax.Array) -> jax.Array:
+        ab = _bcast(self.alpha_bar[t_idx], x0)
+        return jnp.sqrt(ab) * x0 + jnp.sqrt(1.0 - ab) * eps
+
+    def v_target(self, x0: jax.Array, t_idx: jax.Array, eps: jax.Array) -> jax.Array:
+        ab = _bcast(self.alpha_bar[t_idx], x0)
+        return jnp.sqrt(ab) * eps - jnp.sqrt(1.0 - ab) * x0
+
+    def drop_condition(self, rng: jax.Array, text: jax.Array, mask: jax.Array):
+        """Per sample, with probability cond_drop: text -> zeros, mask -> all true. Returns
+        (text, mask, dropped bool [B])."""
+        dropped = jax.random.uniform(rng, (text.shape[0],)) < self.cond_drop
+        text = jnp.where(dropped[:, None, None], 0.0, text)
+        mask = jnp.where(dropped[:, None], True, mask.astype(bool))
+        return text, mask, dropped
+
+    def training_terms(self, rng: jax.Array, frames: jax.Array, cond: jax.Array, text, mask):
+        """Everything a loss needs except the model call: dict with x_t, t (continuous), t_idx,
+        v (target), weight [B], text, mask (after dropout), x0, eps."""
+        k_t, k_eps, k_drop = jax.random.split(rng, 3)
+        b = frames.shape[0]
+        x0 = self.to_x0(frames, cond)
+        t_idx = jax.random.randint(k_t, (b,), 1, self.T + 1)
+        eps = self.noise(k_eps, x0.shape)
+        text, mask, dropped = self.drop_condition(k_drop, text, mask)
+        return {"x_t": self.q_sample(x0, t_idx, eps), "t": t_idx.astype(jnp.float32) / self.T, "t_idx": t_idx,
+                "v": self.v_target(x0, t_idx, eps), "weight": min_snr_weight(self.alpha_bar[t_idx], self.gamma),
+                "text": text, "mask": mask, "x0": x0, "eps": eps, "dropped": dropped}
+
+    def predict_x0(self, x_t: jax.Array, t_idx: jax.Array, v: jax.Array) -> jax.Array:
+        ab = _bcast(self.alpha_bar[t_idx], x_t)
+        return jnp.sqrt(ab) * x_t - jnp.sqrt(1.0 - ab) * v
+
+    # ------------------------------------------------------------------ sampling
+    def timesteps(self, num_steps: int) -> np.ndarray:
+        """DDIM times, descending from T, num_steps of them, plus the final 0: int [num_steps + 1]."""
+        if not 1 <= num_steps <= self.T:
+            raise ValueError(f"num_steps must be in [1, {self.T}] (the schedule's length), got {num_steps}")
+        return np.round(np.linspace(self.T, 0, num_steps + 1)).astype(np.int32)
+
+    def ddim_step(self, denoise: Callable, x: jax.Array, t_now: int | jax.Array, t_prev: int | jax.Array,
+                  cond: jax.Array, text, mask, null_text, null_mask, guidance: float) -> jax.Array:
+        """One guided DDIM (eta 0) step from integer time t_now to t_prev < t_now."""
+        b = x.shape[0]
+        t_now = jnp.asarray(t_now, jnp.int32)
+        t_prev = jnp.asarray(t_prev, jnp.int32)
+        t_vec = jnp.full((b,), t_now)
+        t_cont = t_vec.astype(jnp.float32) / self.T
+        if guidance != 0.0:
+            v2 = denoise(jnp.concatenate([x, x]), jnp.concatenate([cond, cond]), jnp.concatenate([t_cont, t_cont]),
+                         jnp.concatenate([text, null_text]), jnp.concatenate([mask, null_mask]))
+            v_c, v_u = v2[:b], v2[b:]
+            v = (1.0 + guidance) * v_c - guidance * v_u
+        else:
+            v = denoise(x, cond, t_cont, text, mask)
+        ab = self.alpha_bar[t_now]
+        ab_prev = self.alpha_bar[t_prev]
+        x0 = jnp.clip(jnp.sqrt(ab) * x - jnp.sqrt(1.0 - ab) * v, -1.0, 1.0)
+        eps = (x - jnp.sqrt(ab) * x0) / jnp.sqrt(1.0 - ab)
+        return jnp.sqrt(ab_prev) * x0 + jnp.sqrt(1.0 - ab_prev) * eps
+
+    def sample(self, denoise: Callable, rng: jax.Array, cond: jax.Array, text: jax.Array, mask: jax.Array,
+               num_frames: int, *, num_steps: int = 20, guidance: float = 4.0, loop: str = "unroll",
+               step_fn: Callable | None = None) -> jax.Array:
+        """DDIM sample of the future frames [B, K, H, W, C] in [-1, 1].
+
+        denoise(x_t, cond, t, text, mask) -> v. rng: one key [2] or per-episode keys [B, 2] (then
+        each episode's noise depends only on its own key, not on its batch-mates).
+        loop "python" needs `step_fn`, a jitted `ddim_step` closure (see make_python_step)."""
+        if guidance < 0 or not np.isfinite(guidance):
+            raise ValueError(f"guidance weight must be finite and >= 0, got {guidance}")
+        if loop not in SAMPLER_LOOPS:
+            raise ValueError(f"unknown sampler loop {loop!r}; choose one of {SAMPLER_LOOPS}")
+        ts = self.timesteps(num_steps)
+        b = cond.shape[0]
+        shape = (num_frames,) + cond.shape[1:]
+        rng = jnp.asarray(rng)
+        if rng.ndim == 2 or (jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1):
+            if rng.shape[0] != b:
+                raise ValueError(f"per-episode keys must be [B={b}, 2], got {tuple(rng.shape)}")
+            x = jax.vmap(lambda k: self.noise(k, shape))(rng)
+        else:
+            x = self.noise(rng, (b,) + shape)
+        null_text, null_mask = jnp.zeros_like(text), jnp.ones(mask.shape, bool)
+        mask = mask.astype(bool)
+        if loop == "unroll":
+            for t_now, t_prev in zip(ts[:-1], ts[1:]):
+                x = self.ddim_step(denoise, x, int(t_now), int(t_prev), cond, text, mask, null_text, null_mask, guidance)
+        elif loop == "scan":
+            def body(x, tt):
+                return self.ddim_step(denoise, x, tt[0], tt[1], cond, text, mask, null_text, null_mask, guidance), None
+            x, _ = jax.lax.scan(body, x, jnp.stack([jnp.asarray(ts[:-1]), jnp.asarray(ts[1:])], axis=1))
+        else:
+            if step_fn is None:
+                raise ValueError("loop='python' needs step_fn (Diffusion.make_python_step)")
+            for t_now, t_prev in zip(ts[:-1], ts[1:]):
+                x = step_fn(x, jnp.int32(t_now), jnp.int32(t_prev), cond, text, mask)
+        return x
+
+    def make_python_step(self, denoise: Callable, guidance: float) -> Callable:
+        """A jitted single DDIM step for loop="python": step(x, t_now, t_prev, cond, text, mask)."""
+        def step(x, t_now, t_prev, cond, text, mask):
+            mask = mask.astype(bool)
+            return self.ddim_step(denoise, x, t_now, t_prev, cond, text, mask, jnp.zeros_like(text),
+                                  jnp.ones(mask.shape, bool), guidance)
+        return jax.jit(step)

@@ -1,0 +1,161 @@
+"""The visual planner as one model: video UNet denoiser + training-only flow head + diffusion.
+
+`build_planner(config)` -> `VisualPlanner` (the builder that checkpoints name), with pure functions:
+  init(rng) -> params                      (UNet and flow head; the flow head only trains)
+  denoise(params, x_t, cond, t, text, mask) -> v [B, K, H, W, 4]
+  sample(params, rng, cond, text, mask, num_steps=, guidance=, loop=) -> frames [B, K, H, W, 4] in [-1, 1]
+make_planner_loss(planner, config) -> loss_fn(params, batch, rng) for clover_jax.training.
+
+Batches are those of clover_jax.data.loaders.PlannerClipLoader: cond_rgbd [B, H, W, 4],
+frames_rgbd [B, K, H, W, 4] (RGB and depth in [-1, 1]), lang_tokens [B, L, 384], lang_mask [B, L].
+
+Flow regulariser (training only): the UNet's decoder features of consecutive predicted frames
+(k, k+1) feed a RAFT-style flow head (clover_jax.models.flow) whose flow warps the *ground-truth*
+frame k towards frame k+1; the masked Charbonnier warping error, times `flow.weight`, is added to
+the diffusion loss, so the UNet's features must carry the motion between frames. With
+`flow.pairs_per_clip` = P > 0, P random pairs per clip are used (a CPU saving).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from clover_jax.models.diffusion import Diffusion
+from clover_jax.models.unet import VideoUNet
+
+
+class PlannerNet(nn.Module):
+    """UNet + flow head under one parameter tree ({"unet": ..., "flow": ...})."""
+
+    unet: VideoUNet
+    flow_kwargs: dict
+
+    def setup(self):
+        from clover_jax.models.flow import FlowHead
+
+        self.flow = FlowHead(**self.flow_kwargs)
+
+    def __call__(self, x_t, cond, t, text, mask, return_features: bool = False):
+        return self.unet(x_t, cond, t, text, mask, return_features=return_features)
+
+    def flow_between(self, feat_target, feat_source, out_size):
+        return self.flow(feat_target, feat_source, out_size)
+
+    def init_all(self, x_t, cond, t, text, mask):
+        _, feats = self.unet(x_t, cond, t, text, mask, return_features=True)
+        f = feats[:, 0]
+        return self.flow(f, f, x_t.shape[2:4])
+
+
+class VisualPlanner:
+    """See the module docstring."""
+
+    def __init__(self, net: PlannerNet, diffusion: Diffusion, *, image_size: int, num_frames: int, lang_dim: int,
+                 channels: int = 4):
+        self.net, self.diffusion = net, diffusion
+        self.image_size, self.num_frames, self.lang_dim, self.channels = image_size, num_frames, lang_dim, channels
+
+    def _dummy(self, b: int = 1, length: int = 4):
+        s, k, c = self.image_size, self.num_frames, self.channels
+        return (jnp.zeros((b, k, s, s, c)), jnp.zeros((b, s, s, c)), jnp.zeros((b,)),
+                jnp.zeros((b, length, self.lang_dim)), jnp.ones((b, length), bool))
+
+    def init(self, rng: jax.Array):
+        return jax.jit(lambda r: self.net.init(r, *self._dummy(), method=PlannerNet.init_all))(rng)
+
+    def check_inputs(self, cond, text, mask) -> None:
+        """Clear errors for inputs of the wrong shape or range (before anything compiles)."""
+        s, c = self.image_size, self.channels
+        if cond.ndim != 4 or tuple(cond.shape[1:]) != (s, s, c):
+            raise ValueError(f"conditioning frame must be [B, {s}, {s}, {c}] (the planner's image size), "
+                             f"got {tuple(cond.shape)}")
+        if text.ndim != 3 or text.shape[-1] != self.lang_dim or text.shape[0] != cond.shape[0]:
+            raise ValueError(f"text tokens must be [B={cond.shape[0]}, L, {self.lang_dim}], got {tuple(text.shape)}")
+        if tuple(mask.shape) != tuple(text.shape[:2]):
+            raise ValueError(f"text mask must be [B, L] = {tuple(text.shape[:2])}, got {tuple(mask.shape)}")
+        if not isinstance(cond, jax.core.Tracer):
+            lo, hi = float(jnp.min(cond)), float(jnp.max(cond))
+            if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1.0 - 1e-4 or hi > 1.0 + 1e-4:
+                raise ValueError(f"conditioning frame values must lie in [-1, 1] (normalised RGB-D), got [{lo}, {hi}]")
+
+    def denoise(self, params, x_t, cond, t, text, mask):
+        return self.net.apply(params, x_t, cond, t, text, mask)
+
+    def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll"):
+        """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual)."""
+        self.check_inputs(cond, text, mask)
+        den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m)
+        step_fn = self.diffusion.make_python_step(den, guidance) if loop == "python" else None
+        x0 = self.diffusion.sample(den, rng, cond, text, mask, self.num_frames, num_steps=num_steps,
+                                   guidance=guidance, loop=loop, step_fn=step_fn)
+        return self.diffusion.to_frames(x0, cond)
+
+
+def build_planner(config) -> VisualPlanner:
+    """The planner described by `config` (a ConfigDict from clover_jax.configs.planner)."""
+    m, d = config.model, config.diffusion
+    unet = VideoUNet(channels=tuple(m.channels), num_res_blocks=int(m.num_res_blocks), attn_levels=tuple(m.attn_levels),
+                     heads=int(m.heads), groups=int(m.groups), patch=int(m.patch), out_channels=4,
+                     text_latents=int(m.text_latents), text_dim=int(m.text_dim), text_depth=int(m.text_depth),
+                     max_frames=max(16, int(m.num_frames)), feature_level=int(m.feature_level))
+    if not 0 <= int(m.feature_level) < len(m.channels):
+        raise ValueError(f"model.feature_level must index one of the {len(m.channels)} levels, got {m.feature_level}")
+    flow_kwargs = dict(hidden=int(m.flow_hidden), context=int(m.flow_context), corr_levels=int(m.flow_corr_levels),
+                       corr_radius=int(m.flow_corr_radius), iters=int(m.flow_iters))
+    diffusion = Diffusion(num_timesteps=int(d.num_timesteps), min_snr_gamma=float(d.min_snr_gamma),
+                          cond_drop=float(d.cond_drop), residual=bool(d.residual))
+    return VisualPlanner(PlannerNet(unet=unet, flow_kwargs=flow_kwargs), diffusion, image_size=int(m.image_size),
+                         num_frames=int(m.num_frames), lang_dim=int(m.lang_dim))
+
+
+def make_planner_loss(planner: VisualPlanner, config) -> Callable[[Any, dict, jax.Array], tuple]:
+    """loss_fn(params, batch, rng) -> (loss, metrics): min-SNR-weighted v-MSE + flow.weight * warp loss.
+
+    Metrics: loss, diffusion_loss, v_mse (unweighted), x0_mse (implied clean-sample error),
+    flow_loss (0 when the regulariser is off).
+    """
+    diff = planner.diffusion
+    w_flow = float(config.flow.weight)
+    pairs = int(config.flow.pairs_per_clip)
+    k = planner.num_frames
+
+    def loss_fn(params, batch, rng):
+        k_terms, k_pairs = jax.random.split(rng)
+        cond, frames = batch["cond_rgbd"], batch["frames_rgbd"]
+        terms = diff.training_terms(k_terms, frames, cond, batch["lang_tokens"], batch["lang_mask"])
+        use_flow = w_flow > 0 and k > 1
+        out = planner.net.apply(params, terms["x_t"], cond, terms["t"], terms["text"], terms["mask"],
+                                return_features=use_flow)
+        v_pred, feats = out if use_flow else (out, None)
+        per = jnp.mean((v_pred - terms["v"]) ** 2, axis=(1, 2, 3, 4))
+        diffusion_loss = jnp.mean(per * terms["weight"])
+        x0_pred = diff.predict_x0(terms["x_t"], terms["t_idx"], v_pred)
+        metrics = {"diffusion_loss": diffusion_loss, "v_mse": jnp.mean(per),
+                   "x0_mse": jnp.mean((x0_pred - terms["x0"]) ** 2)}
+        loss = diffusion_loss
+        if use_flow:
+            from clover_jax.models.flow import flow_warp_loss
+
+            b = frames.shape[0]
+            n_pairs = k - 1 if pairs <= 0 else min(pairs, k - 1)
+            # n_pairs distinct source indices j in [0, K-2] per clip
+            j = jnp.argsort(jax.random.uniform(k_pairs, (b, k - 1)), axis=1)[:, :n_pairs]
+            take = lambda x, idx: jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
+            f_src, f_tgt = take(feats, j), take(feats, j + 1)
+            g_src, g_tgt = take(frames, j), take(frames, j + 1)
+            flat = lambda x: x.reshape((b * n_pairs,) + x.shape[2:])
+            flow = planner.net.apply(params, flat(f_tgt), flat(f_src), frames.shape[2:4],
+                                     method=PlannerNet.flow_between)
+            flow_loss = flow_warp_loss(flow, flat(g_src), flat(g_tgt))
+            loss = loss + w_flow * flow_loss
+            metrics["flow_loss"] = flow_loss
+        else:
+            metrics["flow_loss"] = jnp.zeros(())
+        metrics["loss"] = loss
+        return loss, metrics
+
+    return loss_fn

@@ -1,0 +1,179 @@
+"""Visual planner: UNet shapes and causality, diffusion maths, DDIM, condition dropout, overfitting."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from clover_jax.configs.planner import get_config
+from clover_jax.models.diffusion import Diffusion, cosine_alpha_bar, min_snr_weight
+from clover_jax.models.planner import build_planner, make_planner_loss
+from clover_jax.models.unet import VideoUNet
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    config = get_config("tiny")
+    planner = build_planner(config)
+    params = planner.init(jax.random.PRNGKey(0))
+    return config, planner, params
+
+
+def _batch(config, b=2, seed=0):
+    r = np.random.default_rng(seed)
+    s, k = config.model.image_size, config.model.num_frames
+    return {"cond_rgbd": r.uniform(-1, 1, (b, s, s, 4)).astype(np.float32),
+            "frames_rgbd": r.uniform(-1, 1, (b, k, s, s, 4)).astype(np.float32),
+            "lang_tokens": r.normal(size=(b, 5, 384)).astype(np.float32),
+            "lang_mask": np.array([[True] * 5, [True] * 3 + [False] * 2] * (b // 2) + [[True] * 5] * (b % 2))}
+
+
+def test_unet_output_shape_equals_input(tiny):
+    config, planner, params = tiny
+    b = _batch(config)
+    out = planner.denoise(params, b["frames_rgbd"], b["cond_rgbd"], jnp.array([0.3, 0.9]), b["lang_tokens"],
+                          b["lang_mask"])
+    assert out.shape == b["frames_rgbd"].shape
+    assert np.all(np.isfinite(np.asarray(out)))
+
+
+def test_unet_is_causal_in_time():
+    """Changing noisy frame j + 1 leaves the output for frames <= j unchanged; frame j + 1 changes."""
+    net = VideoUNet(channels=(8, 16), attn_levels=(1,), heads=2, groups=4, patch=1, text_latents=2, text_dim=8)
+    r = np.random.default_rng(1)
+    x = jnp.asarray(r.normal(size=(1, 4, 8, 8, 4)), jnp.float32)
+    cond = jnp.asarray(r.normal(size=(1, 8, 8, 4)), jnp.float32)
+    text, mask = jnp.asarray(r.normal(size=(1, 3, 384)), jnp.float32), jnp.ones((1, 3), bool)
+    params = net.init(jax.random.PRNGKey(0), x, cond, jnp.zeros((1,)), text, mask)
+    # zero-initialised output/attention projections would hide any leak: randomise every leaf
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(2), len(leaves))
+    params = jax.tree.unflatten(tree, [l + 0.1 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+    f = jax.jit(lambda x: net.apply(params, x, cond, jnp.array([0.5]), text, mask))
+    y0 = np.asarray(f(x))
+    j = 1
+    y1 = np.asarray(f(x.at[:, j + 1].add(1.0)))
+    np.testing.assert_allclose(y1[:, : j + 1], y0[:, : j + 1], atol=1e-5)
+    assert np.abs(y1[:, j + 1] - y0[:, j + 1]).max() > 1e-3
+
+
+def test_min_snr_weight_closed_form():
+    ab = jnp.asarray([0.999, 0.9, 0.5, 0.1, 0.001])
+    snr = np.asarray(ab) / (1 - np.asarray(ab))
+    expected = np.minimum(snr, 5.0) / (snr + 1.0)
+    np.testing.assert_allclose(np.asarray(min_snr_weight(ab, 5.0)), expected, rtol=1e-5)
+    # high SNR: gamma / (SNR + 1); low SNR: SNR / (SNR + 1) = alpha_bar
+    np.testing.assert_allclose(float(min_snr_weight(jnp.asarray(0.001), 5.0)), 0.001, rtol=1e-3)
+
+
+def test_cosine_schedule_is_monotone():
+    ab = cosine_alpha_bar(100)
+    assert ab[0] == 1.0 and np.all(np.diff(ab) < 0) and ab[-1] > 0
+
+
+def test_ddim_with_true_noise_recovers_x0():
+    """An oracle denoiser that knows x0 returns the exact v: DDIM lands on x0 for any step count."""
+    diff = Diffusion(num_timesteps=50, residual=False)
+    r = np.random.default_rng(0)
+    x0 = jnp.asarray(r.uniform(-0.9, 0.9, (2, 3, 4, 4, 4)), jnp.float32)
+    cond = jnp.zeros((2, 4, 4, 4))
+
+    def oracle(x_t, c, t, text, mask):
+        ab = diff.alpha_bar[jnp.round(t * diff.T).astype(jnp.int32)].reshape(-1, 1, 1, 1, 1)
+        x0b = jnp.concatenate([x0] * (x_t.shape[0] // x0.shape[0]))
+        return (jnp.sqrt(ab) * x_t - x0b) / jnp.sqrt(1 - ab)
+
+    text, mask = jnp.zeros((2, 2, 8)), jnp.ones((2, 2), bool)
+    for steps, loop in ((50, "scan"), (7, "unroll"), (1, "unroll")):
+        out = diff.sample(oracle, jax.random.PRNGKey(3), cond, text, mask, 3, num_steps=steps, guidance=4.0, loop=loop)
+        np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-4)
+
+
+def test_ddim_loops_agree_and_per_episode_keys(tiny):
+    config, planner, params = tiny
+    b = _batch(config)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    args = (params, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"])
+    outs = [np.asarray(planner.sample(*args, num_steps=3, guidance=2.0, loop=loop)) for loop in ("unroll", "scan", "python")]
+    np.testing.assert_allclose(outs[1], outs[0], atol=1e-4)
+    np.testing.assert_allclose(outs[2], outs[0], atol=1e-4)
+    assert outs[0].shape == b["frames_rgbd"].shape and np.abs(outs[0]).max() <= 1.0
+    # an episode's sample depends only on its own key
+    solo = planner.sample(params, keys[:1], b["cond_rgbd"][:1], b["lang_tokens"][:1], b["lang_mask"][:1],
+                          num_steps=3, guidance=2.0)
+    np.testing.assert_allclose(np.asarray(solo)[0], outs[0][0], atol=1e-4)
+
+
+def test_condition_dropout_rate():
+    diff = Diffusion(cond_drop=0.1)
+    text = jnp.ones((20_000, 2, 3))
+    mask = jnp.zeros((20_000, 2), bool)
+    t, m, dropped = diff.drop_condition(jax.random.PRNGKey(0), text, mask)
+    rate = float(jnp.mean(dropped))
+    assert abs(rate - 0.1) < 0.01
+    t, m, d = np.asarray(t), np.asarray(m), np.asarray(dropped)
+    assert np.all(t[d] == 0) and np.all(m[d]) and np.all(t[~d] == 1) and not np.any(m[~d])
+    _, _, none = Diffusion(cond_drop=0.0).drop_condition(jax.random.PRNGKey(0), text, mask)
+    assert not np.any(np.asarray(none))
+
+
+def test_residual_target_round_trip():
+    diff = Diffusion(residual=True)
+    r = np.random.default_rng(0)
+    frames = jnp.asarray(r.uniform(-1, 1, (2, 3, 4, 4, 4)), jnp.float32)
+    cond = jnp.asarray(r.uniform(-1, 1, (2, 4, 4, 4)), jnp.float32)
+    x0 = diff.to_x0(frames, cond)
+    assert float(jnp.abs(x0).max()) <= 1.0
+    np.testing.assert_allclose(np.asarray(diff.to_frames(x0, cond)), np.asarray(frames), atol=1e-6)
+
+
+def test_bad_inputs_raise_clear_errors(tiny):
+    config, planner, params = tiny
+    b = _batch(config)
+    s = config.model.image_size
+    args = dict(num_steps=2, guidance=1.0)
+    with pytest.raises(ValueError, match="guidance"):
+        planner.sample(params, jax.random.PRNGKey(0), b["cond_rgbd"], b["lang_tokens"], b["lang_mask"],
+                       num_steps=2, guidance=-1.0)
+    with pytest.raises(ValueError, match="num_steps"):
+        planner.sample(params, jax.random.PRNGKey(0), b["cond_rgbd"], b["lang_tokens"], b["lang_mask"],
+                       num_steps=config.diffusion.num_timesteps + 1, guidance=1.0)
+    with pytest.raises(ValueError, match="text tokens"):
+        planner.sample(params, jax.random.PRNGKey(0), b["cond_rgbd"], b["lang_tokens"][..., :100], b["lang_mask"], **args)
+    with pytest.raises(ValueError, match="conditioning frame must be"):
+        planner.sample(params, jax.random.PRNGKey(0), jnp.zeros((2, s + 2, s + 2, 4)), b["lang_tokens"],
+                       b["lang_mask"], **args)
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        planner.sample(params, jax.random.PRNGKey(0), b["cond_rgbd"] * 255.0, b["lang_tokens"], b["lang_mask"], **args)
+    with pytest.raises(ValueError, match="sampler loop"):
+        planner.sample(params, jax.random.PRNGKey(0), b["cond_rgbd"], b["lang_tokens"], b["lang_mask"], num_steps=2,
+                       guidance=1.0, loop="while")
+
+
+def test_tiny_planner_overfits_one_clip(tiny):
+    """Repeated training on one clip: the diffusion loss falls by a large factor; flow loss is finite."""
+    import optax
+
+    config, planner, params = tiny
+    loss_fn = make_planner_loss(planner, config)
+    batch = {k: jnp.asarray(v) for k, v in _batch(config, b=4, seed=3).items()}
+    batch["frames_rgbd"] = jnp.clip(batch["cond_rgbd"][:, None] + 0.3, -1, 1) * jnp.ones_like(batch["frames_rgbd"])
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(p, o, rng):
+        (l, m), g = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, rng)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o, m
+
+    # a fixed rng: the same noise and time every step, so the loss of that draw must go to ~0
+    rng = jax.random.PRNGKey(7)
+    p, o = params, opt
+    first = None
+    for i in range(60):
+        p, o, m = step(p, o, rng)
+        if first is None:
+            first = float(m["diffusion_loss"])
+    last = float(m["diffusion_loss"])
+    assert np.isfinite(float(m["flow_loss"])) and float(m["flow_loss"]) > 0
+    assert last < first / 10, (first, last)
