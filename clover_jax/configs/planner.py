@@ -3,9 +3,11 @@
 `get_config(preset)` returns an `ml_collections.ConfigDict`; presets:
   tiny   unit tests: 16 px, 2 frames, widths (8, 16), no space-to-depth; seconds per step
   cpu    the CPU default: 64 px (the policy's image size, so a plan feeds the policy directly),
-         K = 8 frames every 5 steps, computed on a 32x32 grid (space-to-depth 2), widths
-         (32, 64, 96), attention at 8x8 and in the middle, residual (change) prediction;
-         sized to train in about two hours on a 2-core CPU (benchmarks/planner_speed.py)
+         K = 8 frames every 5 steps, computed on a 16x16 grid (space-to-depth 4), widths
+         (32, 64, 128) at 16/8/4, attention at 8x8, 4x4 and in the middle, residual (change)
+         prediction, flow head on the 16x16 decoder features; sized by
+         benchmarks/planner_speed.py to train in about an hour on a 2-core CPU (space-to-depth 2
+         with widths (32, 64, 96) cost ~4x more per step)
   paper  accelerators: 128 px, base 64 with multipliers (1, 2, 3, 4, 5), 2 residual blocks per
          level, attention at 16x16 and 8x8, no space-to-depth, batch 32, 300k steps
 
@@ -31,17 +33,17 @@ def _base() -> ml_collections.ConfigDict:
     c.model = ml_collections.ConfigDict()
     c.model.image_size = 64
     c.model.num_frames = 8
-    c.model.channels = (32, 64, 96)
+    c.model.channels = (32, 64, 128)
     c.model.num_res_blocks = 1
-    c.model.attn_levels = (2,)
+    c.model.attn_levels = (1, 2)
     c.model.heads = 4
     c.model.groups = 8
-    c.model.patch = 2
+    c.model.patch = 4
     c.model.text_dim = 128
     c.model.text_latents = 8
     c.model.text_depth = 1
     c.model.lang_dim = 384
-    c.model.feature_level = 1  # decoder level whose features the flow head reads (16x16 at 64 px, patch 2)
+    c.model.feature_level = 0  # decoder level whose features the flow head reads (16x16 at 64 px, patch 4)
     c.model.flow_hidden = 48
     c.model.flow_context = 32
     c.model.flow_corr_levels = 3
@@ -56,7 +58,7 @@ def _base() -> ml_collections.ConfigDict:
 
     c.flow = ml_collections.ConfigDict()
     c.flow.weight = 0.1  # lambda of the warping loss; 0 trains without the regulariser
-    c.flow.pairs_per_clip = 2  # consecutive-frame pairs per clip the flow head runs on (0: all K - 1)
+    c.flow.pairs_per_clip = 1  # consecutive-frame pairs per clip the flow head runs on (0: all K - 1)
 
     c.sample = ml_collections.ConfigDict()
     c.sample.num_steps = 10
@@ -64,7 +66,7 @@ def _base() -> ml_collections.ConfigDict:
     c.sample.loop = "unroll"
 
     c.optim = ml_collections.ConfigDict()
-    c.optim.lr = 3e-4
+    c.optim.lr = 5e-4
     c.optim.weight_decay = 0.0
     c.optim.b1 = 0.9
     c.optim.b2 = 0.99
@@ -74,21 +76,21 @@ def _base() -> ml_collections.ConfigDict:
     c.optim.grad_clip = 1.0
 
     c.ema = ml_collections.ConfigDict()
-    c.ema.decay = 0.999
+    c.ema.decay = 0.995
     c.ema.every = 1
     c.ema.warmup = True
 
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
-    c.train.num_steps = 6000
+    c.train.num_steps = 2500
     c.train.batch_size = 8
     c.train.steps_per_call = 1
     c.train.log_every = 50
-    c.train.eval_every = 500
+    c.train.eval_every = 250
     c.train.eval_batches = 2
     c.train.ckpt_every = 250
     c.train.max_to_keep = 2
-    c.train.sample_every = 1000  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
+    c.train.sample_every = 500  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
 
     c.data = ml_collections.ConfigDict()
     c.data.path = ""
@@ -119,6 +121,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                             feature_level=3, flow_hidden=96, flow_context=64, flow_corr_levels=4,
                             flow_iters=12))
         c.sample.num_steps = 20
+        c.ema.decay = 0.999
         c.optim.update(dict(lr=1e-4, warmup_steps=1000, grad_clip=0.1, decay_at=1.0, decay_factor=1.0))
         c.ema.every = 10
         c.flow.pairs_per_clip = 0

@@ -358,6 +358,49 @@ def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, norm: dict) -> t
     return rgb_n, dep
 
 
+def planner_depth_norm(stats: dict) -> dict:
+    """The planner's fixed metric depth map {depth_lo, depth_hi, depth_far} from a statistics dict
+    (dataset_statistics output, a PlannerClipLoader's statistics(), or a planner checkpoint's
+    dataset_stats): [depth_lo, depth_hi] = the train split's depth percentiles 0.1 / 99.9."""
+    if "depth_lo" in stats and "depth_hi" in stats:
+        lo, hi, far = float(stats["depth_lo"]), float(stats["depth_hi"]), stats.get("depth_far")
+    else:
+        src = stats.get("dataset", stats)
+        if "depth_percentiles" not in src:
+            raise ValueError("normalisation statistics lack depth_percentiles (pass dataset_statistics(...) output "
+                             "or a planner checkpoint's dataset_stats)")
+        lo, hi = float(src["depth_percentiles"]["0.1"]), float(src["depth_percentiles"]["99.9"])
+        far = src.get("depth_far")
+    if not hi > lo:
+        hi = lo + 1e-3
+    return {"depth_lo": lo, "depth_hi": hi, "depth_far": None if far is None else float(far)}
+
+
+def normalize_planner_frames(rgb, depth, norm: dict):
+    """Frames as the planner sees them: rgb uint8 [..., H, W, 3], depth metres [..., H, W] ->
+    float32 RGB-D [..., H, W, 4] in [-1, 1] (depth clipped at depth_far, then mapped linearly from
+    [depth_lo, depth_hi] and clipped). numpy or jax arrays."""
+    n = planner_depth_norm(norm)
+    xp = _jnp() if _is_jax(rgb) or _is_jax(depth) else np
+    rgb_n = xp.asarray(rgb).astype(xp.float32) * xp.float32(1 / 127.5) - xp.float32(1.0)
+    d = xp.asarray(depth, dtype=xp.float32)
+    if n["depth_far"] is not None:
+        d = xp.minimum(d, xp.float32(n["depth_far"]))
+    d = (d - xp.float32(n["depth_lo"])) * xp.float32(2.0 / (n["depth_hi"] - n["depth_lo"])) - xp.float32(1.0)
+    return xp.concatenate([rgb_n, xp.clip(d, -1.0, 1.0)[..., None]], axis=-1)
+
+
+def denormalize_planner_frames(rgbd, norm: dict):
+    """Inverse of normalize_planner_frames: [..., H, W, 4] in [-1, 1] -> (rgb uint8 [..., H, W, 3],
+    depth float32 metres [..., H, W]). numpy or jax arrays."""
+    n = planner_depth_norm(norm)
+    xp = _jnp() if _is_jax(rgbd) else np
+    x = xp.clip(xp.asarray(rgbd, dtype=xp.float32), -1.0, 1.0)
+    rgb = xp.round((x[..., :3] + 1.0) * 127.5).astype(xp.uint8)
+    depth = (x[..., 3] + 1.0) * xp.float32(0.5 * (n["depth_hi"] - n["depth_lo"])) + xp.float32(n["depth_lo"])
+    return rgb, depth
+
+
 def _is_jax(x) -> bool:
     return type(x).__module__.startswith("jax")  # jax.Array or a tracer; numpy needs no jax import
 
@@ -393,11 +436,8 @@ class PlannerClipLoader(_IndexedLoader):
         starts = [np.arange(s, max(s, e - 1 - span) + 1) for s, e in zip(table.seg_start, table.seg_end)]
         self.anchors = np.concatenate(starts).astype(np.int64)
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_percentiles",))
-        self.depth_lo = float(self.stats["depth_percentiles"]["0.1"])
-        self.depth_hi = float(self.stats["depth_percentiles"]["99.9"])
-        if not self.depth_hi > self.depth_lo:
-            self.depth_hi = self.depth_lo + 1e-3
-        self.depth_far = np.float32(self.stats.get("depth_far", np.inf))
+        self.norm = planner_depth_norm(self.stats)
+        self.depth_lo, self.depth_hi = self.norm["depth_lo"], self.norm["depth_hi"]
         if encoder is None:
             from data_pipelines.rlds_dataset import default_encoder
 
@@ -410,14 +450,10 @@ class PlannerClipLoader(_IndexedLoader):
     def statistics(self) -> dict:
         return {"source": "rlds_planner_clips", "path": self.table.path, "split": self.table.split,
                 "num_frames": self.num_frames, "stride": self.stride, "depth_range": [self.depth_lo, self.depth_hi],
-                "seed": self.seed, "dataset": self.stats}
+                **self.norm, "image_size": self.table.height, "seed": self.seed, "dataset": self.stats}
 
     def _rgbd(self, idx: np.ndarray) -> np.ndarray:
-        rgb = self.table.rgb[idx].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
-        scale = np.float32(2.0 / (self.depth_hi - self.depth_lo))
-        d = (np.minimum(self.table.depth[idx], self.depth_far) - np.float32(self.depth_lo)) * scale - np.float32(1.0)
-        np.clip(d, -1.0, 1.0, out=d)
-        return np.concatenate([rgb, d[..., None]], axis=-1)
+        return normalize_planner_frames(self.table.rgb[idx], self.table.depth[idx], self.norm)
 
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]

@@ -55,30 +55,34 @@ def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> 
 
 
 def _identity_temporal_init(key, shape, dtype=jnp.float32):
-    """Causal temporal conv kernel [3, C, C] that passes frame j through unchanged (last tap)."""
+    """Causal temporal conv kernel [3 C, C] (taps j-2, j-1, j stacked) that passes frame j through."""
     del key
-    k = jnp.zeros(shape, dtype)
-    return k.at[-1].set(jnp.eye(shape[1], shape[2], dtype=dtype))
+    c = shape[1]
+    return jnp.zeros(shape, dtype).at[-c:].set(jnp.eye(c, dtype=dtype))
 
 
 class CausalTemporalConv(nn.Module):
     """1-D conv over the frame axis, causal (frame j sees j-2..j), identity-initialised.
 
-    x [B, K, h, w, C] -> [B, K, h, w, C]."""
+    x [B, K, h, w, C] -> [B, K, h, w, C]. Written as shifted copies + Dense (no conv op), like
+    FrameConv."""
 
     kernel: int = 3
 
     @nn.compact
     def __call__(self, x):
-        b, k, h, w, c = x.shape
-        y = x.transpose(0, 2, 3, 1, 4).reshape(b * h * w, k, c)
-        y = nn.Conv(c, (self.kernel,), padding=[(self.kernel - 1, 0)], kernel_init=_identity_temporal_init,
-                    name="conv")(y)
-        return y.reshape(b, h, w, k, c).transpose(0, 3, 1, 2, 4)
+        k = x.shape[1]
+        xp = jnp.pad(x, ((0, 0), (self.kernel - 1, 0), (0, 0), (0, 0), (0, 0)))
+        cols = jnp.concatenate([xp[:, i:i + k] for i in range(self.kernel)], axis=-1)
+        return nn.Dense(x.shape[-1], kernel_init=_identity_temporal_init, name="conv")(cols)
 
 
 class FrameConv(nn.Module):
-    """2-D conv applied to every frame: [B, K, h, w, C] -> [B, K, h', w', features]."""
+    """2-D 'SAME' conv applied to every frame: [B, K, h, w, C] -> [B, K, h/stride, w/stride, features].
+
+    Written as im2col + Dense, without a conv op: XLA:CPU runs convolutions inside a loop body
+    (the scanned train step, the closed loop's while loop) orders of magnitude slower than
+    outside one (jax-ml/jax#12868), and this UNet runs inside both."""
 
     features: int
     kernel: int = 3
@@ -87,11 +91,17 @@ class FrameConv(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        b, k = x.shape[:2]
         init = nn.initializers.zeros if self.zero_init else nn.initializers.lecun_normal()
-        y = nn.Conv(self.features, (self.kernel, self.kernel), strides=(self.stride, self.stride), padding="SAME",
-                    kernel_init=init, name="conv")(x.reshape((b * k,) + x.shape[2:]))
-        return y.reshape((b, k) + y.shape[1:])
+        if self.kernel == 1 and self.stride == 1:
+            return nn.Dense(self.features, kernel_init=init, name="conv")(x)
+        b, k, h, w, c = x.shape
+        s, r = self.stride, self.kernel // 2
+        if h % s or w % s:
+            raise ValueError(f"frame size {h}x{w} is not divisible by the stride {s}")
+        xp = jnp.pad(x, ((0, 0), (0, 0), (r, r), (r, r), (0, 0)))
+        cols = jnp.concatenate([xp[:, :, i:i + h:s, j:j + w:s] for i in range(self.kernel) for j in range(self.kernel)],
+                               axis=-1)
+        return nn.Dense(self.features, kernel_init=init, name="conv")(cols)
 
 
 class FrameGroupNorm(nn.Module):

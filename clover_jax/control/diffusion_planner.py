@@ -1,0 +1,134 @@
+"""The learned visual planner behind the closed-loop controller's planner interface.
+
+    plan(task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
+        -> {"rgb": uint8 [B, K, H, W, 3], "depth": float32 [B, K, H, W] (metres)}
+
+the same interface as `OraclePlanner`. Each task id maps to an instruction (by default the task's
+held-out validation sentence, never seen in training; any sentence per task can be given), whose
+frozen MiniLM token states are computed once at construction. A plan is a guided DDIM sample of
+K future RGB-D frames from the episode's current observation; depth is mapped back to metres
+with the planner checkpoint's fixed depth range, so a plan feeds the policy directly.
+`plan` is traceable: the controller calls it inside its jitted step (sampler loop "unroll" or
+"scan"; "python" is for sampling outside jit).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
+from clover_jax.envs import tasks
+
+
+def task_sentences(which: str = "validation", overrides: Mapping[str, str] | None = None) -> list[str]:
+    """One instruction per task in TASK_NAMES order: "validation" (held-out) or "train" (first
+    paraphrase) sentences, with per-task `overrides` {task: sentence}."""
+    from clover_jax.language import instructions
+
+    if which not in ("validation", "train"):
+        raise ValueError(f"sentence set must be 'validation' or 'train', got {which!r}")
+    overrides = dict(overrides or {})
+    unknown = [t for t in overrides if t not in tasks.TASK_NAMES]
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown}; valid tasks: {', '.join(tasks.TASK_NAMES)}")
+    out = []
+    for t in tasks.TASK_NAMES:
+        s = overrides.get(t)
+        if s is None:
+            s = instructions.validation_instruction(t) if which == "validation" else instructions.train_instructions(t)[0]
+        if not isinstance(s, str) or not s.strip():
+            raise ValueError(f"instruction for task {t!r} is empty")
+        out.append(s)
+    return out
+
+
+class DiffusionPlanner:
+    """See the module docstring.
+
+    planner/params: a VisualPlanner (clover_jax.models.planner) and its (EMA) parameters;
+    depth_norm: its checkpoint's dataset statistics (depth range); sentences: one per task
+    (TASK_NAMES order; default task_sentences()); encoder: `.encode(list[str])` -> dict(tokens,
+    mask) (default: the project's MiniLM).
+    """
+
+    def __init__(self, planner: Any, params: Any, depth_norm: dict, *, num_steps: int = 10, guidance: float = 4.0,
+                 loop: str = "unroll", sentences: Sequence[str] | None = None, encoder: Any = None):
+        self.planner, self.params = planner, params
+        self.norm = planner_depth_norm(depth_norm)
+        if not 1 <= int(num_steps) <= planner.diffusion.T:
+            raise ValueError(f"num_steps must be in [1, {planner.diffusion.T}] (the schedule's length), got {num_steps}")
+        if not np.isfinite(guidance) or guidance < 0:
+            raise ValueError(f"guidance weight must be finite and >= 0, got {guidance}")
+        if loop not in ("unroll", "scan"):
+            raise ValueError(f"the controller traces the planner: loop must be 'unroll' or 'scan', got {loop!r}")
+        self.num_steps, self.guidance, self.loop = int(num_steps), float(guidance), loop
+        self.num_frames, self.image_size = planner.num_frames, planner.image_size
+        sentences = list(task_sentences() if sentences is None else sentences)
+        if len(sentences) != len(tasks.TASK_NAMES):
+            raise ValueError(f"need one sentence per task ({len(tasks.TASK_NAMES)}), got {len(sentences)}")
+        for t, s in zip(tasks.TASK_NAMES, sentences):
+            if not isinstance(s, str) or not s.strip():
+                raise ValueError(f"instruction for task {t!r} is empty")
+        self.sentences = sentences
+        if encoder is None:
+            from data_pipelines.rlds_dataset import default_encoder
+
+            encoder = default_encoder()
+        enc = encoder.encode(sentences)
+        tok = np.asarray(enc["tokens"], np.float32)
+        if tok.ndim != 3 or tok.shape[-1] != planner.lang_dim:
+            raise ValueError(f"text embeddings must be [num_tasks, L, {planner.lang_dim}] (the planner's text width), "
+                             f"got {tok.shape}")
+        self.text_tokens = jnp.asarray(tok)
+        self.text_mask = jnp.asarray(np.asarray(enc["mask"], bool))
+
+    def check_observation(self, rgb, depth) -> None:
+        s = self.image_size
+        if rgb.ndim != 4 or tuple(rgb.shape[1:]) != (s, s, 3) or tuple(depth.shape) != tuple(rgb.shape[:3]):
+            raise ValueError(f"observations must be rgb [B, {s}, {s}, 3] and depth [B, {s}, {s}] (the planner's image "
+                             f"size), got {tuple(rgb.shape)} and {tuple(depth.shape)}")
+
+    def plan_from_frames(self, task_ids: jax.Array, rgb: jax.Array, depth: jax.Array, rng: jax.Array) -> dict:
+        """rgb uint8 [B, H, W, 3], depth metres [B, H, W] -> plan dict (see the module docstring)."""
+        self.check_observation(rgb, depth)
+        task_ids = jnp.asarray(task_ids, jnp.int32)
+        if not isinstance(task_ids, jax.core.Tracer):
+            bad = np.asarray(task_ids)[(np.asarray(task_ids) < 0) | (np.asarray(task_ids) >= len(tasks.TASK_NAMES))]
+            if bad.size:
+                raise ValueError(f"unknown task id(s) {bad.tolist()}; valid ids are 0..{len(tasks.TASK_NAMES) - 1}")
+        cond = normalize_planner_frames(rgb, depth, self.norm)
+        frames = self.planner.sample(self.params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
+                                     num_steps=self.num_steps, guidance=self.guidance, loop=self.loop)
+        out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
+        return {"rgb": out_rgb, "depth": out_depth}
+
+    def plan(self, task_ids: jax.Array, states, rng: jax.Array) -> dict:
+        """Batched: task_ids [B], states [B], rng [B, 2] -> rgb [B, K, H, W, 3], depth [B, K, H, W]."""
+        obs = states.obs
+        if "rgb" not in obs or "depth" not in obs:
+            raise ValueError("the diffusion planner needs RGB-D observations: build the env with EnvConfig(image_size=...)")
+        return self.plan_from_frames(task_ids, obs["rgb"], obs["depth"], rng)
+
+
+def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:
+    """A DiffusionPlanner around the planner checkpoint at `path` (a training workdir, its
+    checkpoints/ folder, or an exported model folder); kwargs go to DiffusionPlanner (defaults for
+    num_steps / guidance from the checkpoint's sample config)."""
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
+
+    d = resolve_checkpoint_dir(path, "planner checkpoint")
+    planner, params, meta = load_model_from_checkpoint(d)
+    sample = meta["config"].get("sample", {})
+    kwargs.setdefault("num_steps", int(sample.get("num_steps", 10)))
+    kwargs.setdefault("guidance", float(sample.get("guidance", 4.0)))
+    return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
+
+
+def check_planner_matches_policy(planner: DiffusionPlanner, policy_image_size: int) -> None:
+    """A plan must feed the policy directly: same image size, else a clear error."""
+    if planner.image_size != policy_image_size:
+        raise ValueError(f"the planner generates {planner.image_size} px frames but the policy takes "
+                         f"{policy_image_size} px: train or pick a planner at the policy's image size")
