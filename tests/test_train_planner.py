@@ -1,0 +1,113 @@
+"""Planner training end to end on a synthetic RLDS dataset: interrupt, resume, samples, and the
+DiffusionPlanner rebuilt from the checkpoint folder alone."""
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+pytest.importorskip("tensorflow_datasets")
+
+from clover_jax.configs.planner import get_config  # noqa: E402
+from clover_jax.control.diffusion_planner import DiffusionPlanner, planner_from_checkpoint, task_sentences  # noqa: E402
+from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames  # noqa: E402
+from clover_jax.envs import tasks  # noqa: E402
+from data_pipelines.rlds_dataset import write_split  # noqa: E402
+from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episodes  # noqa: E402
+from experiments import train_planner  # noqa: E402
+
+H = W = 16
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("pdata") / "clover_rlds" / "1.0.0")
+    for split, n, scene in (("train", 4, "A"), ("validation", 2, "D")):
+        write_split(path, split, synthetic_episodes(n, height=H, width=W, num_steps=16, scene=scene), height=H,
+                    width=W, episodes_per_shard=2, encoder=HashEncoder(), progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    config = get_config("tiny")
+    config.data.path = dataset
+    config.train.update(dict(num_steps=6, ckpt_every=3, eval_every=3, log_every=3, sample_every=6))
+    workdir = str(tmp_path_factory.mktemp("planner_run"))
+    state, _ = train_planner.run(config, workdir, stop_at_step=3, progress=False, tensorboard=False,
+                                 encoder=HashEncoder())
+    assert int(state.step) == 3
+    state, ev = train_planner.run(config, workdir, progress=False, tensorboard=False, encoder=HashEncoder())
+    return config, workdir, state, ev
+
+
+def test_training_resumes_and_writes_samples(trained):
+    config, workdir, state, ev = trained
+    assert int(state.step) == 6
+    assert np.isfinite(ev["loss"]) and np.isfinite(ev["ema_loss"]) and "flow_loss" in ev
+    steps = [json.loads(l)["step"] for l in open(os.path.join(workdir, "metrics.jsonl"))]
+    assert 3 in steps and 6 in steps
+    assert os.path.exists(os.path.join(workdir, "samples", "step_000006.png"))
+    assert os.path.exists(os.path.join(workdir, "samples", "step_000006.gif"))
+
+
+def test_planner_frames_normalisation_round_trip():
+    norm = {"depth_lo": 0.7, "depth_hi": 1.9, "depth_far": 2.0}
+    r = np.random.default_rng(0)
+    rgb = r.integers(0, 256, (3, 4, 4, 3)).astype(np.uint8)
+    depth = r.uniform(0.7, 1.9, (3, 4, 4)).astype(np.float32)
+    x = normalize_planner_frames(rgb, depth, norm)
+    assert x.shape == (3, 4, 4, 4) and x.min() >= -1 and x.max() <= 1
+    rgb2, depth2 = denormalize_planner_frames(x, norm)
+    np.testing.assert_array_equal(rgb2, rgb)
+    np.testing.assert_allclose(depth2, depth, atol=1e-5)
+    # beyond the far plane: clipped to the range's end
+    _, far = denormalize_planner_frames(normalize_planner_frames(rgb, np.full((3, 4, 4), 90.0, np.float32), norm), norm)
+    np.testing.assert_allclose(far, 1.9, atol=1e-5)
+
+
+def test_diffusion_planner_from_checkpoint(trained):
+    config, workdir, _, _ = trained
+    planner = planner_from_checkpoint(workdir, encoder=HashEncoder(), loop="scan")
+    assert planner.num_frames == config.model.num_frames and planner.image_size == H
+    b = 3
+    r = np.random.default_rng(1)
+    rgb = r.integers(0, 256, (b, H, W, 3)).astype(np.uint8)
+    depth = r.uniform(0.8, 1.8, (b, H, W)).astype(np.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), b)
+    plan = jax.jit(planner.plan_from_frames)(np.array([0, 5, 33], np.int32), rgb, depth, keys)
+    k = config.model.num_frames
+    assert plan["rgb"].shape == (b, k, H, W, 3) and plan["rgb"].dtype == np.uint8
+    assert plan["depth"].shape == (b, k, H, W) and plan["depth"].dtype == np.float32
+    assert np.all(np.isfinite(np.asarray(plan["depth"])))
+    # bad input: clear errors before anything compiles
+    with pytest.raises(ValueError, match="unknown task id"):
+        planner.plan_from_frames(np.array([34]), rgb[:1], depth[:1], keys[:1])
+    with pytest.raises(ValueError, match="image size"):
+        planner.plan_from_frames(np.array([0]), rgb[:1, :8, :8], depth[:1, :8, :8], keys[:1])
+    with pytest.raises(ValueError, match="guidance"):
+        DiffusionPlanner(planner.planner, planner.params, planner.norm, guidance=-1.0, encoder=HashEncoder())
+    with pytest.raises(ValueError, match="num_steps"):
+        DiffusionPlanner(planner.planner, planner.params, planner.norm, num_steps=10_000, encoder=HashEncoder())
+    with pytest.raises(ValueError, match="empty"):
+        DiffusionPlanner(planner.planner, planner.params, planner.norm, encoder=HashEncoder(),
+                         sentences=[""] + task_sentences()[1:])
+    with pytest.raises(ValueError, match="unknown task"):
+        task_sentences(overrides={"fly_away": "go"})
+
+
+class _WideEncoder:
+    def encode(self, sentences):
+        n = len(sentences)
+        return {"tokens": np.zeros((n, 4, 100), np.float32), "mask": np.ones((n, 4), bool),
+                "pooled": np.zeros((n, 100), np.float32)}
+
+
+def test_text_embedding_of_wrong_width_is_refused(trained):
+    _, workdir, _, _ = trained
+    with pytest.raises(ValueError, match="text embeddings must be"):
+        planner_from_checkpoint(workdir, encoder=_WideEncoder())
+    assert len(task_sentences()) == len(tasks.TASK_NAMES)
