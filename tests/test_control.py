@@ -229,3 +229,18 @@ def test_inactive_episodes_never_plan(ctrl):
     for _ in range(3):
         _, ls = act(ls, st, jnp.array([True, False, True]))
     np.testing.assert_array_equal(np.asarray(ls.num_plans), [3, 0, 3])
+
+
+def test_max_plans_per_step_plans_a_sub_batch_round_robin(idm):
+    """max_plans_per_step = 1: one planner row per step; with every plan failing D_R, the rows take turns."""
+    c = _controller(idm, max_plans_per_step=1)
+    c.jit_act = jax.jit(c.act)
+    _, hist = _run(c, 3 * B, d_s=-1.0, d_r=-1.0)
+    plans = np.stack([h.num_plans for h in hist])  # [T, B]
+    np.testing.assert_array_equal(plans.sum(axis=1), np.arange(1, 3 * B + 1))  # exactly one plan per step
+    np.testing.assert_array_equal(plans[B - 1], np.ones(B))  # after B steps each row planned once
+    np.testing.assert_array_equal(plans[-1], np.full(B, 3))
+    with pytest.raises(ValueError, match="max_plans_per_step"):
+        _controller(idm, max_plans_per_step=-1)
+    with pytest.raises(ValueError, match="d_s"):
+        _controller(idm, d_s=float("nan"))

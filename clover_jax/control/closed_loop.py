@@ -80,19 +80,25 @@ class FeedbackController:
 
     def __init__(self, policy: Policy, params: Any, depth_norm: dict, planner: Any, num_subgoals: int, *,
                  d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
-                 gripper_close_threshold: float = 0.4):
+                 gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
             raise ValueError(f"num_subgoals must be >= 1, got {num_subgoals}")
         if subgoal_timeout < 0:
             raise ValueError(f"subgoal_timeout must be >= 0 (0 disables it), got {subgoal_timeout}")
+        if max_plans_per_step < 0:
+            raise ValueError(f"max_plans_per_step must be >= 0 (0: plan the whole batch), got {max_plans_per_step}")
+        for name, v in (("d_s", d_s), ("d_r", d_r)):
+            if not (v == v) or v < 0:
+                raise ValueError(f"{name} must be a non-negative number, got {v}")
         self.policy, self.params, self.planner = policy, params, planner
         self.norm = policy_depth_norm(depth_norm)
         self.K = int(num_subgoals)
         self.d_s, self.d_r = float(d_s), float(d_r)
         self.subgoal_timeout = int(subgoal_timeout)
         self.gripper_close_threshold = float(gripper_close_threshold)
+        self.max_plans_per_step = int(max_plans_per_step)
 
     # ------------------------------------------------------------------ pieces
     def embed(self, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -130,23 +136,43 @@ class FeedbackController:
             num_plans=zi, num_unreachable=zi, num_transitions=zi, rng=jax.random.split(rng, b))
 
     def _replan(self, ls: LoopState, states, need: jax.Array) -> LoopState:
+        """New plans for the rows in `need`. With max_plans_per_step = M < B, only the first M
+        rows that need one are planned (the planner runs on a sub-batch of M); the others keep
+        their flags and are planned at a later step, acting on their current plan meanwhile. That
+        caps the planner's cost per step (the lever for an expensive planner) at the price of
+        batch-independence: when a row is planned then depends on its batch-mates."""
         keys = jax.vmap(jax.random.split)(ls.rng)  # [B, 2, 2]
-        plan = self.planner.plan(ls.task_id, states, keys[:, 1])
-        b, k = plan["rgb"].shape[:2]
+        b = need.shape[0]
+        m = self.max_plans_per_step
+        if m and m < b:
+            # needing rows first, round-robin from an offset that moves with every plan made, so
+            # a row whose plans keep failing D_R cannot starve the others
+            ar = jnp.arange(b)
+            offset = jnp.sum(ls.num_plans) % b
+            rows = jnp.argsort(jnp.where(need, (ar - offset) % b, b + ar))[:m]
+            planned = jnp.zeros((b,), bool).at[rows].set(need[rows])
+        else:
+            rows, planned = jnp.arange(b), need
+        sub = jax.tree.map(lambda x: x[rows], states)
+        plan = self.planner.plan(ls.task_id[rows], sub, keys[rows, 1])
+        n, k = plan["rgb"].shape[:2]
         if k != self.K:
             raise ValueError(f"the planner returned {k} sub-goals, the controller was built for {self.K}")
-        emb = self.embed(plan["rgb"].reshape((b * k,) + plan["rgb"].shape[2:]),
-                         plan["depth"].reshape((b * k,) + plan["depth"].shape[2:]), "goal").reshape(b, k, -1)
+        emb = self.embed(plan["rgb"].reshape((n * k,) + plan["rgb"].shape[2:]),
+                         plan["depth"].reshape((n * k,) + plan["depth"].shape[2:]), "goal").reshape(n, k, -1)
         if k > 1:
             consistency = jnp.max(cosine_distance(emb[:, :-1], emb[:, 1:]), axis=-1)
         else:
-            consistency = jnp.zeros((b,), jnp.float32)
+            consistency = jnp.zeros((n,), jnp.float32)
+        put = lambda full, part: full.at[rows].set(part)
+        consistency = put(ls.plan_consistency, consistency)
         unreachable = consistency > ls.d_r
-        new = ls.replace(plan_rgb=plan["rgb"], plan_depth=plan["depth"], plan_emb=emb,
+        new = ls.replace(plan_rgb=put(ls.plan_rgb, plan["rgb"]), plan_depth=put(ls.plan_depth, plan["depth"]),
+                         plan_emb=put(ls.plan_emb, emb),
                          index=jnp.zeros_like(ls.index), steps_on_subgoal=jnp.zeros_like(ls.index),
                          replan=unreachable, plan_consistency=consistency, num_plans=ls.num_plans + 1,
                          num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32), rng=keys[:, 0])
-        return _where(need, new, ls)
+        return _where(planned, new, ls)
 
     def act(self, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
         rgb, depth = self._check_obs(states)
