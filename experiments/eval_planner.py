@@ -1,0 +1,152 @@
+"""Score visual planners on held-out clips: SSIM / PSNR (RGB), depth RMSE (metres) and the policy's
+goal-embedding distance, per sub-goal k, against the "repeat the conditioning frame" baseline.
+
+  python -m experiments.eval_planner --ckpt runs/planner [--ckpt_noflow runs/planner_noflow] \
+      --policy checkpoints/policy_idm_cpu --data data/clover_rlds/1.0.0 --clips 64 --out outputs/eval_planner.json
+
+Clips come from the validation split (scene D, held-out sentences), drawn with a fixed seed,
+normalised with each planner checkpoint's own depth range. Methods: every planner given
+(`flow` = --ckpt, `no_flow` = --ckpt_noflow: the paper's Table 4 ablation) and `copy_frame`
+(every sub-goal = the conditioning frame; most of the scene is static, so it scores high).
+Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
+true frame k: whether a plan carries the motion the policy needs. LPIPS / FID / FVD need
+pretrained networks that cannot be had offline and are left out.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.reporting import emit_report
+
+
+def goal_distance(policy, params, norm, pred_rgb, pred_depth, true_rgb, true_depth, batch: int = 256) -> np.ndarray:
+    """Mean cosine distance per sub-goal [K] between goal-query embeddings of predicted and true frames."""
+    from clover_jax.data.loaders import normalize_policy_frames
+    from clover_jax.models.policy import cosine_distance
+
+    n, k = pred_rgb.shape[:2]
+    flat = lambda x: x.reshape((n * k,) + x.shape[2:])
+    embed = jax.jit(lambda r, d: policy.embed(params, *normalize_policy_frames(r, d, norm), "goal"))
+    pr, pd, tr, td = flat(pred_rgb), flat(pred_depth), flat(true_rgb), flat(true_depth)
+    out = []
+    for lo in range(0, n * k, batch):
+        sl = slice(lo, lo + batch)
+        out.append(np.asarray(cosine_distance(embed(jnp.asarray(pr[sl]), jnp.asarray(pd[sl])),
+                                              embed(jnp.asarray(tr[sl]), jnp.asarray(td[sl])))))
+    return np.concatenate(out).reshape(n, k).mean(axis=0)
+
+
+def score(pred_rgb, pred_depth, true_rgb, true_depth, policy=None) -> dict:
+    """All metrics per sub-goal for one method (lists of K floats)."""
+    from clover_jax.evaluation.video_metrics import depth_rmse, rgb_metrics
+
+    m = rgb_metrics(pred_rgb, true_rgb)
+    out = {"ssim": m["ssim"], "psnr": m["psnr"], "depth_rmse_m": depth_rmse(pred_depth, true_depth)}
+    if policy is not None:
+        out["goal_embedding_distance"] = goal_distance(*policy, pred_rgb, pred_depth, true_rgb, true_depth)
+    return {k: [round(float(x), 5) for x in v] for k, v in out.items()}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--ckpt", default="runs/planner", help="planner checkpoint (flow regulariser on)")
+    p.add_argument("--ckpt_noflow", default="", help="the same planner trained without the flow regulariser")
+    p.add_argument("--policy", default="checkpoints/policy_idm_cpu", help="IDM for the goal-embedding distance ('' skips)")
+    p.add_argument("--data", default="data/clover_rlds/1.0.0")
+    p.add_argument("--split", default="validation")
+    p.add_argument("--clips", type=int, default=64)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the checkpoint's)")
+    p.add_argument("--guidance", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="outputs/eval_planner.json")
+    p.add_argument("--samples", default="", help="folder for a PNG grid / GIF per planner ('' skips)")
+    a = p.parse_args(argv)
+    if a.clips < 1 or a.batch < 1:
+        p.error("--clips and --batch must be >= 1")
+
+    from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
+
+    planners = {"flow": a.ckpt}
+    if a.ckpt_noflow:
+        planners["no_flow"] = a.ckpt_noflow
+    loaded = {}
+    for name, path in planners.items():
+        d = resolve_checkpoint_dir(path, f"--ckpt ({name})")
+        loaded[name] = (d,) + load_model_from_checkpoint(d)
+    sizes = {n: v[1].image_size for n, v in loaded.items()}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"planners have different image sizes {sizes}")
+    size = next(iter(sizes.values()))
+    policy = None
+    if a.policy:
+        pol, pol_params, pol_meta = load_model_from_checkpoint(resolve_checkpoint_dir(a.policy, "--policy"))
+        if pol.image_size != size:
+            raise ValueError(f"the policy takes {pol.image_size} px frames, the planners generate {size} px")
+        policy = (pol, pol_params, pol_meta["dataset_stats"])
+
+    table = FrameTable.load(a.data, a.split, height=size, width=size)
+    report = {"data": os.path.abspath(a.data), "split": a.split, "num_clips": a.clips, "seed": a.seed,
+              "policy": os.path.abspath(a.policy) if a.policy else None, "methods": {}, "planners": {}}
+    truth = None
+    for name, (d, planner, params, meta) in loaded.items():
+        stats = meta["dataset_stats"]
+        loader = PlannerClipLoader(table, a.clips, seed=a.seed, num_frames=planner.num_frames,
+                                   stride=int(meta["config"]["data"]["stride"]), stats=stats["dataset"])
+        clips = loader.batch_at(0)
+        norm = loader.norm
+        t_rgb, t_d = denormalize_planner_frames(clips["frames_rgbd"], norm)
+        c_rgb, c_d = denormalize_planner_frames(clips["cond_rgbd"], norm)
+        if truth is None:
+            truth = (t_rgb, t_d)
+            k = planner.num_frames
+            report["methods"]["copy_frame"] = score(np.repeat(c_rgb[:, None], k, 1), np.repeat(c_d[:, None], k, 1),
+                                                    t_rgb, t_d, policy)
+        steps = a.steps or int(meta["config"]["sample"]["num_steps"])
+        guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
+        gen = []
+        t0 = time.time()
+        for lo in range(0, a.clips, a.batch):
+            sl = slice(lo, lo + a.batch)
+            keys = jax.random.split(jax.random.PRNGKey(a.seed + lo), len(clips["cond_rgbd"][sl]))
+            gen.append(np.asarray(planner.sample(params, keys, jnp.asarray(clips["cond_rgbd"][sl]),
+                                                 jnp.asarray(clips["lang_tokens"][sl]), jnp.asarray(clips["lang_mask"][sl]),
+                                                 num_steps=steps, guidance=guidance, loop="python")))
+        g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
+        report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy)
+        report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
+                                    "guidance": guidance, "flow_weight": meta["config"]["flow"]["weight"],
+                                    "sampling_s": round(time.time() - t0, 1)}
+        if a.samples:
+            from clover_jax import visualize
+
+            rng_d = (norm["depth_lo"], norm["depth_hi"])
+            visualize.save_png(os.path.join(a.samples, f"{name}.png"),
+                               visualize.plan_grid(c_rgb[:4], c_d[:4], g_rgb[:4], g_d[:4], t_rgb[:4], t_d[:4],
+                                                   depth_range=rng_d))
+            visualize.save_gif(os.path.join(a.samples, f"{name}.gif"),
+                               visualize.plan_animation(c_rgb[0], c_d[0], g_rgb[0], g_d[0], t_rgb[0], t_d[0],
+                                                        depth_range=rng_d))
+    # does each planner beat copy-frame at every k >= 2 (higher SSIM/PSNR, lower RMSE/distance)?
+    base = report["methods"]["copy_frame"]
+    for name in loaded:
+        m = report["methods"][name]
+        better = {}
+        for key, sign in (("ssim", 1), ("psnr", 1), ("depth_rmse_m", -1), ("goal_embedding_distance", -1)):
+            if key in m:
+                better[key] = bool(all(sign * (x - y) > 0 for x, y in zip(m[key][1:], base[key][1:])))
+        report["planners"][name]["beats_copy_frame_at_k_ge_2"] = better
+    emit_report(report, a.out)
+    print(f"scored {list(report['methods'])} on {a.clips} clips", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""Plan metrics: dm-pix SSIM checked against a direct implementation of the SSIM formula, PSNR and
+depth RMSE on hand examples, and the planner evaluation's scoring on a tiny case."""
+import numpy as np
+import pytest
+from scipy.ndimage import correlate1d
+
+from clover_jax.evaluation.video_metrics import depth_rmse, rgb_metrics
+
+
+def _reference_ssim(a, b, max_val=1.0, size=11, sigma=1.5, k1=0.01, k2=0.03):
+    """SSIM of Wang et al. (2004): Gaussian-weighted local moments, 'valid' windows, per channel, mean."""
+    x = np.arange(size) - (size - 1) / 2
+    g = np.exp(-0.5 * (x / sigma) ** 2)
+    g /= g.sum()
+
+    def blur(img):
+        out = correlate1d(correlate1d(img, g, axis=0, mode="constant"), g, axis=1, mode="constant")
+        r = size // 2
+        return out[r:-r, r:-r]
+
+    c1, c2 = (k1 * max_val) ** 2, (k2 * max_val) ** 2
+    vals = []
+    for c in range(a.shape[-1]):
+        u, v = a[..., c].astype(np.float64), b[..., c].astype(np.float64)
+        mu_u, mu_v = blur(u), blur(v)
+        s_uu, s_vv, s_uv = blur(u * u) - mu_u ** 2, blur(v * v) - mu_v ** 2, blur(u * v) - mu_u * mu_v
+        vals.append(((2 * mu_u * mu_v + c1) * (2 * s_uv + c2)) / ((mu_u ** 2 + mu_v ** 2 + c1) * (s_uu + s_vv + c2)))
+    return float(np.mean(vals))
+
+
+def test_ssim_matches_reference_formula():
+    r = np.random.default_rng(0)
+    a = r.integers(0, 256, (2, 3, 32, 32, 3)).astype(np.uint8)
+    noise = r.integers(-40, 40, a.shape)
+    b = np.clip(a.astype(int) + noise, 0, 255).astype(np.uint8)
+    got = rgb_metrics(b, a)["ssim"]
+    ref = np.mean([[_reference_ssim(b[n, k] / 255.0, a[n, k] / 255.0) for k in range(3)] for n in range(2)], axis=0)
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+    np.testing.assert_allclose(rgb_metrics(a, a)["ssim"], 1.0, atol=1e-6)
+
+
+def test_psnr_and_depth_rmse_hand_examples():
+    a = np.zeros((1, 2, 8, 8, 3), np.uint8)
+    b = a.copy()
+    b[:, 0] = 51  # error 0.2 everywhere -> MSE 0.04 -> 13.979 dB
+    b[:, 1] = 255  # error 1.0 -> 0 dB
+    np.testing.assert_allclose(rgb_metrics(b, a)["psnr"], [10 * np.log10(1 / 0.04), 0.0], atol=1e-3)
+    d = np.ones((2, 2, 4, 4), np.float32)
+    e = d.copy()
+    e[:, 1] += 0.1
+    e[0, 0, 0, 0] += 0.4  # one pixel of 16 off by 0.4 in clip 0 only -> sqrt(0.16/16) = 0.1, mean over N 0.05
+    np.testing.assert_allclose(depth_rmse(e, d), [0.05, 0.1], atol=1e-6)
+    with pytest.raises(ValueError, match="must be equal"):
+        depth_rmse(e[:, :1], d)
+
+
+def test_score_prefers_the_true_frames_over_a_copy():
+    from experiments.eval_planner import score
+
+    r = np.random.default_rng(1)
+    true_rgb = r.integers(0, 256, (2, 3, 16, 16, 3)).astype(np.uint8)
+    true_d = r.uniform(0.8, 1.8, (2, 3, 16, 16)).astype(np.float32)
+    perfect = score(true_rgb, true_d, true_rgb, true_d)
+    copy = score(np.repeat(true_rgb[:, :1], 3, 1), np.repeat(true_d[:, :1], 3, 1), true_rgb, true_d)
+    assert perfect["depth_rmse_m"] == [0.0, 0.0, 0.0] and copy["depth_rmse_m"][0] == 0.0
+    assert all(p > c for p, c in zip(perfect["ssim"][1:], copy["ssim"][1:]))
+    assert all(c > 0 for c in copy["depth_rmse_m"][1:])
