@@ -25,19 +25,30 @@ data:
 	$(PY) -m data_pipelines.generate --preset $(or $(PRESET),cpu) --out $(DATA_DIR)
 
 # the main job at a small default: expert-driven CALVIN chains on scene D, a rendered rollout, and the
-# committed trained IDM policy in closed loop (Algorithm 1) with oracle sub-goals on 8 chains of scene D
+# committed trained IDM policy in closed loop (Algorithm 1) with oracle sub-goals on 8 chains of scene D,
+# and plans of the committed diffusion planner from fresh scene-D frames (GIFs in outputs/demo/plans)
 demo:
 	$(PY) -m benchmarks.expert_success --scenes "" --chains 32 --chain-scene D
 	$(PY) -m experiments.render_rollout --scenes D --steps 90 --out outputs/demo
-	$(PY) -m experiments.closed_loop_oracle --ckpt checkpoints/policy_idm_cpu --chains 8 --batch 8 --timeout 10 --out outputs/demo/closed_loop_oracle.json
+	$(PY) -m experiments.closed_loop --planner oracle --ckpt checkpoints/policy_idm_cpu --chains 8 --batch 8 --timeout 10 --out outputs/demo/closed_loop_oracle.json
+	$(PY) -m experiments.plan_demo --planner_ckpt checkpoints/planner_cpu --chains 4 --out outputs/demo/plans
 
-.PHONY: train train-policy train-policy-bc eval-policy
+.PHONY: train train-policy train-policy-bc eval-policy train-planner eval-planner
 DATA_DIR = $(or $(DATA),data/clover_rlds/1.0.0)
-# everything trained so far at the CPU default: demonstration data (if absent), IDM policy, BC baseline;
+# everything at the CPU default: demonstration data (if absent), IDM policy, BC baseline, visual planner;
 # each step resumes from its checkpoint when re-run
 train: $(DATA_DIR)/dataset_info.json
 	$(MAKE) train-policy
 	$(MAKE) train-policy-bc
+	$(MAKE) train-planner
+
+# text-conditioned RGB-D video diffusion planner (flow regulariser on); ARGS="--config.flow.weight=0" for the ablation
+train-planner:
+	$(PY) -m experiments.train_planner --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/planner) --data_path $(DATA_DIR) $(ARGS)
+
+# SSIM / PSNR / depth RMSE / goal-embedding distance per sub-goal on scene-D validation clips, vs copy-frame
+eval-planner:
+	$(PY) -m experiments.eval_planner --ckpt $(or $(PLANNER),runs/planner) $(if $(PLANNER_NOFLOW),--ckpt_noflow $(PLANNER_NOFLOW)) --policy $(or $(IDM),checkpoints/policy_idm_cpu) --data $(DATA_DIR) --out outputs/eval_planner/eval_planner.json --samples outputs/eval_planner
 
 $(DATA_DIR)/dataset_info.json:
 	$(MAKE) data
