@@ -2,7 +2,7 @@
 
 `build_planner(config)` -> `VisualPlanner` (the builder that checkpoints name), with pure functions:
   init(rng) -> params                      (UNet and flow head; the flow head only trains)
-  denoise(params, x_t, cond, t, text, mask) -> v [B, K, H, W, 4]
+  denoise(params, x_t, cond, t, text, mask) -> v [B, K, H, W, 4] (the network outputs x0; v derived)
   sample(params, rng, cond, text, mask, num_steps=, guidance=, loop=) -> frames [B, K, H, W, 4] in [-1, 1]
 make_planner_loss(planner, config) -> loss_fn(params, batch, rng) for clover_jax.training.
 
@@ -82,8 +82,19 @@ class VisualPlanner:
             if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1.0 - 1e-4 or hi > 1.0 + 1e-4:
                 raise ValueError(f"conditioning frame values must lie in [-1, 1] (normalised RGB-D), got [{lo}, {hi}]")
 
+    def v_from_x0(self, x_t, t, x0_pred):
+        """v implied by a clean-sample prediction: v = (sqrt(ab) x_t - x0) / sqrt(1 - ab)."""
+        ab = self.diffusion.alpha_bar[jnp.round(t * self.diffusion.T).astype(jnp.int32)]
+        ab = ab.reshape(ab.shape + (1,) * (x_t.ndim - 1))
+        return (jnp.sqrt(ab) * x_t - x0_pred) / jnp.sqrt(1.0 - ab)
+
     def denoise(self, params, x_t, cond, t, text, mask):
-        return self.net.apply(params, x_t, cond, t, text, mask)
+        """v-prediction [B, K, H, W, 4]. The network itself outputs the clean sample x0 and v is
+        derived from it: the space-to-depth input layer is narrower than the noise it would have
+        to carry through to predict v (or eps) directly, while x0 (mostly zero in residual form)
+        needs no noise in the output. Training minimises the min-SNR-weighted v error of this v,
+        which equals the min(SNR, gamma)-weighted x0 error."""
+        return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask))
 
     def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll"):
         """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual)."""
@@ -130,7 +141,8 @@ def make_planner_loss(planner: VisualPlanner, config) -> Callable[[Any, dict, ja
         use_flow = w_flow > 0 and k > 1
         out = planner.net.apply(params, terms["x_t"], cond, terms["t"], terms["text"], terms["mask"],
                                 return_features=use_flow)
-        v_pred, feats = out if use_flow else (out, None)
+        x0_out, feats = out if use_flow else (out, None)
+        v_pred = planner.v_from_x0(terms["x_t"], terms["t"], x0_out)
         per = jnp.mean((v_pred - terms["v"]) ** 2, axis=(1, 2, 3, 4))
         diffusion_loss = jnp.mean(per * terms["weight"])
         x0_pred = diff.predict_x0(terms["x_t"], terms["t_idx"], v_pred)
