@@ -107,7 +107,7 @@ def main(argv=None):
                "plans_per_subtask": float(plans.mean()),
                "unreachable_plan_share": float(unreach.sum() / max(plans.sum(), 1)),
                "transitions_per_subtask": float(trans.mean()), "steps_per_subtask": float(steps.mean()),
-               "wall_s": round(wall, 1)})
+               "wall_s": round(wall, 1), "chain_successes": [int(x) for x in res["num_successes"]]})
     emit_report(report, a.out)
     print(f"{a.chains} chains on scene {a.scene} in {wall:.0f} s", file=sys.stderr)
 
