@@ -121,7 +121,7 @@ def test_thresholds_are_per_episode(ctrl):
 
 
 def test_subgoal_timeout_advances(idm):
-    _, hist = _run(_controller(idm, d_s=-1.0, d_r=10.0, subgoal_timeout=2), 4)
+    _, hist = _run(_controller(idm, d_s=0.0, d_r=10.0, subgoal_timeout=2), 4)  # D >= 0: never below 0
     np.testing.assert_array_equal(np.stack([h.index for h in hist])[:, 0], [0, 1, 1, 2])
 
 
