@@ -82,15 +82,15 @@ def _base() -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
-    c.train.num_steps = 2500
+    c.train.num_steps = 1600
     c.train.batch_size = 8
     c.train.steps_per_call = 1
     c.train.log_every = 50
-    c.train.eval_every = 250
+    c.train.eval_every = 200
     c.train.eval_batches = 2
-    c.train.ckpt_every = 250
+    c.train.ckpt_every = 200
     c.train.max_to_keep = 2
-    c.train.sample_every = 500  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
+    c.train.sample_every = 400  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
 
     c.data = ml_collections.ConfigDict()
     c.data.path = ""
