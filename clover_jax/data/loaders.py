@@ -340,6 +340,17 @@ def policy_depth_norm(stats: dict) -> dict:
             "depth_far": None if far is None else float(far)}
 
 
+def _unit_rgb_and_clipped_depth(rgb, depth, depth_far):
+    """Shared first step of the policy's and the planner's normalisation: (xp, rgb as float32 in
+    [-1, 1], depth float32 clipped at depth_far (None: no clip)); xp is numpy or jax.numpy."""
+    xp = _jnp() if _is_jax(rgb) or _is_jax(depth) else np
+    rgb_n = xp.asarray(rgb).astype(xp.float32) * xp.float32(1 / 127.5) - xp.float32(1.0)
+    d = xp.asarray(depth, dtype=xp.float32)
+    if depth_far is not None:
+        d = xp.minimum(d, xp.float32(depth_far))
+    return xp, rgb_n, d
+
+
 def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, norm: dict) -> tuple[np.ndarray, np.ndarray]:
     """Frames as the policy sees them: the normalisation of :class:`PolicyPairLoader` batches.
 
@@ -349,11 +360,7 @@ def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, norm: dict) -> t
     (the closed-loop controller normalises env observations with it inside jit).
     """
     n = policy_depth_norm(norm)
-    xp = _jnp() if _is_jax(rgb) or _is_jax(depth) else np
-    rgb_n = xp.asarray(rgb).astype(xp.float32) * xp.float32(1 / 127.5) - xp.float32(1.0)
-    d = xp.asarray(depth, dtype=xp.float32)
-    if n["depth_far"] is not None:
-        d = xp.minimum(d, xp.float32(n["depth_far"]))
+    xp, rgb_n, d = _unit_rgb_and_clipped_depth(rgb, depth, n["depth_far"])
     dep = ((d - xp.float32(n["depth_mean"])) / xp.float32(n["depth_std"]))[..., None]
     return rgb_n, dep
 
@@ -381,11 +388,7 @@ def normalize_planner_frames(rgb, depth, norm: dict):
     float32 RGB-D [..., H, W, 4] in [-1, 1] (depth clipped at depth_far, then mapped linearly from
     [depth_lo, depth_hi] and clipped). numpy or jax arrays."""
     n = planner_depth_norm(norm)
-    xp = _jnp() if _is_jax(rgb) or _is_jax(depth) else np
-    rgb_n = xp.asarray(rgb).astype(xp.float32) * xp.float32(1 / 127.5) - xp.float32(1.0)
-    d = xp.asarray(depth, dtype=xp.float32)
-    if n["depth_far"] is not None:
-        d = xp.minimum(d, xp.float32(n["depth_far"]))
+    xp, rgb_n, d = _unit_rgb_and_clipped_depth(rgb, depth, n["depth_far"])
     d = (d - xp.float32(n["depth_lo"])) * xp.float32(2.0 / (n["depth_hi"] - n["depth_lo"])) - xp.float32(1.0)
     return xp.concatenate([rgb_n, xp.clip(d, -1.0, 1.0)[..., None]], axis=-1)
 
