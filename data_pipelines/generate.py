@@ -35,6 +35,7 @@ from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.sequences import SequenceRecorder
 from clover_jax.language import instructions
+from clover_jax.configs.overrides import apply_overrides
 from data_pipelines.rlds_dataset import RLDSWriter
 
 MAX_TASKS = 5
@@ -174,14 +175,13 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="cpu")
     p.add_argument("--out", default="data/clover_rlds/1.0.0")
-    p.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
-    args = p.parse_args(argv)
-    config = get_config(args.preset)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        if k not in config:
-            raise KeyError(f"unknown config key {k!r}; valid keys are {sorted(config.keys())}")
-        config[k] = type(config[k])(v) if not isinstance(config[k], tuple) else tuple(float(x) for x in v.split(","))
+    p.add_argument("--set", nargs="*", default=[],
+                   help="config overrides key=value (also accepted as --config.key=value)")
+    args, rest = p.parse_known_args(argv)
+    bad = [x for x in rest if not x.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognised arguments: {' '.join(bad)}")
+    config = apply_overrides(get_config(args.preset), list(args.set) + rest)
     generate(config, args.out)
 
 

@@ -45,6 +45,8 @@ def main(argv=None):
     p.add_argument("--d_s", type=float, default=0.02)
     p.add_argument("--d_r", type=float, default=1.0)
     p.add_argument("--timeout", type=int, default=0, help="advance after this many steps on one sub-goal (0: off)")
+    p.add_argument("--failures", action="store_true",
+                   help="classify every failed subtask (clover_jax.evaluation.failures) into the report")
     p.add_argument("--out", default="")
     p.add_argument("--no_progress", action="store_true")
     a = p.parse_args(argv)
@@ -91,7 +93,7 @@ def main(argv=None):
 
     t0 = time.time()
     res = evaluate_chains(env, ctrl, chains, jax.random.PRNGKey(a.seed), budget=a.budget, batch_size=a.batch,
-                          progress=not a.no_progress, on_subtask=on_subtask)
+                          progress=not a.no_progress, on_subtask=on_subtask, track=a.failures)
     wall = time.time() - t0
     # controller figures over the subtasks that ran (alive before the subtask)
     plans = np.concatenate([c.num_plans[m] for m, c, _, _ in stats])
@@ -108,6 +110,11 @@ def main(argv=None):
                "unreachable_plan_share": float(unreach.sum() / max(plans.sum(), 1)),
                "transitions_per_subtask": float(trans.mean()), "steps_per_subtask": float(steps.mean()),
                "wall_s": round(wall, 1), "chain_successes": [int(x) for x in res["num_successes"]]})
+    if a.failures:
+        from clover_jax.evaluation.failures import failure_table
+
+        report["failure_analysis"] = failure_table([(r["task"], r["mode"], r["wrong_object"]) for r in res["failures"]])
+        report["failure_records"] = res["failures"]
     emit_report(report, a.out)
     print(f"{a.chains} chains on scene {a.scene} in {wall:.0f} s", file=sys.stderr)
 

@@ -38,7 +38,7 @@ class EnvFailureCounter:
         counter.counters()  # {"nonfinite_actions": int, ...}                # your own callback
 
     It relies on what evaluate_chains does today: `on_subtask(result, alive)` is called once per
-    batched subtask, `chain_len` times per batch; the env's `State.metrics` counters accumulate
+    batched subtask (`on_subtask(result, alive, idx)`), `chain_len` times per batch; the env's `State.metrics` counters accumulate
     from the chain's reset and are carried across its subtasks; rows that do not run a subtask
     (chains that already failed, batch padding) are frozen. So after a batch's last subtask,
     `result.final.metrics[k]` holds each row's whole-chain total (0 for padding), and the sum
@@ -53,7 +53,7 @@ class EnvFailureCounter:
         self.totals = dict.fromkeys(ENV_FAILURE_COUNTERS, 0)
         self.chains_affected = dict.fromkeys(ENV_FAILURE_COUNTERS, 0)
 
-    def __call__(self, result, alive=None) -> None:
+    def __call__(self, result, alive=None, idx=None) -> None:
         self.calls += 1
         if self.calls % self.chain_len:
             return

@@ -1,11 +1,12 @@
 """Command-line overrides for ConfigDicts: `--config.a.b=value` (or `a.b=value`).
 
-The value is parsed as a Python literal (ints, floats, bools, tuples, strings) and must be
-compatible with the key's existing type; unknown keys are an error naming the key.
+The value is parsed as a Python literal (ints, floats, bools, tuples, strings; `inf` is a float)
+and must be compatible with the key's existing type; unknown keys are an error naming the key.
 """
 from __future__ import annotations
 
 import ast
+import re
 from typing import Iterable
 
 import ml_collections
@@ -17,7 +18,8 @@ def _parse_value(text: str, current):
     if isinstance(current, str):
         return text
     try:
-        value = ast.literal_eval(text)
+        # "inf" / "-inf" as a float (D_R = inf turns replanning off); 1e999 parses to inf
+        value = ast.literal_eval(re.sub(r"\binf\b", "1e999", text))
     except (ValueError, SyntaxError):
         value = text
     if isinstance(current, bool):

@@ -8,7 +8,8 @@ Every control step, for a batch of B episodes at once:
      a replan is requested for the next step (this step still acts on it, as the release does).
   2. If D(g_cur(O_now), g_goal(O_sub)) < D_S the sub-goal index advances (optionally also after
      `subgoal_timeout` steps on one sub-goal, the release's rule the paper does not mention).
-  3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1).
+  3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
+     the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
 D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
 threshold sweep is one batch of (episode, threshold) pairs.
 
@@ -37,10 +38,12 @@ class LoopState:
     plan_rgb uint8 [B,K,H,W,3], plan_depth float32 [B,K,H,W]: the current sub-goals (metres);
     plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
-    thresholds; distance float32: D(now, sub-goal) at the last step; plan_consistency float32: max
+    thresholds; timeout int32: advance after this many steps on one sub-goal (0: never); distance float32: D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
-    (plans rejected by D_R), num_transitions; rng [B, 2]: each episode's planner key (an episode's
-    plans do not depend on its batch-mates).
+    (plans rejected by D_R), num_transitions; subgoal_steps int32 [B, SUBGOAL_HIST_BINS]: how many
+    sub-goals were left after 1, 2, ... steps on them (last bin: that many or more; the paper's
+    Fig. 5b histogram); rng [B, 2]: each episode's planner key (an episode's plans do not depend on
+    its batch-mates).
     """
 
     task_id: jax.Array
@@ -52,12 +55,17 @@ class LoopState:
     replan: jax.Array
     d_s: jax.Array
     d_r: jax.Array
+    timeout: jax.Array
     distance: jax.Array
     plan_consistency: jax.Array
     num_plans: jax.Array
     num_unreachable: jax.Array
     num_transitions: jax.Array
+    subgoal_steps: jax.Array
     rng: jax.Array
+
+
+SUBGOAL_HIST_BINS = 41  # bin i: left after i steps (bin 0 unused), bin 40: after >= 40
 
 
 def _where(mask, new, old):
@@ -117,9 +125,10 @@ class FeedbackController:
         return obs["rgb"], obs["depth"]
 
     # ------------------------------------------------------------------ protocol
-    def init(self, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None) -> LoopState:
-        """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r: scalars or [B] arrays
-        (default: the controller's)."""
+    def init(self, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None) -> LoopState:
+        """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout: scalars or
+        [B] arrays (default: the controller's), so one batch can hold several settings. rng: one
+        key (split into B episode keys) or per-episode keys [B, 2]."""
         rgb, _ = self._check_obs(states)
         b, s = rgb.shape[0], self.policy.image_size
         e = jax.eval_shape(lambda: self.embed(rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
@@ -132,8 +141,11 @@ class FeedbackController:
             plan_emb=jnp.zeros((b, self.K, e), jnp.float32),
             index=zi, steps_on_subgoal=zi, replan=jnp.ones((b,), bool),
             d_s=full(d_s, self.d_s), d_r=full(d_r, self.d_r),
+            timeout=jnp.broadcast_to(jnp.asarray(self.subgoal_timeout if timeout is None else timeout, jnp.int32), (b,)),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
-            num_plans=zi, num_unreachable=zi, num_transitions=zi, rng=jax.random.split(rng, b))
+            num_plans=zi, num_unreachable=zi, num_transitions=zi,
+            subgoal_steps=jnp.zeros((b, SUBGOAL_HIST_BINS), jnp.int32),
+            rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b))
 
     def _replan(self, ls: LoopState, states, need: jax.Array) -> LoopState:
         """New plans for the rows in `need`. With max_plans_per_step = M < B, only the first M
@@ -186,21 +198,17 @@ class FeedbackController:
         e_cur = self.embed(rgb, depth, "cur")
         idx = jnp.minimum(ls.index, self.K - 1)
         d = cosine_distance(e_cur, ls.plan_emb[rows, idx])
-        advance = d < ls.d_s
-        if self.subgoal_timeout:
-            advance |= ls.steps_on_subgoal + 1 >= self.subgoal_timeout
+        advance = (d < ls.d_s) | ((ls.timeout > 0) & (ls.steps_on_subgoal + 1 >= ls.timeout))
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
-        # The full forward pass re-encodes both frames. Acting from the embeddings already at hand
-        # (Policy.predict_action_from_embeddings, equal to 1e-5 on a batch) would halve the encoder
-        # passes, but one 16-chain run with it scored avg. length 0.125 against 0.75 (32 chains)
-        # with this path; unexplained yet (chaotic divergence or a bug), so the measured path stays.
-        r_now, d_now = normalize_policy_frames(rgb, depth, self.norm)
-        r_goal, d_goal = normalize_policy_frames(ls.plan_rgb[rows, goal], ls.plan_depth[rows, goal], self.norm)
-        action = self.policy.predict_action(self.params, {"rgb_cur": r_now, "depth_cur": d_now, "rgb_goal": r_goal,
-                                                          "depth_goal": d_goal}, self.gripper_close_threshold)
+        # the plan's goal embeddings are already at hand: act from them (equal to the full forward
+        # pass to ~3e-6 with the same gripper decisions on 256 real scene-D pairs; tests/test_control)
+        action = self.policy.predict_action_from_embeddings(self.params, e_cur, ls.plan_emb[rows, goal],
+                                                            self.gripper_close_threshold)
+        spent = jnp.minimum(ls.steps_on_subgoal + 1, SUBGOAL_HIST_BINS - 1)
         ls = ls.replace(index=index, steps_on_subgoal=jnp.where(advance, 0, ls.steps_on_subgoal + 1), distance=d,
-                        num_transitions=ls.num_transitions + advance.astype(jnp.int32))
+                        num_transitions=ls.num_transitions + advance.astype(jnp.int32),
+                        subgoal_steps=ls.subgoal_steps.at[rows, spent].add(advance.astype(jnp.int32)))
         return action, ls
 
 

@@ -1,0 +1,77 @@
+"""Configs for closed-loop evaluation (experiments/evaluate.py, experiments/sweep_thresholds.py).
+
+`get_config(preset)` returns an `ml_collections.ConfigDict`; presets:
+  tiny   tests: 2 chains, batch 2, budget 8, K = 2, 16 px checkpoints are the caller's
+  cpu    the CPU default: 32 chains on scene D, batch 16 (finishes in well under an hour per
+         oracle-planner method on 2 cores)
+  paper  accelerators: CALVIN's 1000 chains, batch 250
+
+Sections:
+  top level  scene, chains, chain_seed, budget (steps per subtask, CALVIN 360), batch, methods
+             (comma-separated names from clover_jax.control.methods.METHODS), checkpoints
+  control    K, stride (oracle planner), D_S, D_R, the release's sub-goal timeout, open-loop
+             intervals, which planner the ablations (open_loop, no_replan, timeout) use, gripper
+             threshold override, planner cost cap
+  planner    diffusion sampler settings (DDIM steps, guidance)
+  sweep      the D_S x D_R grid of sweep_thresholds (D_R = inf means "no replanning")
+Override any key from the command line: `--config.control.d_s=0.03`.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+PRESETS = ("tiny", "cpu", "paper")
+
+
+def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown evaluation preset {preset!r}; choose one of {PRESETS}")
+    c = ml_collections.ConfigDict()
+    c.preset = preset
+    c.scene = "D"
+    c.chains = 32
+    c.chain_seed = 0
+    c.budget = 360
+    c.batch = 16
+    c.methods = "clover_oracle,open_loop,no_replan,timeout"
+    c.idm_ckpt = "checkpoints/policy_idm_cpu"
+    c.bc_ckpt = "checkpoints/policy_bc_cpu"
+    c.planner_ckpt = "checkpoints/planner_cpu"
+    c.failures = True  # classify failed subtasks (clover_jax.evaluation.failures)
+
+    c.control = ml_collections.ConfigDict()
+    c.control.num_subgoals = 8
+    c.control.stride = 5
+    c.control.d_s = 0.02
+    c.control.d_r = 1.0
+    c.control.timeout = 10  # the "timeout" method: the official release's sub-goal timeout (steps)
+    c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
+    c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
+    c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
+    c.control.max_plans_per_step = 0  # 0: plan every episode that needs it (batch-independent)
+
+    c.planner = ml_collections.ConfigDict()
+    c.planner.ddim_steps = 5
+    c.planner.guidance = 4.0
+
+    c.sweep = ml_collections.ConfigDict()
+    c.sweep.method = "clover_oracle"
+    c.sweep.d_s = (0.005, 0.01, 0.02, 0.03, 0.05)
+    c.sweep.d_r = (1.0, float("inf"))
+
+    if preset == "tiny":
+        c.chains = 2
+        c.batch = 2
+        c.budget = 8
+        c.control.num_subgoals = 2
+        c.control.stride = 2
+        c.control.timeout = 3
+        c.control.open_loop_dt = (2,)
+        c.planner.ddim_steps = 2
+        c.sweep.d_s = (0.0, 5.0)
+        c.sweep.d_r = (float("inf"),)
+    elif preset == "paper":
+        c.chains = 1000
+        c.batch = 250
+        c.planner.ddim_steps = 20
+    return c

@@ -1,0 +1,97 @@
+"""The evaluated methods, each one name, as settings of the same two controllers.
+
+  clover         diffusion planner + IDM + Algorithm 1 (D_S, D_R, no timeout)
+  clover_oracle  the same with the oracle planner (perfect sub-goals)
+  open_loop      sub-goal index advances every dt steps, a new plan when the plan is used up;
+                 no D_S, no D_R (paper section 4.3; one row per dt in control.open_loop_dt)
+  no_replan      Algorithm 1 with D_R off
+  timeout        Algorithm 1 plus the official release's rule: advance after `timeout` steps on
+                 one sub-goal
+  bc             the behaviour-cloning policy with the instruction, no planner
+
+Every method but `bc` is a FeedbackController whose D_S / D_R / timeout are per-episode arrays
+of its loop state, so all rows that share a planner run as one batch of (chain, method) pairs
+through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
+The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
+PLANNERS = ("oracle", "diffusion")
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodRow:
+    """One evaluated row: `label` (report key, e.g. "open_loop_dt5"), `method` (one of METHODS),
+    `planner` ("oracle" | "diffusion" | None for bc) and the controller settings."""
+
+    label: str
+    method: str
+    planner: str | None
+    d_s: float = 0.0
+    d_r: float = math.inf
+    timeout: int = 0
+
+
+def _check_threshold(name: str, v) -> float:
+    v = float(v)
+    if math.isnan(v) or v < 0:
+        raise ValueError(f"{name} must be a non-negative number (inf: off), got {v}")
+    return v
+
+
+def parse_methods(text: str) -> list[str]:
+    """'a,b' -> ['a', 'b']; unknown or repeated names are a ValueError listing the valid ones."""
+    names = [m.strip() for m in str(text).split(",") if m.strip()]
+    if not names:
+        raise ValueError(f"no method given; valid methods: {', '.join(METHODS)}")
+    bad = [m for m in names if m not in METHODS]
+    if bad:
+        raise ValueError(f"unknown method(s) {bad}; valid methods: {', '.join(METHODS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"method listed twice in {names}")
+    return names
+
+
+def expand_methods(names: list[str], control) -> list[MethodRow]:
+    """The rows for method `names` under the `control` config section (see
+    clover_jax.configs.evaluation); bad thresholds / intervals are a ValueError."""
+    d_s = _check_threshold("control.d_s", control.d_s)
+    d_r = _check_threshold("control.d_r", control.d_r)
+    ablation = str(control.ablation_planner)
+    if ablation not in PLANNERS:
+        raise ValueError(f"control.ablation_planner must be one of {PLANNERS}, got {ablation!r}")
+    timeout = int(control.timeout)
+    if timeout < 1:
+        raise ValueError(f"control.timeout must be >= 1 (the timeout method's steps per sub-goal), got {timeout}")
+    dts = [int(x) for x in np.atleast_1d(control.open_loop_dt)]
+    if not dts or min(dts) < 1:
+        raise ValueError(f"control.open_loop_dt must hold intervals >= 1, got {tuple(control.open_loop_dt)}")
+    rows = []
+    for m in parse_methods(",".join(names)):
+        if m == "clover":
+            rows.append(MethodRow(m, m, "diffusion", d_s, d_r, 0))
+        elif m == "clover_oracle":
+            rows.append(MethodRow(m, m, "oracle", d_s, d_r, 0))
+        elif m == "open_loop":
+            rows += [MethodRow(f"open_loop_dt{dt}", m, ablation, 0.0, math.inf, dt) for dt in dts]
+        elif m == "no_replan":
+            rows.append(MethodRow(m, m, ablation, d_s, math.inf, 0))
+        elif m == "timeout":
+            rows.append(MethodRow(m, m, ablation, d_s, d_r, timeout))
+        else:
+            rows.append(MethodRow(m, m, None))
+    return rows
+
+
+def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray]:
+    """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
+    episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N]}."""
+    rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
+    return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
+            "timeout": rep([r.timeout for r in rows], np.int32)}

@@ -1,0 +1,298 @@
+"""CALVIN-style evaluation of CLOVER, its ablations, open loop and BC on the same chains.
+
+    python -m experiments.evaluate                                   # cpu preset, scene D, 32 chains
+    python -m experiments.evaluate --config.methods=clover,clover_oracle,open_loop,bc \
+        --config.chains=100 --config.control.open_loop_dt="(3, 5, 10)" --out outputs/eval
+    python -m experiments.evaluate --preset paper                    # 1000 chains, on an accelerator
+
+Protocol: chains of 5 subtasks from `generate_chains(N, chain_seed)` (the first N of the seed's
+fixed 1000), 360 steps per subtask, nothing reset between subtasks, a chain stops at its first
+failure. Methods (clover_jax.control.methods): every method that shares a planner runs as ONE
+batch of (chain, method) pairs through one compiled rollout, with the method's D_S / D_R /
+timeout as per-episode arrays; `bc` runs on its own. Writes `<out>/evaluation.json` (resolved
+config, checkpoint identities, per method: SR_1..SR_5 and average length with 95% bootstrap
+intervals, per-task success, env failure counters, plans / transitions / D_R rejections per
+subtask, the steps-per-sub-goal histogram, failure modes of failed subtasks; paired differences
+against the reference method), `<out>/evaluation.md` (the tables) and
+`<out>/steps_per_subgoal.png` (paper Fig. 5b).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from clover_jax.configs import evaluation as eval_configs
+from clover_jax.configs.overrides import apply_overrides
+from clover_jax.control import methods as methods_lib
+from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
+
+
+def _finite_json(x):
+    """inf / nan floats -> strings, so the report is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_json(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return str(x)
+    return x
+
+
+def checkpoint_identity(path: str) -> dict:
+    """{path, step, meta_sha256} of a checkpoint folder (what a report needs to name a model)."""
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    d = resolve_checkpoint_dir(path, "checkpoint")
+    meta = read_meta(d)
+    blob = json.dumps(meta, sort_keys=True, default=str).encode()
+    return {"path": os.path.abspath(d), "step": meta.get("step"), "meta_sha256": hashlib.sha256(blob).hexdigest()}
+
+
+def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budget: int, batch: int,
+                  track: bool = True, progress: bool = True) -> dict:
+    """Run `rows` (MethodRows sharing `controller`) on `chains` as one batch of (chain, row)
+    episodes. Returns {label: {num_successes [N], steps [N, L], failures [...], env_failures {...},
+    plans, unreachable, transitions (totals over attempted subtasks), subtasks, subgoal_steps
+    [bins] (histogram)}}."""
+    from clover_jax.envs.rollout import evaluate_chains
+
+    n, r = len(chains), len(rows)
+    feedback = rows[0].planner is not None
+    if any((row.planner is not None) != feedback for row in rows):
+        raise ValueError("evaluate_rows: rows must all be feedback methods or all bc")
+    total = n * r
+    per_ep = {k: np.zeros(total, np.int64) for k in ("plans", "unreachable", "transitions", "subtasks")}
+    env_fail = {k: np.zeros(total, np.int64) for k in ENV_FAILURE_COUNTERS}
+    hist = None
+
+    def on_subtask(res, alive, idx):
+        nonlocal hist
+        first = np.r_[True, idx[1:] != idx[:-1]]  # padding repeats the last real episode
+        ep, live = idx[first], alive[first]
+        metrics = jax.device_get(res.final.metrics)
+        for k in ENV_FAILURE_COUNTERS:  # cumulative over the chain, so the latest value is the total
+            env_fail[k][ep] = np.asarray(metrics[k])[first]
+        per_ep["subtasks"][ep[live]] += 1
+        if feedback:
+            cs = jax.device_get(res.controller)
+            for key, field in (("plans", "num_plans"), ("unreachable", "num_unreachable"),
+                               ("transitions", "num_transitions")):
+                per_ep[key][ep[live]] += np.asarray(getattr(cs, field))[first][live]
+            h = np.asarray(cs.subgoal_steps)[first][live]
+            hist = np.zeros((total, h.shape[-1]), np.int64) if hist is None else hist
+            np.add.at(hist, ep[live], h)
+
+    res = evaluate_chains(env, controller, list(chains) * r, jax.random.PRNGKey(seed), budget=budget,
+                          batch_size=batch, progress=progress, on_subtask=on_subtask, track=track,
+                          row_params=methods_lib.row_settings(rows, n) if feedback else None,
+                          chain_ids=np.tile(np.arange(n), r))
+    out = {}
+    for i, row in enumerate(rows):
+        sl = slice(i * n, (i + 1) * n)
+        fails = [dict(f, chain=f["chain"] - i * n) for f in res.get("failures", []) if sl.start <= f["chain"] < sl.stop]
+        out[row.label] = {
+            "num_successes": res["num_successes"][sl], "steps": res["steps"][sl], "failures": fails,
+            "env_failures": {k: int(v[sl].sum()) for k, v in env_fail.items()},
+            **{k: int(v[sl].sum()) for k, v in per_ep.items()},
+            "subgoal_steps": None if hist is None else hist[sl].sum(axis=0),
+        }
+    return out
+
+
+def row_report(row, result: dict, chains: list, *, seed: int, checkpoint: str) -> dict:
+    """closed_loop_summary of one method row plus its controller figures and failure modes."""
+    from clover_jax.evaluation.failures import failure_table
+
+    sub = max(result["subtasks"], 1)
+    extra = {"method": row.method, "d_s": row.d_s, "d_r": row.d_r if np.isfinite(row.d_r) else "off",
+             "subgoal_timeout": row.timeout, "subtasks_run": result["subtasks"],
+             "chain_successes": [int(x) for x in result["num_successes"]]}
+    if row.planner is not None:
+        hist = result["subgoal_steps"]
+        extra.update(plans_per_subtask=result["plans"] / sub, transitions_per_subtask=result["transitions"] / sub,
+                     unreachable_plan_share=result["unreachable"] / max(result["plans"], 1),
+                     steps_per_subgoal_hist=[int(x) for x in hist])
+    extra["failure_analysis"] = failure_table([(f["task"], f["mode"], f["wrong_object"]) for f in result["failures"]])
+    extra["failure_records"] = result["failures"]
+    return closed_loop_summary(result["num_successes"], chains, seed=seed, planner=row.planner or "none",
+                               checkpoint=checkpoint, failure_counters=result["env_failures"],
+                               steps=result["steps"], extra=extra)
+
+
+def markdown(report: dict) -> str:
+    from clover_jax.evaluation import stats
+
+    rows = report["methods"]
+    lines = [f"# Evaluation on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
+             f"{report['config']['chain_seed']}\n", stats.format_metrics_table(rows), ""]
+    ref = report.get("reference")
+    if ref and len(rows) > 1:
+        lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",
+                  "| method | diff | 95% CI | chains longer / shorter / tied |", "|---|---:|---|---|"]
+        for name, d in report["paired_vs_reference"].items():
+            ci = d["avg_len_diff_ci"]
+            lines.append(f"| {name} | {d['avg_len_diff']:+.2f} | [{ci[0]:+.2f}, {ci[1]:+.2f}] | "
+                         f"{d['chains_a_longer']} / {d['chains_b_longer']} / {d['chains_tied']} |")
+        lines.append("")
+    lines += ["| method | plans / subtask | transitions / subtask | D_R rejections | failed subtasks: top modes |",
+              "|---|---:|---:|---:|---|"]
+    for name, r in rows.items():
+        fa = r["failure_analysis"]
+        top = ", ".join(f"{m} {c}" for m, c in sorted(fa["by_mode"].items(), key=lambda kv: -kv[1]) if c)[:120]
+        if "plans_per_subtask" in r:
+            lines.append(f"| {name} | {r['plans_per_subtask']:.1f} | {r['transitions_per_subtask']:.1f} | "
+                         f"{100 * r['unreachable_plan_share']:.0f}% | {top or '-'} |")
+        else:
+            lines.append(f"| {name} | - | - | - | {top or '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_subgoal_steps(report: dict, path: str) -> None:
+    """Paper Fig. 5b: how many steps each sub-goal took before the controller moved on."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, r in report["methods"].items():
+        h = np.asarray(r.get("steps_per_subgoal_hist") or [], float)
+        if h.sum() > 0:
+            ax.plot(np.arange(1, len(h)), h[1:] / h.sum(), marker=".", label=name)
+    ax.set_xlabel(f"steps on a sub-goal (last bin: >= {len(h) - 1 if h.size else '?'})")
+    ax.set_ylabel("share of sub-goals")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def build_controller(planner_kind: str, cfg, env, *, size: int):
+    """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None)."""
+    c = cfg.control
+    grip = {} if c.gripper_close_threshold < 0 else {"gripper_close_threshold": float(c.gripper_close_threshold)}
+    if planner_kind is None:
+        from clover_jax.control.bc_controller import bc_controller_from_checkpoint
+
+        return bc_controller_from_checkpoint(cfg.bc_ckpt, **grip)
+    from clover_jax.control.closed_loop import controller_from_checkpoint
+
+    if planner_kind == "oracle":
+        from clover_jax.control.oracle_planner import OraclePlanner
+
+        planner = OraclePlanner(env, num_frames=c.num_subgoals, stride=c.stride)
+    else:
+        from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
+
+        planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
+                                          guidance=float(cfg.planner.guidance))
+        check_planner_matches_policy(planner, size)
+        if planner.num_frames < c.num_subgoals:
+            raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "
+                             f"{planner.num_frames} frames")
+        if planner.num_frames != c.num_subgoals:
+            raise ValueError(f"control.num_subgoals must equal the planner's K = {planner.num_frames}")
+    return controller_from_checkpoint(cfg.idm_ckpt, planner, c.num_subgoals, d_s=float(c.d_s),
+                                      d_r=float(c.d_r), max_plans_per_step=int(c.max_plans_per_step), **grip)
+
+
+def check_config(cfg) -> list:
+    """Everything that can be refused before a compile: methods, thresholds, chains, checkpoints."""
+    from clover_jax.envs import chains as chains_lib
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    rows = methods_lib.expand_methods(methods_lib.parse_methods(cfg.methods), cfg.control)
+    for name in ("chains", "batch", "budget"):
+        if int(cfg[name]) < 1:
+            raise ValueError(f"{name} must be >= 1, got {cfg[name]}")
+    if cfg.control.num_subgoals < 1 or cfg.control.stride < 1:
+        raise ValueError("control.num_subgoals and control.stride must be >= 1")
+    if cfg.control.max_plans_per_step < 0:
+        raise ValueError("control.max_plans_per_step must be >= 0")
+    chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
+    sizes = {}
+    needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),
+             "planner_ckpt": any(r.planner == "diffusion" for r in rows)}
+    for key, needed in needs.items():
+        if needed:
+            meta = read_meta(resolve_checkpoint_dir(cfg[key], key))
+            model = meta["config"]["model"]
+            sizes[key] = int(model.get("image_size", 0))
+            kind = model.get("kind")
+            want = {"idm_ckpt": "idm", "bc_ckpt": "bc"}.get(key)
+            if want and kind != want:
+                raise ValueError(f"{key} {cfg[key]!r} holds a {kind!r} policy, expected {want!r}")
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"checkpoints disagree on the image size: {sizes}")
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="cpu", choices=eval_configs.PRESETS)
+    p.add_argument("--out", default="outputs/eval", help="folder for evaluation.json / .md / .png")
+    p.add_argument("--no_progress", action="store_true")
+    a, rest = p.parse_known_args(sys.argv[1:] if argv is None else argv)
+    bad = [x for x in rest if not x.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
+    cfg = apply_overrides(eval_configs.get_config(a.preset), rest)
+    report = run_evaluation(cfg, progress=not a.no_progress)
+    os.makedirs(a.out, exist_ok=True)
+    emit_report(report, os.path.join(a.out, "evaluation.json"))
+    with open(os.path.join(a.out, "evaluation.md"), "w") as f:
+        f.write(markdown(report))
+    if any(r.get("steps_per_subgoal_hist") for r in report["methods"].values()):
+        plot_subgoal_steps(report, os.path.join(a.out, "steps_per_subgoal.png"))
+    print(markdown(report), file=sys.stderr)
+
+
+def run_evaluation(cfg, progress: bool = True) -> dict:
+    """The whole evaluation of `cfg` (clover_jax.configs.evaluation) -> the report dict."""
+    from clover_jax.envs import chains as chains_lib
+    from clover_jax.envs.env import EnvConfig, PlayTableEnv
+    from clover_jax.evaluation import stats
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    rows = check_config(cfg)
+    chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
+    ckpt_key = "idm_ckpt" if any(r.planner for r in rows) else "bc_ckpt"
+    size = int(read_meta(resolve_checkpoint_dir(cfg[ckpt_key], ckpt_key))["config"]["model"]["image_size"])
+    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size))
+    t0 = time.time()
+    reports, walls = {}, {}
+    groups = {}
+    for row in rows:
+        groups.setdefault(row.planner, []).append(row)
+    for planner_kind, group in groups.items():
+        t = time.time()
+        ctrl = build_controller(planner_kind, cfg, env, size=size)
+        res = evaluate_rows(env, ctrl, group, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
+                            batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
+        ckpt = checkpoint_identity(cfg.bc_ckpt if planner_kind is None else cfg.idm_ckpt)["path"]
+        for row in group:
+            reports[row.label] = row_report(row, res[row.label], chains, seed=int(cfg.chain_seed), checkpoint=ckpt)
+        walls[str(planner_kind or "bc")] = round(time.time() - t, 1)
+    order = [r.label for r in rows]
+    reports = {k: reports[k] for k in order}
+    ref = "clover" if "clover" in reports else order[0]
+    paired = {k: stats.paired_difference(reports[k]["chain_successes"], reports[ref]["chain_successes"])
+              for k in order if k != ref}
+    idents = {k: checkpoint_identity(cfg[k]) for k, used in (
+        ("idm_ckpt", any(r.planner for r in rows)), ("bc_ckpt", any(r.planner is None for r in rows)),
+        ("planner_ckpt", any(r.planner == "diffusion" for r in rows))) if used}
+    return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents, "num_chains": len(chains),
+            "methods": reports, "reference": ref, "paired_vs_reference": paired,
+            "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls,
+            "device": str(jax.devices()[0].platform)}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Sweep Algorithm 1's thresholds (paper Fig. 5c): D_S x D_R as ONE batched rollout.
+
+    python -m experiments.sweep_thresholds                                  # cpu preset
+    python -m experiments.sweep_thresholds --config.sweep.d_s="(0.01, 0.02, 0.04)" \
+        --config.sweep.d_r="(1.0, inf)" --config.chains=100 --out outputs/sweep
+
+Every (chain, D_S, D_R) triple is one episode of a single batch through one compiled closed loop
+(D_S and D_R are per-episode arrays of the controller's loop state), so a sweep costs one compile
+and the grid's episodes share their chains and reset states. `sweep.method` names the planner:
+clover_oracle (oracle sub-goals, the default) or clover (the diffusion planner); D_R = inf is
+"no replanning". Writes `<out>/sweep.json` (every grid point's report: SR_i, average length with
+95% bootstrap interval, per-task success, failure modes, controller figures), `<out>/sweep.md`
+and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% intervals).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from clover_jax.configs import evaluation as eval_configs
+from clover_jax.configs.overrides import apply_overrides
+from clover_jax.control.methods import MethodRow
+
+
+def sweep_rows(cfg) -> list[MethodRow]:
+    """The grid as MethodRows; bad values are a ValueError before anything compiles."""
+    method = str(cfg.sweep.method)
+    planner = {"clover_oracle": "oracle", "clover": "diffusion"}.get(method)
+    if planner is None:
+        raise ValueError(f"sweep.method must be 'clover_oracle' or 'clover', got {method!r}")
+    d_s = [float(x) for x in np.atleast_1d(cfg.sweep.d_s)]
+    d_r = [float(x) for x in np.atleast_1d(cfg.sweep.d_r)]
+    if not d_s or not d_r:
+        raise ValueError("sweep.d_s and sweep.d_r need at least one value each")
+    for name, vals in (("sweep.d_s", d_s), ("sweep.d_r", d_r)):
+        for v in vals:
+            if math.isnan(v) or v < 0:
+                raise ValueError(f"{name} values must be non-negative numbers (inf: off), got {v}")
+    return [MethodRow(f"d_s={s:g},d_r={r:g}", method, planner, s, r, 0) for r in d_r for s in d_s]
+
+
+def run_sweep(cfg, progress: bool = True) -> dict:
+    from clover_jax.envs import chains as chains_lib
+    from clover_jax.envs.env import EnvConfig, PlayTableEnv
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+    from experiments.evaluate import (_finite_json, build_controller, checkpoint_identity, evaluate_rows,
+                                      row_report)
+
+    import json
+
+    rows = sweep_rows(cfg)
+    for name in ("chains", "batch", "budget"):
+        if int(cfg[name]) < 1:
+            raise ValueError(f"{name} must be >= 1, got {cfg[name]}")
+    chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
+    size = int(read_meta(resolve_checkpoint_dir(cfg.idm_ckpt, "idm_ckpt"))["config"]["model"]["image_size"])
+    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size))
+    t0 = time.time()
+    ctrl = build_controller(rows[0].planner, cfg, env, size=size)
+    res = evaluate_rows(env, ctrl, rows, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
+                        batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
+    ckpt = checkpoint_identity(cfg.idm_ckpt)
+    points = {r.label: row_report(r, res[r.label], chains, seed=int(cfg.chain_seed), checkpoint=ckpt["path"])
+              for r in rows}
+    idents = {"idm_ckpt": ckpt}
+    if rows[0].planner == "diffusion":
+        idents["planner_ckpt"] = checkpoint_identity(cfg.planner_ckpt)
+    return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents,
+            "num_chains": len(chains), "grid": [{"label": r.label, "d_s": r.d_s,
+                                                 "d_r": r.d_r if math.isfinite(r.d_r) else "off"} for r in rows],
+            "points": points, "wall_s": round(time.time() - t0, 1)}
+
+
+def markdown(report: dict) -> str:
+    from clover_jax.evaluation import stats
+
+    return (f"# Threshold sweep on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
+            f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}\n\n"
+            + stats.format_metrics_table(report["points"]))
+
+
+def plot(report: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    by_dr = {}
+    for g in report["grid"]:
+        by_dr.setdefault(str(g["d_r"]), []).append(g)
+    for dr, gs in by_dr.items():
+        xs = [g["d_s"] for g in gs]
+        pts = [report["points"][g["label"]] for g in gs]
+        ys = np.array([p["avg_len"] for p in pts])
+        ci = np.array([p["avg_len_ci"] for p in pts])
+        ax.errorbar(xs, ys, yerr=[ys - ci[:, 0], ci[:, 1] - ys], marker="o", capsize=3, label=f"D_R = {dr}")
+    ax.set_xlabel("D_S (sub-goal reached below this cosine distance)")
+    ax.set_ylabel("average length (95% CI)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="cpu", choices=eval_configs.PRESETS)
+    p.add_argument("--out", default="outputs/sweep")
+    p.add_argument("--no_progress", action="store_true")
+    a, rest = p.parse_known_args(sys.argv[1:] if argv is None else argv)
+    bad = [x for x in rest if not x.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
+    cfg = apply_overrides(eval_configs.get_config(a.preset), rest)
+    report = run_sweep(cfg, progress=not a.no_progress)
+    from experiments.reporting import emit_report
+
+    os.makedirs(a.out, exist_ok=True)
+    emit_report(report, os.path.join(a.out, "sweep.json"))
+    with open(os.path.join(a.out, "sweep.md"), "w") as f:
+        f.write(markdown(report))
+    plot(report, os.path.join(a.out, "sweep.png"))
+    print(markdown(report), file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,235 @@
+"""Evaluation suite: methods as controller settings, failure analysis, the batched sweep.
+
+Controller-level tests use the tiny random IDM, the fake planner and fake observations of
+tests/test_control.py (no physics); one module-scoped 16 px env runs the sweep-equals-separate-runs
+check through the real chain protocol.
+"""
+from __future__ import annotations
+
+import math
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from clover_jax.configs.evaluation import get_config as eval_config
+from clover_jax.control import methods as methods_lib
+from clover_jax.control.closed_loop import FeedbackController
+from clover_jax.envs import layout
+from clover_jax.evaluation import failures
+from test_control import NORM, FakePlanner, FakeStates, fake_states
+
+K = 4
+
+
+@pytest.fixture(scope="module")
+def idm():
+    from clover_jax.configs.policy import get_config
+    from clover_jax.models.policy import build_policy
+
+    policy = build_policy(get_config("tiny"))
+    return policy, policy.init(jax.random.PRNGKey(0))
+
+
+# ------------------------------------------------------------------------------------ failure modes
+
+def _tracks(touched=(0, 0, 0), rise=(0, 0, 0), disp=(0, 0, 0), joints=(0, 0, 0, 0)):
+    return {"touched": np.array(touched, bool), "max_rise": np.array(rise, np.float32),
+            "max_disp": np.array(disp, np.float32), "min_tcp_dist": np.zeros(3, np.float32),
+            "max_joint_change": np.array(joints, np.float32)}
+
+
+def _final(held=(0, 0, 0)):
+    c = np.zeros((3, layout.N_CONTACT_CATEGORIES), bool)
+    c[:, layout.CONTACT_ROBOT] = held
+    return {"block_contacts": c}
+
+
+def test_failure_modes_of_hand_made_subtasks():
+    classify = failures.classify_failure
+    assert classify("lift_red_block_table", _tracks(), _final()) == ("never_reached_object", False)
+    assert classify("lift_red_block_table", _tracks(touched=(1, 0, 0)), _final())[0] == "grasp_missed"
+    assert classify("lift_red_block_table", _tracks((1, 0, 0), rise=(0.04, 0, 0)), _final())[0] == "dropped_or_misplaced"
+    assert classify("lift_red_block_table", _tracks((1, 0, 0), rise=(0.04, 0, 0)), _final((1, 0, 0)))[0] == \
+        "held_out_of_budget"
+    # touching the blue block does not count for the red one, and moving it is a wrong object
+    assert classify("push_red_block_left", _tracks((0, 1, 0), disp=(0, 0.05, 0)), _final()) == \
+        ("never_reached_object", True)
+    assert classify("push_red_block_left", _tracks((1, 0, 0), disp=(0.04, 0, 0)), _final())[0] == "pushed_too_little"
+    # place / stack: any block is the target
+    assert classify("place_in_drawer", _tracks((0, 0, 1)), _final())[0] == "grasp_missed"
+    # mechanisms, by the fraction of their range they moved; the drawer moved during a slider task
+    drawer = layout.DRAWER_RANGE
+    assert classify("open_drawer", _tracks(joints=(0, 0.05 * drawer, 0, 0)), _final())[0] == "mechanism_untouched"
+    assert classify("open_drawer", _tracks(joints=(0, 0.4 * drawer, 0, 0)), _final())[0] == "mechanism_partial"
+    assert classify("move_slider_left", _tracks(joints=(0, 0.5 * drawer, 0, 0)), _final()) == \
+        ("mechanism_untouched", True)
+    with pytest.raises(ValueError, match="unknown task"):
+        classify("fly_away", _tracks(), _final())
+
+
+def test_failure_tracks_fold_steps():
+    def info(block_z, tcp, touch, drawer):
+        scene = np.zeros((1, layout.SCENE_OBS_DIM), np.float32)
+        scene[0, 6:9] = [0.0, 0.0, block_z]
+        scene[0, layout.DRAWER] = drawer
+        robot = np.zeros((1, layout.ROBOT_OBS_DIM), np.float32)
+        robot[0, :3] = tcp
+        c = np.zeros((1, 3, layout.N_CONTACT_CATEGORIES), bool)
+        c[0, 0, layout.CONTACT_ROBOT] = touch
+        return {"scene_obs": jnp.asarray(scene), "robot_obs": jnp.asarray(robot), "block_contacts": jnp.asarray(c)}
+
+    start = info(0.02, (0.0, 0.0, 0.5), False, 0.0)
+    acc = failures.init_tracks(start)
+    for z, tcp, touch, drawer in ((0.02, (0, 0, 0.1), True, 0.01), (0.1, (0, 0, 0.12), True, 0.0),
+                                  (0.02, (0, 0, 0.3), False, 0.0)):
+        acc = failures.update_tracks(acc, start, info(z, tcp, touch, drawer))
+    acc = jax.device_get(acc)
+    assert acc["touched"][0].tolist() == [True, False, False]
+    np.testing.assert_allclose(acc["max_rise"][0, 0], 0.08, atol=1e-6)
+    np.testing.assert_allclose(acc["max_disp"][0, 0], 0.08, atol=1e-6)
+    np.testing.assert_allclose(acc["min_tcp_dist"][0, 0], 0.02, atol=1e-6)
+    np.testing.assert_allclose(acc["max_joint_change"][0], [0, 0.01, 0, 0], atol=1e-7)
+
+
+def test_failure_table_counts():
+    t = failures.failure_table([("open_drawer", "mechanism_untouched", False),
+                                ("open_drawer", "mechanism_untouched", True),
+                                ("lift_red_block_table", "grasp_missed", False)])
+    assert t["total"] == 3 and t["wrong_object"] == 1
+    assert t["by_mode"]["mechanism_untouched"] == 2 and t["by_mode"]["grasp_missed"] == 1
+    assert t["by_task"]["open_drawer"] == {"mechanism_untouched": 2}
+    with pytest.raises(ValueError, match="unknown failure mode"):
+        failures.failure_table([("open_drawer", "bad_luck", False)])
+
+
+# ------------------------------------------------------------------------------------------ methods
+
+def test_methods_are_controller_settings():
+    c = eval_config("cpu").control
+    c.open_loop_dt = (3, 5)
+    rows = methods_lib.expand_methods(["clover", "open_loop", "no_replan", "timeout", "bc"], c)
+    by = {r.label: r for r in rows}
+    assert list(by) == ["clover", "open_loop_dt3", "open_loop_dt5", "no_replan", "timeout", "bc"]
+    assert by["clover"].planner == "diffusion" and (by["clover"].d_s, by["clover"].d_r, by["clover"].timeout) == \
+        (0.02, 1.0, 0)
+    assert (by["open_loop_dt5"].d_s, by["open_loop_dt5"].d_r, by["open_loop_dt5"].timeout) == (0.0, math.inf, 5)
+    assert by["no_replan"].d_r == math.inf and by["timeout"].timeout == 10
+    assert by["open_loop_dt3"].planner == "oracle" and by["bc"].planner is None
+    s = methods_lib.row_settings(rows[1:3], 2)
+    np.testing.assert_array_equal(s["timeout"], [3, 3, 5, 5])
+
+
+def test_bad_method_settings_are_clear_errors():
+    c = eval_config("cpu").control
+    with pytest.raises(ValueError, match="valid methods: clover, clover_oracle"):
+        methods_lib.parse_methods("clover,magic")
+    with pytest.raises(ValueError, match="twice"):
+        methods_lib.parse_methods("bc,bc")
+    for key, value, match in (("d_s", float("nan"), "d_s"), ("d_r", -1.0, "d_r"), ("open_loop_dt", (0,), "open_loop_dt"),
+                              ("ablation_planner", "dream", "ablation_planner"), ("timeout", 0, "timeout")):
+        bad = eval_config("cpu").control
+        bad[key] = value
+        with pytest.raises(ValueError, match=match):
+            methods_lib.expand_methods(["clover_oracle"], bad)
+
+
+def _controller(idm, **kw):
+    policy, params = idm
+    return FeedbackController(policy, params, NORM, FakePlanner(), K, **kw)
+
+
+def test_open_loop_advances_exactly_every_dt(idm):
+    """Rows with timeouts 2 and 3, D_S = 0 (never reached), D_R off: the index moves on every dt
+    steps and a new plan comes when the plan is used up."""
+    ctrl = _controller(idm, d_s=0.0, d_r=math.inf)
+    st = fake_states(1, 2)
+    ls = ctrl.init(jnp.zeros((2,), jnp.int32), st, jax.random.PRNGKey(0), timeout=jnp.array([2, 3]))
+    act = jax.jit(ctrl.act)
+    idx, plans = [], []
+    for _ in range(12):
+        _, ls = act(ls, st)
+        idx.append(np.asarray(ls.index))
+        plans.append(np.asarray(ls.num_plans))
+    idx, plans = np.stack(idx), np.stack(plans)
+    np.testing.assert_array_equal(idx[:, 0], [0, 1, 1, 2, 2, 3, 3, 4, 0, 1, 1, 2])  # step 9 replans
+    np.testing.assert_array_equal(idx[:, 1], [0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3, 4])
+    np.testing.assert_array_equal(plans[:, 0], [1] * 8 + [2] * 4)
+    assert np.asarray(ls.num_unreachable).sum() == 0
+    # histogram of steps spent per sub-goal: row 0 left 6 sub-goals after 2 steps each
+    np.testing.assert_array_equal(np.asarray(ls.subgoal_steps)[0], np.eye(41, dtype=int)[2] * 6)
+    np.testing.assert_array_equal(np.asarray(ls.subgoal_steps)[1, 3], 4)
+
+
+def test_an_episode_does_not_depend_on_its_batch_mates(idm):
+    """Same observation and key in a batch of 1 and as row 1 of a batch of 3: same actions and plans."""
+    ctrl = _controller(idm, d_s=0.5, d_r=1.0)
+    big = fake_states(4, 3)
+    one = FakeStates(obs={k: v[1:2] for k, v in big.obs.items()})
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    act = jax.jit(ctrl.act)
+    ls3 = ctrl.init(jnp.array([0, 5, 9]), big, keys)
+    ls1 = ctrl.init(jnp.array([5]), one, keys[1:2])
+    for _ in range(4):
+        a3, ls3 = act(ls3, big)
+        a1, ls1 = act(ls1, one)
+        np.testing.assert_allclose(np.asarray(a3[1]), np.asarray(a1[0]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(ls3.plan_rgb[1]), np.asarray(ls1.plan_rgb[0]))
+
+
+def test_bc_controller_acts_from_the_instruction():
+    from clover_jax.configs.policy import get_config
+    from clover_jax.control.bc_controller import BCController
+    from clover_jax.models.policy import build_policy
+
+    cfg = get_config("tiny")
+    cfg.model.kind = "bc"
+    policy = build_policy(cfg)
+    params = policy.init(jax.random.PRNGKey(1))
+    enc = types.SimpleNamespace(encode=lambda s: {"pooled": np.random.default_rng(0).normal(size=(len(s), 384))})
+    ctrl = BCController(policy, params, NORM, encoder=enc)
+    st = fake_states(2, 3)
+    cs = ctrl.init(jnp.array([0, 1, 2]), st)
+    a, cs = jax.jit(ctrl.act)(cs, st)
+    assert a.shape == (3, 7) and np.all(np.isfinite(np.asarray(a)))
+    assert set(np.unique(np.asarray(a[:, 6]))) <= {-1.0, 1.0}
+    with pytest.raises(ValueError, match="behaviour-cloning"):
+        BCController(build_policy(get_config("tiny")), None, NORM, encoder=enc)
+
+
+# ----------------------------------------------------------------------------- with the chain protocol
+
+@pytest.fixture(scope="module")
+def env16():
+    from clover_jax.envs.env import EnvConfig, PlayTableEnv
+
+    return PlayTableEnv("D", EnvConfig(image_size=16))
+
+
+def test_batched_sweep_equals_separate_runs(env16, idm):
+    """Two settings of one controller as one batch of (chain, setting) episodes give the same
+    per-chain results as each setting run alone (same batch size, so one compiled program)."""
+    from clover_jax.envs import chains as chains_lib
+    from experiments.evaluate import evaluate_rows, row_report
+
+    ctrl = _controller(idm)
+    chains = chains_lib.generate_chains(2, seed=0)
+    rows = [methods_lib.MethodRow("never", "clover_oracle", "oracle", 0.0, math.inf, 0),
+            methods_lib.MethodRow("always", "clover_oracle", "oracle", 5.0, math.inf, 0)]
+    kw = dict(seed=0, budget=3, batch=2, track=True, progress=False)
+    both = evaluate_rows(env16, ctrl, rows, chains, **kw)
+    for row in rows:
+        alone = evaluate_rows(env16, ctrl, [row], chains, **kw)[row.label]
+        for key in ("num_successes", "steps", "subgoal_steps"):
+            np.testing.assert_array_equal(both[row.label][key], alone[key], err_msg=f"{row.label} {key}")
+        for key in ("plans", "transitions", "subtasks", "env_failures"):
+            assert both[row.label][key] == alone[key], (row.label, key)
+    # a random policy fails the first subtask of both chains within 3 steps: one attempt each
+    assert both["never"]["subtasks"] == 2 and both["never"]["transitions"] == 0
+    assert both["always"]["transitions"] == 6  # D < 5 always: advance every step
+    assert both["always"]["plans"] == 2  # K = 4 > 3 steps: one plan per subtask
+    assert len(both["never"]["failures"]) == 2
+    rep = row_report(rows[1], both["always"], chains, seed=0, checkpoint=None)
+    assert rep["avg_len"] == 0.0 and rep["plans_per_subtask"] == 1.0 and rep["failure_analysis"]["total"] == 2
