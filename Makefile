@@ -24,13 +24,13 @@ bench:
 data:
 	$(PY) -m data_pipelines.generate --preset $(or $(PRESET),cpu) --out $(DATA_DIR)
 
-# the main job at a small default: expert-driven CALVIN chains on scene D, a rendered rollout, and the
-# committed trained IDM policy in closed loop (Algorithm 1) with oracle sub-goals on 8 chains of scene D,
-# and plans of the committed diffusion planner from fresh scene-D frames (GIFs in outputs/demo/plans)
+# the main job at a small default: expert-driven CALVIN chains on scene D, a rendered rollout, the
+# committed IDM in closed loop (Algorithm 1) on 4 scene-D chains with oracle sub-goals and with the
+# committed diffusion planner (CLOVER), and plans of the planner from fresh scene-D frames (GIFs)
 demo:
 	$(PY) -m benchmarks.expert_success --scenes "" --chains 32 --chain-scene D
 	$(PY) -m experiments.render_rollout --scenes D --steps 90 --out outputs/demo
-	$(PY) -m experiments.closed_loop --planner oracle --ckpt checkpoints/policy_idm_cpu --chains 8 --batch 8 --timeout 10 --out outputs/demo/closed_loop_oracle.json
+	$(PY) -m experiments.evaluate --config.chains=4 --config.batch=4 --config.methods=clover_oracle,clover --config.control.max_plans_per_step=2 --out outputs/demo/eval
 	$(PY) -m experiments.plan_demo --planner_ckpt checkpoints/planner_cpu --chains 4 --out outputs/demo/plans
 
 .PHONY: train train-policy train-policy-bc eval-policy train-planner eval-planner
@@ -65,6 +65,16 @@ train-policy-bc:
 eval-policy:
 	$(PY) -m experiments.eval_policy --ckpt $(or $(IDM),runs/policy) --data $(DATA_DIR) --out outputs/eval_policy/idm.json --no_progress
 	$(PY) -m experiments.eval_policy --ckpt $(or $(BC),runs/policy_bc) --data $(DATA_DIR) --out outputs/eval_policy/bc.json --no_progress
+
+.PHONY: eval sweep
+# CALVIN-style evaluation on scene D (clover_jax/configs/evaluation.py; PRESET=tiny|cpu|paper,
+# ARGS="--config.methods=clover,clover_oracle,open_loop,no_replan,timeout,bc --config.chains=100")
+eval:
+	$(PY) -m experiments.evaluate --preset $(or $(PRESET),cpu) --out $(or $(OUT),outputs/eval) $(ARGS)
+
+# D_S x D_R sweep (paper Fig. 5c) as one batched rollout
+sweep:
+	$(PY) -m experiments.sweep_thresholds --preset $(or $(PRESET),cpu) --out $(or $(OUT),outputs/sweep) $(ARGS)
 
 .PHONY: embedding-distance
 # paper Fig. 3: cosine distance to future frames for IDM / raw-pixel / BC embeddings on scene D validation

@@ -4,8 +4,6 @@
     closed_loop_summary(num_successes, chains, seed=..., planner=..., checkpoint=...,
                         failure_counters=..., extra=...)
                                                   the common JSON of a closed-loop chain run
-    EnvFailureCounter(chain_len)                  an `evaluate_chains(on_subtask=...)` callback
-                                                  that totals the env's failure counters
 """
 from __future__ import annotations
 
@@ -28,49 +26,6 @@ def emit_report(report: dict, out: str = "") -> None:
         with open(out, "w") as f:
             f.write(text + "\n")
     print(text)
-
-
-class EnvFailureCounter:
-    """Totals the env's failure counters (ENV_FAILURE_COUNTERS) over an `evaluate_chains` run:
-
-        counter = EnvFailureCounter(chain_len=5)
-        res = evaluate_chains(env, ctrl, chains, key, on_subtask=counter)   # or call it from
-        counter.counters()  # {"nonfinite_actions": int, ...}                # your own callback
-
-    It relies on what evaluate_chains does today: `on_subtask(result, alive)` is called once per
-    batched subtask (`on_subtask(result, alive, idx)`), `chain_len` times per batch; the env's `State.metrics` counters accumulate
-    from the chain's reset and are carried across its subtasks; rows that do not run a subtask
-    (chains that already failed, batch padding) are frozen. So after a batch's last subtask,
-    `result.final.metrics[k]` holds each row's whole-chain total (0 for padding), and the sum
-    over rows and batches is the run's total.
-    """
-
-    def __init__(self, chain_len: int = 5):
-        if int(chain_len) != chain_len or chain_len < 1:
-            raise ValueError(f"chain_len must be a positive int, got {chain_len!r}")
-        self.chain_len = int(chain_len)
-        self.calls = 0
-        self.totals = dict.fromkeys(ENV_FAILURE_COUNTERS, 0)
-        self.chains_affected = dict.fromkeys(ENV_FAILURE_COUNTERS, 0)
-
-    def __call__(self, result, alive=None, idx=None) -> None:
-        self.calls += 1
-        if self.calls % self.chain_len:
-            return
-        metrics = result.final.metrics
-        for k in ENV_FAILURE_COUNTERS:
-            v = np.asarray(metrics[k])
-            self.totals[k] += int(v.sum())
-            self.chains_affected[k] += int(np.count_nonzero(v))
-
-    def counters(self) -> dict:
-        """{counter: total} (the `failure_counters` argument of closed_loop_summary); ValueError
-        if the run stopped in the middle of a batch."""
-        if self.calls % self.chain_len:
-            raise ValueError(
-                f"{self.calls} subtask calls is not a whole number of batches of {self.chain_len} subtasks"
-            )
-        return dict(self.totals)
 
 
 def _count(name: str, value) -> int:
@@ -107,7 +62,7 @@ def closed_loop_summary(
     checkpoint path, None if there is none, e.g. the scripted expert); failure_counters: the env's
     failure counters totalled over the run ({"nonfinite_actions", "clipped_actions",
     "diverged_steps"}: ints or per-chain int arrays, summed; more keys are kept; see
-    EnvFailureCounter); steps: optional int [N, L] steps per subtask (evaluate_chains' "steps");
+    experiments.evaluate.evaluate_rows); steps: optional int [N, L] steps per subtask (evaluate_chains' "steps");
     extra: more top-level entries (scene, budget, controller figures, wall time...; may not
     overwrite the ones below).
 

@@ -64,10 +64,10 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
         state = ckpt.restore(state)
         print(f"resumed from step {int(state.step)} in {ckpt.directory}", file=sys.stderr)
 
-    loss_fn = make_policy_loss(policy, config.loss)
+    loss_fn = make_policy_loss(policy, config.loss, config.get("augment"))
     train_fn = make_train_fn(loss_fn, tx, ema_decay=config.ema.decay, ema_every=config.ema.every,
                              ema_warmup=config.ema.warmup, schedule=schedule, mesh=mesh)
-    eval_fn = make_eval_fn(loss_fn, mesh)
+    eval_fn = make_eval_fn(make_policy_loss(policy, config.loss), mesh)  # no augmentation
     eval_batches = [eval_data.batch_at(i) for i in range(config.train.eval_batches)]
     last_eval: dict = {}
 

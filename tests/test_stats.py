@@ -227,25 +227,3 @@ def test_closed_loop_summary():
     with pytest.raises(ValueError, match="non-negative integer"):
         reporting.closed_loop_summary(counts, chains, seed=2, planner="p", checkpoint=None,
                                       failure_counters={**fails, "diverged_steps": -1}, num_resamples=10)
-
-
-def test_env_failure_counter():
-    from types import SimpleNamespace
-
-    from experiments import reporting
-
-    def result(clipped):  # a SubtaskResult stand-in: cumulative per-row counters of the batch
-        z = np.zeros(len(clipped), np.int32)
-        return SimpleNamespace(final=SimpleNamespace(metrics={
-            "nonfinite_actions": z, "clipped_actions": np.asarray(clipped, np.int32), "diverged_steps": z}))
-
-    counter = reporting.EnvFailureCounter(chain_len=2)
-    # batch 1: counters grow over its 2 subtasks; only the last call's (whole-chain) totals count
-    counter(result([1, 0, 0]), None)
-    counter(result([3, 0, 2]), None)
-    counter(result([0, 1, 0]), None)  # batch 2, subtask 1 (the last row: padding, never steps)
-    with pytest.raises(ValueError, match="whole number"):
-        counter.counters()
-    counter(result([0, 4, 0]), None)
-    assert counter.counters() == {"nonfinite_actions": 0, "clipped_actions": 9, "diverged_steps": 0}
-    assert counter.chains_affected["clipped_actions"] == 3

@@ -14,6 +14,7 @@ Sections:
   optim   AdamW with linear warm-up, step decay x decay_factor at decay_at * num_steps, clipping
   ema     EMA of params: decay, update every `every` steps, warm-up
   train   steps, batch size, steps per jit call (lax.scan), logging/eval/checkpoint intervals
+  augment training-time augmentation of (current, goal) pairs: random shift, colour jitter
   data    data source ("synthetic" when `path` is empty), goal interval k_max
   control test-time gripper threshold
 """
@@ -77,6 +78,10 @@ def _base() -> ml_collections.ConfigDict:
     c.train.ckpt_every = 1000
     c.train.max_to_keep = 3
 
+    c.augment = ml_collections.ConfigDict()
+    c.augment.shift = 4  # pixels, same random shift for current and goal frame (0: off)
+    c.augment.color_jitter = 0.1  # contrast / brightness range, same for both frames (0: off)
+
     c.data = ml_collections.ConfigDict()
     c.data.path = ""  # empty: synthetic moving squares
     c.data.k_max = 5
@@ -102,7 +107,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.train.update(dict(num_steps=40, batch_size=16, steps_per_call=4, log_every=4, eval_every=20,
                             eval_batches=1, ckpt_every=20))
         c.data.num_distractors = 1
+        c.augment.shift = 1
     elif preset == "paper":
+        c.augment.shift = 8
         c.model.update(dict(image_size=128, patch_size=8, rgb_dim=384, rgb_layers=12, rgb_heads=6,
                             depth_dim=384, depth_layers=6, depth_heads=6, agg_heads=12, embed_dim=384,
                             head_hidden=(1024, 512)))

@@ -302,8 +302,11 @@ def build_policy(config) -> Policy:
     return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim)
 
 
-def make_policy_loss(policy: Policy, loss_config) -> Callable[[Any, dict, jax.Array], tuple]:
+def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
     """loss_fn(params, batch, rng) -> (loss, metrics) for the trainer.
+
+    augment_config (training only; None for evaluation): `shift` pixels and `color_jitter`, applied
+    with `rng` identically to the current and goal frames (clover_jax.data.augment).
 
     loss = Huber(delta) (or MSE) on action[:, :6]  +  gripper_weight * BCE-with-logits, where the
     gripper target is 1 when batch["action"][:, 6] > 0 (open). Metrics (scalars): loss,
@@ -315,8 +318,14 @@ def make_policy_loss(policy: Policy, loss_config) -> Callable[[Any, dict, jax.Ar
     delta = float(loss_config.huber_delta)
     w_grip = float(loss_config.gripper_weight)
 
+    shift = int(augment_config.shift) if augment_config is not None else 0
+    jitter = float(augment_config.color_jitter) if augment_config is not None else 0.0
+
     def loss_fn(params, batch, rng):
-        del rng  # the policy is deterministic (no dropout)
+        if shift or jitter:
+            from clover_jax.data.augment import augment_policy_batch
+
+            batch = augment_policy_batch(batch, rng, shift=shift, color_jitter=jitter)
         out = policy.apply(params, batch)
         target = batch["action"][:, :6]
         err = out["action"] - target
