@@ -17,7 +17,7 @@ import numpy as np
 from clover_jax.envs import chains, layout, tasks
 from clover_jax.envs.env import InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
-from clover_jax.envs.rollout import evaluate_chains, run_subtask
+from clover_jax.envs.rollout import evaluate_chains, rollout_subtask
 
 
 def task_start_conditions(name: str, n: int, rng: np.random.Generator):
@@ -71,20 +71,21 @@ def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0) -> dict
     pre_id = jnp.asarray(pre)
     stack_id = tasks.task_index("stack_block")
 
-    def one(key, task_id, pre_task, c):
-        st = env.reset(key, c)
+    def run_all(keys, task_id, pre_task, c):
+        where = lambda m, a, b: jax.tree.map(lambda x, y: jnp.where(m.reshape(m.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+        st = jax.vmap(env.reset)(keys, c)
         has_pre = pre_task >= 0
-        r0 = run_subtask(env, expert, jnp.maximum(pre_task, 0), st, budget, active=has_pre)
-        st = jax.tree.map(lambda a, b: jnp.where(has_pre, a, b), r0.final, st)
+        r0 = rollout_subtask(env, expert, jnp.maximum(pre_task, 0), st, budget, active=has_pre)
+        st = where(has_pre, r0.final, st)
         # unstack needs a stack after the lift
         is_unstack = task_id == tasks.task_index("unstack_block")
-        r1 = run_subtask(env, expert, stack_id, st, budget, active=is_unstack & r0.success)
-        st = jax.tree.map(lambda a, b: jnp.where(is_unstack, a, b), r1.final, st)
+        r1 = rollout_subtask(env, expert, jnp.full_like(task_id, stack_id), st, budget, active=is_unstack & r0.success)
+        st = where(is_unstack, r1.final, st)
         pre_ok = jnp.where(has_pre, r0.success, True) & jnp.where(is_unstack, r1.success, True)
-        r = run_subtask(env, expert, task_id, st, budget)
+        r = rollout_subtask(env, expert, task_id, st, budget)
         return r.success, pre_ok, r.steps
 
-    f = jax.jit(jax.vmap(one))
+    f = jax.jit(run_all)
     t0 = time.time()
     ok, pre_ok, steps = f(jax.random.split(jax.random.PRNGKey(seed), len(names)), tid, pre_id, cond)
     ok, pre_ok, steps = np.asarray(ok), np.asarray(pre_ok), np.asarray(steps)

@@ -159,7 +159,7 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
     from clover_jax.envs import tasks
     from clover_jax.envs.env import InitialCondition
     from clover_jax.envs.experts import ScriptedExpert
-    from clover_jax.envs.rollout import record_subtask
+    from clover_jax.envs.rollout import rollout_subtask
 
     planner = OraclePlanner(env16, num_frames=3, stride=2)
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
@@ -167,8 +167,10 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
     st = env16.reset(jax.random.PRNGKey(0), cond)
     tid = jnp.int32(tasks.task_index("open_drawer"))
     plan = jax.jit(planner.plan)(tid[None], jax.tree.map(lambda x: x[None], st))
-    _, (obs, _, _) = jax.jit(lambda s: record_subtask(env16, ScriptedExpert(env16), tid, s, budget=6))(st)
-    # record_subtask's obs[i] is the observation *before* step i; the plan's frame j is after step 2(j+1)
+    _, (obs, _, _) = jax.jit(lambda s: rollout_subtask(env16, ScriptedExpert(env16), tid[None], s, budget=6,
+                                                       loop="scan"))(jax.tree.map(lambda x: x[None], st))
+    obs = jax.tree.map(lambda x: x[:, 0], obs)
+    # the default record's obs[i] is the observation *before* step i; the plan's frame j is after step 2(j+1)
     assert plan["rgb"].shape == (1, 3, S, S, 3) and plan["depth"].shape == (1, 3, S, S)
     np.testing.assert_array_equal(np.asarray(plan["rgb"][0, :2]), np.asarray(obs["rgb"][jnp.array([2, 4])]))
     np.testing.assert_allclose(np.asarray(plan["depth"][0, :2]), np.asarray(obs["depth"][jnp.array([2, 4])]), atol=1e-5)
@@ -183,7 +185,7 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
 def _batched_subtask(env16, ctrl, budget=5):
     from clover_jax.envs import tasks
     from clover_jax.envs.env import InitialCondition
-    from clover_jax.envs.rollout import run_subtask_batched
+    from clover_jax.envs.rollout import rollout_subtask
 
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
@@ -191,7 +193,7 @@ def _batched_subtask(env16, ctrl, budget=5):
     st = jax.vmap(env16.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), cond)
     tid = jnp.full((3,), tasks.task_index("open_drawer"), jnp.int32)
     active = jnp.array([True, False, True])
-    res = jax.jit(lambda s: run_subtask_batched(env16, ctrl, tid, s, budget=budget, active=active))(st)
+    res = jax.jit(lambda s: rollout_subtask(env16, ctrl, tid, s, budget=budget, active=active))(st)
     np.testing.assert_array_equal(np.asarray(res.steps), [budget, 0, budget])
     assert not bool(res.success[1])
     np.testing.assert_array_equal(np.asarray(res.final.obs["rgb"][1]), np.asarray(st.obs["rgb"][1]))  # never moved

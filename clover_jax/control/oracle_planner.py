@@ -18,9 +18,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from clover_jax.envs import tasks
 from clover_jax.envs.env import PlayTableEnv, State
 from clover_jax.envs.experts import ScriptedExpert
+from clover_jax.envs.rollout import rollout_subtask
 
 
 class OraclePlanner:
@@ -34,27 +34,12 @@ class OraclePlanner:
         self.env, self.num_frames, self.stride = env, int(num_frames), int(stride)
         self.expert = expert or ScriptedExpert(env)
 
-    def plan_one(self, task_id: jax.Array, state: State) -> dict:
-        """One episode: rgb uint8 [K, H, W, 3], depth float32 [K, H, W]."""
-        env, expert = self.env, self.expert
-        es = expert.init(task_id, state)
-        start = env.oracle_info(state)
-
-        def body(carry, _):
-            st, es, done = carry
-            action, es_new = expert.act(es, st)
-            st_new = env.step(st, action)
-            ok = tasks.task_success(task_id, start, env.oracle_info(st_new))
-            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
-            st, es = keep(st_new, st), keep(es_new, es)
-            return (st, es, done | ok), (st.obs["rgb"], st.obs["depth"])
-
-        _, (rgb, depth) = jax.lax.scan(body, (state, es, jnp.bool_(False)), None,
-                                       length=self.num_frames * self.stride)
-        pick = jnp.arange(1, self.num_frames + 1) * self.stride - 1
-        return {"rgb": rgb[pick], "depth": depth[pick]}
-
     def plan(self, task_ids: jax.Array, states: State, rng: jax.Array | None = None) -> dict:
-        """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W]."""
+        """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W]: the expert's
+        frames after steps stride, 2 stride, ..., K stride (frozen after its success)."""
         del rng  # deterministic
-        return jax.vmap(self.plan_one)(jnp.asarray(task_ids, jnp.int32), states)
+        frames = lambda before, action, after, run: (after.obs["rgb"], after.obs["depth"])
+        _, (rgb, depth) = rollout_subtask(self.env, self.expert, jnp.asarray(task_ids, jnp.int32), states,
+                                          budget=self.num_frames * self.stride, loop="scan", record=frames)
+        pick = jnp.arange(1, self.num_frames + 1) * self.stride - 1
+        return {"rgb": jnp.swapaxes(rgb[pick], 0, 1), "depth": jnp.swapaxes(depth[pick], 0, 1)}

@@ -1,19 +1,25 @@
-"""Subtask rollouts and CALVIN's chain protocol, for any controller.
+"""The one rollout primitive (a masked batched loop) and CALVIN's chain protocol, for any controller.
 
-A per-episode controller has `init(task_id, state) -> cstate` and `act(cstate, state) ->
-(action [7], cstate)` (the scripted experts); the rollouts vmap it. A *batched* controller
-(attribute `batched = True`, e.g. clover_jax.control.closed_loop.FeedbackController) has
-`init(task_ids [B], states [B], rng)` and `act(cstate, states [B], active [B]) -> (actions [B, 7],
-cstate)` and is called on the whole batch, so it can branch on batch-level conditions (plan only
-when some still-running episode needs a plan) instead of computing both sides of every
-per-episode branch.
+`rollout_subtask(env, controller, task_ids, states, budget=...)` runs a batch [B] of episodes on
+one subtask each: every step the controller acts, the env steps, the oracle checks success;
+an episode that succeeded, ran out of budget or is inactive is frozen (its state, controller
+state and step count stop changing), so each episode's result equals a run alone. It is a
+`lax.while_loop` that stops when no episode runs (loop="while"), or a fixed-length `lax.scan`
+that also returns a per-step record (loop="scan"). The chain protocol (`evaluate_chains`), the
+oracle planner, the evaluation methods and the expert benchmark all call it.
+
+Controllers are *batched*: `init(task_ids [B], states [B], rng, **settings) -> cstate` and
+`act(cstate, states [B], running bool [B]) -> (actions [B, 7], cstate)`, called on the whole batch
+so they can branch on batch-level conditions (plan only when some running episode needs a plan).
+A per-episode controller (`init(task_id, state)`, `act(cstate, state)`: the scripted experts) is
+made batched by vmapping it: `as_batched(controller)`.
 A subtask runs until the oracle reports success or the step budget (CALVIN: 360) runs out; a chain
 of 5 subtasks stops at its first failure, and nothing is reset between subtasks.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -25,110 +31,101 @@ from clover_jax.envs import tasks
 from clover_jax.envs.env import InitialCondition, PlayTableEnv, State
 
 
-class Controller(Protocol):
-    def init(self, task_id: jax.Array, state: State) -> Any: ...
+class _Vmapped:
+    """A per-episode controller, vmapped over the batch (see `as_batched`)."""
 
-    def act(self, cstate: Any, state: State) -> tuple[jax.Array, Any]: ...
+    batched = True
+
+    def __init__(self, controller):
+        self.controller = controller
+
+    def init(self, task_ids, states, rng=None):
+        return jax.vmap(self.controller.init)(task_ids, states)
+
+    def act(self, cstate, states, running=None):
+        return jax.vmap(self.controller.act)(cstate, states)
+
+
+def as_batched(controller):
+    """`controller` if it is batched (attribute batched = True), else its vmapped version."""
+    return controller if getattr(controller, "batched", False) else _Vmapped(controller)
 
 
 @struct.dataclass
 class SubtaskResult:
-    """success: bool; steps: int32 steps taken (until success, else the budget); final: the
-    State after the subtask (the state at the success step)."""
+    """success: bool [B]; steps: int32 [B] steps taken (until success, else the budget); final: the
+    States after the subtask (at the success step); controller: the controller's final state;
+    tracks: clover_jax.evaluation.failures aggregates (track=True)."""
 
     success: jax.Array
     steps: jax.Array
     final: State
-    controller: Any = None  # the batched controller's final state (run_subtask_batched)
-    tracks: Any = None  # clover_jax.evaluation.failures aggregates (run_subtask_batched, track=True)
+    controller: Any = None
+    tracks: Any = None
 
 
-def run_subtask(env: PlayTableEnv, controller: Controller, task_id, state: State, budget: int = 360,
-                active: jax.Array | bool = True) -> SubtaskResult:
-    """Run one subtask with a `lax.while_loop` (stops early when done; batched under vmap it runs
-    until every episode is done). An inactive episode takes no step and reports no success."""
-    cstate = controller.init(jnp.asarray(task_id, jnp.int32), state)
-    start = env.oracle_info(state)
-    active = jnp.asarray(active)
+def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: State, budget: int = 360,
+                    active: jax.Array | bool = True, rng: jax.Array | None = None, *, track: bool = False,
+                    init_kwargs: dict | None = None, loop: str = "while",
+                    record: Callable | None = None) -> SubtaskResult | tuple[SubtaskResult, Any]:
+    """Run one subtask for a batch [B] of episodes (see the module docstring).
 
-    def cond(carry):
-        _, _, done, steps = carry
-        return active & ~done & (steps < budget)
-
-    def body(carry):
-        st, cs, _, steps = carry
-        action, cs = controller.act(cs, st)
-        st = env.step(st, action)
-        ok = tasks.task_success(task_id, start, env.oracle_info(st))
-        return st, cs, ok, steps + 1
-
-    final, _, done, steps = jax.lax.while_loop(cond, body, (state, cstate, jnp.bool_(False), jnp.int32(0)))
-    return SubtaskResult(success=done & active, steps=steps, final=final)
-
-
-def run_subtask_batched(env: PlayTableEnv, controller, task_ids: jax.Array, states: State, budget: int = 360,
-                        active: jax.Array | bool = True, rng: jax.Array | None = None,
-                        track: bool = False, init_kwargs: dict | None = None) -> SubtaskResult:
-    """run_subtask for a batched controller: one `lax.while_loop` over the batch [B] that runs while
-    any active episode is neither done nor out of budget; finished episodes are frozen (their state,
-    controller state and step count stop changing), so the result per episode equals a run alone.
-    track: also fold every step into the failure-analysis aggregates of
-    clover_jax.evaluation.failures (SubtaskResult.tracks). init_kwargs: per-episode controller
-    settings for `controller.init` (e.g. d_s / d_r / timeout arrays [B] of FeedbackController)."""
+    controller: batched or per-episode (wrapped with `as_batched`); active: which episodes run at
+    all; rng: the controller's key (one, or per-episode keys [B, 2]); init_kwargs: per-episode
+    controller settings for `init` (e.g. FeedbackController's d_s / d_r / timeout arrays [B]);
+    track: fold every step into the failure-analysis aggregates (SubtaskResult.tracks).
+    loop "while" returns the SubtaskResult; loop "scan" runs exactly `budget` steps and returns
+    (SubtaskResult, trajectory), the trajectory stacking `record(states_before, actions,
+    states_after, running)` over the steps ([budget, B, ...]; states_after already frozen; default
+    record: (observation before the step, action, running))."""
     from clover_jax.evaluation import failures
+
+    if loop not in ("while", "scan"):
+        raise ValueError(f"loop must be 'while' or 'scan', got {loop!r}")
+    if record is not None and loop != "scan":
+        raise ValueError("record needs loop='scan' (a while loop has no per-step outputs)")
+    controller = as_batched(controller)
     task_ids = jnp.asarray(task_ids, jnp.int32)
     b = task_ids.shape[0]
     active = jnp.broadcast_to(jnp.asarray(active), (b,))
     rng = jax.random.PRNGKey(0) if rng is None else rng
     cstate = controller.init(task_ids, states, rng, **(init_kwargs or {}))
-    start = jax.vmap(env.oracle_info)(states)
+    oracle = jax.vmap(env.oracle_info)
+    start = oracle(states)
     step = jax.vmap(env.step)
     success = jax.vmap(tasks.task_success)
+    record = record or (lambda before, action, after, run: (before.obs, action, run))
 
     def running(done, steps):
         return active & ~done & (steps < budget)
 
-    def cond(carry):
-        _, _, done, steps, _ = carry
-        return jnp.any(running(done, steps))
-
-    def body(carry):
+    def advance(carry):
         st, cs, done, steps, tr = carry
         run = running(done, steps)
         action, cs_new = controller.act(cs, st, run)
         st_new = step(st, action)
-        info = jax.vmap(env.oracle_info)(st_new)
+        info = oracle(st_new)
         ok = success(task_ids, start, info)
         keep = lambda new, old: jax.tree.map(
-            lambda a, o: jnp.where(run.reshape((b,) + (1,) * (a.ndim - 1)), a, o), new, old)
+            lambda x, o: jnp.where(run.reshape((b,) + (1,) * (x.ndim - 1)), x, o), new, old)
         tr_new = failures.update_tracks(tr, start, info) if track else tr
-        return keep(st_new, st), keep(cs_new, cs), done | (run & ok), steps + run.astype(jnp.int32), keep(tr_new, tr)
+        new = (keep(st_new, st), keep(cs_new, cs), done | (run & ok), steps + run.astype(jnp.int32), keep(tr_new, tr))
+        return new, (st, action, new[0], run)
 
     tracks = failures.init_tracks(start) if track else None
     init = (states, cstate, jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32), tracks)
-    final, cs, done, steps, tracks = jax.lax.while_loop(cond, body, init)
-    return SubtaskResult(success=done & active, steps=steps, final=final, controller=cs, tracks=tracks)
+    if loop == "while":
+        carry = jax.lax.while_loop(lambda c: jnp.any(running(c[2], c[3])), lambda c: advance(c)[0], init)
+        traj = None
+    else:
+        def body(c, _):
+            c, (before, action, after, run) = advance(c)
+            return c, record(before, action, after, run)
 
-
-def record_subtask(env: PlayTableEnv, controller: Controller, task_id, state: State, budget: int = 360):
-    """Like run_subtask but a fixed-length `lax.scan` that also returns the trajectory:
-    (SubtaskResult, (obs, action, valid)) with leading axis [budget]; `valid` marks the steps
-    taken before success; after success the state is frozen."""
-    cstate = controller.init(jnp.asarray(task_id, jnp.int32), state)
-    start = env.oracle_info(state)
-
-    def body(carry, _):
-        st, cs, done, steps = carry
-        action, cs_new = controller.act(cs, st)
-        st_new = env.step(st, action)
-        ok = tasks.task_success(task_id, start, env.oracle_info(st_new))
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
-        out = (st.obs, action, ~done)
-        return (keep(st_new, st), keep(cs_new, cs), done | ok, steps + (~done).astype(jnp.int32)), out
-
-    init = (state, cstate, jnp.bool_(False), jnp.int32(0))
-    (final, _, done, steps), traj = jax.lax.scan(body, init, None, length=budget)
-    return SubtaskResult(success=done, steps=steps, final=final), traj
+        carry, traj = jax.lax.scan(body, init, None, length=budget)
+    final, cs, done, steps, tracks = carry
+    result = SubtaskResult(success=done & active, steps=steps, final=final, controller=cs, tracks=tracks)
+    return result if loop == "while" else (result, traj)
 
 
 def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chains_lib.Chain], rng: jax.Array,
@@ -143,8 +140,8 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
     on_subtask(result, alive, idx): called after every batched subtask with its SubtaskResult
     (padded batch), alive bool [batch] (which rows ran it) and idx int [batch] (each row's chain;
     padding repeats the batch's last chain), e.g. to collect controller statistics.
-    track: fill SubtaskResult.tracks for failure analysis (batched controllers only).
-    row_params: {name: array [N]} per-chain settings passed to a batched controller's init (the
+    track: fill SubtaskResult.tracks for failure analysis.
+    row_params: {name: array [N]} per-chain settings passed to the controller's init (the
     threshold sweep: chains x settings as one batch); each chain keeps its own reset key, so a
     chain repeated with several settings starts from the same state in every copy.
     Randomness is per chain, not per batch: chain i resets with fold_in(rng, chain_ids[i]) (default
@@ -153,16 +150,8 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
     from tqdm import tqdm
 
     reset = jax.jit(jax.vmap(env.reset))
-    if getattr(controller, "batched", False):
-        sub = jax.jit(lambda tid, st, act, key, kw: run_subtask_batched(env, controller, tid, st, budget, act, key,
-                                                                         track, kw))
-    else:
-        if track:
-            raise ValueError("track=True needs a batched controller (attribute batched = True)")
-        vsub = jax.jit(jax.vmap(lambda tid, st, act: run_subtask(env, controller, tid, st, budget, act)))
-        if row_params:
-            raise ValueError("row_params needs a batched controller (attribute batched = True)")
-        sub = lambda tid, st, act, key, kw: vsub(tid, st, act)
+    sub = jax.jit(lambda tid, st, act, key, kw: rollout_subtask(env, controller, tid, st, budget, act, key,
+                                                                track=track, init_kwargs=kw))
     row_params = {k: np.asarray(v) for k, v in (row_params or {}).items()}
     for k, v in row_params.items():
         if v.shape != (len(chains),):
