@@ -154,3 +154,24 @@ def test_config_presets_and_overrides():
         apply_overrides(c, ["--config.model.rgb_dim=abc"])
     with pytest.raises(ValueError, match="unknown policy preset"):
         get_config("huge")
+
+
+def test_conv_stem_keeps_the_token_grid():
+    from clover_jax.models.vit import ViT
+
+    x = jnp.zeros((2, 16, 16, 3)).at[0, 5, 5].set(1.0).at[1, 5, 6].set(1.0)  # a dot moved by one pixel
+    plain, stem = ViT(8, 16, 1, 2), ViT(8, 16, 1, 2, stem=(4, 8))
+    for m in (plain, stem):
+        params = m.init(jax.random.PRNGKey(0), x)
+        assert m.apply(params, x).shape == (2, 2, 2, 16)
+    with pytest.raises(ValueError, match="stride"):
+        ViT(4, 16, 1, 2, stem=(4, 8, 8)).init(jax.random.PRNGKey(0), x)
+    cfg = get_config("tiny")
+    cfg.model.rgb_stem, cfg.model.depth_stem = (8,), (4,)
+    policy = build_policy(cfg)
+    params = policy.init(jax.random.PRNGKey(0))
+    assert "stem" in params["params"]["encoder"]["rgb_vit"]
+    s = cfg.model.image_size
+    out = policy.apply(params, {k: jnp.zeros((2, s, s, c)) for k, c in
+                                (("rgb_cur", 3), ("depth_cur", 1), ("rgb_goal", 3), ("depth_goal", 1))})
+    assert out["action"].shape == (2, 6)

@@ -45,6 +45,8 @@ def _base() -> ml_collections.ConfigDict:
     c.model.agg_mlp_ratio = 4.0
     c.model.embed_dim = 128
     c.model.head_hidden = (256, 128)
+    c.model.rgb_stem = ()  # conv-stem channels before the RGB patchify, e.g. (32, 64); () = plain ViT
+    c.model.depth_stem = ()
     c.model.lang_dim = 384
 
     c.loss = ml_collections.ConfigDict()

@@ -99,6 +99,8 @@ class BackboneFields(nn.Module):
     agg_heads: int
     agg_mlp_ratio: float
     embed_dim: int
+    rgb_stem: tuple  # conv-stem channels before each patchify (clover_jax.models.vit.ConvStem); () = none
+    depth_stem: tuple
 
 
 class StateEncoder(BackboneFields):
@@ -107,8 +109,10 @@ class StateEncoder(BackboneFields):
     num_queries: int = 2
 
     def setup(self):
-        self.rgb_vit = ViT(self.patch_size, self.rgb_dim, self.rgb_layers, self.rgb_heads, self.mlp_ratio)
-        self.depth_vit = ViT(self.patch_size, self.depth_dim, self.depth_layers, self.depth_heads, self.mlp_ratio)
+        self.rgb_vit = ViT(self.patch_size, self.rgb_dim, self.rgb_layers, self.rgb_heads, self.mlp_ratio,
+                           tuple(self.rgb_stem))
+        self.depth_vit = ViT(self.patch_size, self.depth_dim, self.depth_layers, self.depth_heads, self.mlp_ratio,
+                             tuple(self.depth_stem))
         self.fuse = Conv3x3(self.rgb_dim)
         self.se = SqueezeExcite(self.se_reduction)
         self.pool = AttentionPool(self.agg_heads, self.agg_mlp_ratio, self.embed_dim, self.num_queries)
@@ -292,7 +296,8 @@ def build_policy(config) -> Policy:
                   rgb_heads=m.rgb_heads, depth_dim=m.depth_dim, depth_layers=m.depth_layers,
                   depth_heads=m.depth_heads, mlp_ratio=float(m.mlp_ratio), se_reduction=m.se_reduction,
                   agg_heads=m.agg_heads, agg_mlp_ratio=float(m.agg_mlp_ratio), embed_dim=m.embed_dim,
-                  head_hidden=tuple(m.head_hidden))
+                  head_hidden=tuple(m.head_hidden), rgb_stem=tuple(m.get("rgb_stem", ())),
+                  depth_stem=tuple(m.get("depth_stem", ())))
     if m.kind == "idm":
         module = FeedbackPolicy(**kwargs)
     elif m.kind == "bc":

@@ -63,6 +63,26 @@ class Conv3x3(nn.Module):
         return nn.Dense(self.features, name="proj")(cols)
 
 
+class ConvStem(nn.Module):
+    """Early convolutions before the patchify (Xiao et al. 2021, "Early convolutions help
+    transformers see better"): per entry of `channels`, a 3x3 stride-2 convolution (im2col +
+    Dense, no conv op) and GELU. x [B, H, W, C] -> [B, H / 2^n, W / 2^n, channels[-1]]; it lets
+    the token grid see motions smaller than a patch at little cost."""
+
+    channels: tuple
+
+    @nn.compact
+    def __call__(self, x):
+        for i, c in enumerate(self.channels):
+            b, h, w, _ = x.shape
+            if h % 2 or w % 2:
+                raise ValueError(f"conv stem: feature map {h}x{w} is not divisible by 2")
+            xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+            cols = jnp.concatenate([xp[:, a:a + h:2, d:d + w:2, :] for a in range(3) for d in range(3)], axis=-1)
+            x = nn.gelu(nn.Dense(int(c), name=f"conv{i}")(cols))
+        return x
+
+
 class MlpBlock(nn.Module):
     """Dense(hidden) -> GELU -> Dense(out). x: [..., D] -> [..., out_dim or D]."""
 
@@ -99,6 +119,8 @@ class ViT(nn.Module):
 
     Input  x: [B, H, W, C] float32, H and W divisible by `patch_size`.
     Output   : [B, H // patch_size, W // patch_size, dim] float32 (final LayerNorm applied).
+    stem: optional conv-stem channels (ConvStem); the patchify after it covers patch_size / 2^len(stem)
+    of its pixels, so the token grid is the same with or without it.
     """
 
     patch_size: int
@@ -106,6 +128,7 @@ class ViT(nn.Module):
     num_layers: int
     num_heads: int
     mlp_ratio: float = 4.0
+    stem: tuple = ()
 
     @nn.compact
     def __call__(self, x):
@@ -114,6 +137,12 @@ class ViT(nn.Module):
         if h % p or w % p:
             raise ValueError(f"image {h}x{w} is not divisible by patch size {p}")
         gh, gw = h // p, w // p
+        if self.stem:
+            down = 2 ** len(self.stem)
+            if p % down:
+                raise ValueError(f"patch size {p} is not divisible by the conv stem's stride {down}")
+            x = ConvStem(tuple(self.stem), name="stem")(x)
+            p //= down
         x = PatchEmbed(p, self.dim, name="patchify")(x)
         x = x.reshape(b, gh * gw, self.dim)
         x = x + jnp.asarray(sincos_2d_positions(gh, gw, self.dim))[None]
