@@ -178,6 +178,8 @@ def build_controller(planner_kind: str, cfg, env, *, size: int):
     """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None)."""
     c = cfg.control
     grip = {} if c.gripper_close_threshold < 0 else {"gripper_close_threshold": float(c.gripper_close_threshold)}
+    if planner_kind is not None and c.gripper_open_threshold >= 0:
+        grip["gripper_open_threshold"] = float(c.gripper_open_threshold)
     if planner_kind is None:
         from clover_jax.control.bc_controller import bc_controller_from_checkpoint
 

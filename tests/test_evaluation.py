@@ -233,3 +233,16 @@ def test_batched_sweep_equals_separate_runs(env16, idm):
     assert len(both["never"]["failures"]) == 2
     rep = row_report(rows[1], both["always"], chains, seed=0, checkpoint=None)
     assert rep["avg_len"] == 0.0 and rep["plans_per_subtask"] == 1.0 and rep["failure_analysis"]["total"] == 2
+
+
+def test_rows_waiting_for_their_first_plan_hold_still(idm):
+    """max_plans_per_step = 1 at B = 3: the unplanned rows take a no-motion action and their
+    sub-goal clock does not run."""
+    ctrl = _controller(idm, max_plans_per_step=1, d_s=0.0, d_r=math.inf, subgoal_timeout=1)
+    st = fake_states(3, 3)
+    ls = ctrl.init(jnp.zeros((3,), jnp.int32), st, jax.random.PRNGKey(0))
+    a, ls = jax.jit(ctrl.act)(ls, st)
+    np.testing.assert_array_equal(np.asarray(ls.num_plans), [1, 0, 0])
+    np.testing.assert_array_equal(np.asarray(a[1:]), [[0, 0, 0, 0, 0, 0, 1.0]] * 2)
+    np.testing.assert_array_equal(np.asarray(ls.num_transitions), [1, 0, 0])
+    assert np.any(np.asarray(a[0, :6]) != 0)

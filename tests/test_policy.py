@@ -175,3 +175,18 @@ def test_conv_stem_keeps_the_token_grid():
     out = policy.apply(params, {k: jnp.zeros((2, s, s, c)) for k, c in
                                 (("rgb_cur", 3), ("depth_cur", 1), ("rgb_goal", 3), ("depth_goal", 1))})
     assert out["action"].shape == (2, 6)
+
+
+def test_gripper_hysteresis_keeps_the_last_command_between_thresholds(idm):
+    _, policy, params, _ = idm
+    e = jax.random.normal(jax.random.PRNGKey(5), (2, 4, policy.module.embed_dim))
+    out = policy.module.apply(params, e[0], e[1], method="from_embeddings")
+    p = np.asarray(1.0 - jax.nn.sigmoid(out["gripper_logit"]))
+    for i in range(4):  # thresholds just around each row's P(close): closed stays closed, open stays open
+        hi, lo = float(p[i]) + 1e-3, float(p[i]) - 1e-3
+        a = policy.predict_action_from_embeddings(params, e[0][i:i + 1].repeat(2, 0), e[1][i:i + 1].repeat(2, 0),
+                                                  hi, jnp.array([True, False]), lo)
+        np.testing.assert_array_equal(np.asarray(a[:, 6]), [-1.0, 1.0])
+    plain = policy.predict_action_from_embeddings(params, e[0], e[1], 0.4)
+    same = policy.predict_action_from_embeddings(params, e[0], e[1], 0.4, jnp.zeros(4, bool), 0.4)
+    np.testing.assert_array_equal(np.asarray(plain), np.asarray(same))

@@ -48,6 +48,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
+    c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)
     c.control.max_plans_per_step = 0  # 0: plan every episode that needs it (batch-independent)
 
     c.planner = ml_collections.ConfigDict()

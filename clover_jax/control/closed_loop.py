@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
+from clover_jax.envs import layout
 from clover_jax.models.policy import Policy, cosine_distance
 
 
@@ -82,13 +83,17 @@ class FeedbackController:
     policy/params: a trained IDM (clover_jax.models.policy, kind "idm"); depth_norm: the depth
     statistics it was trained with (its checkpoint's dataset_stats); planner: `.plan(task_ids,
     states, rng)` (clover_jax.control.oracle_planner); num_subgoals: the planner's K.
+    gripper_open_threshold: gripper hysteresis (None: off): a gripper whose last command was
+    "close" (the env's robot_obs, the controller's own last action) opens only when the policy's
+    P(close) falls below this value, instead of below gripper_close_threshold.
     """
 
     batched = True
 
     def __init__(self, policy: Policy, params: Any, depth_norm: dict, planner: Any, num_subgoals: int, *,
                  d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
-                 gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0):
+                 gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
+                 gripper_open_threshold: float | None = None):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -106,6 +111,10 @@ class FeedbackController:
         self.d_s, self.d_r = float(d_s), float(d_r)
         self.subgoal_timeout = int(subgoal_timeout)
         self.gripper_close_threshold = float(gripper_close_threshold)
+        if gripper_open_threshold is not None and not (0.0 <= gripper_open_threshold <= gripper_close_threshold):
+            raise ValueError(f"gripper_open_threshold must be in [0, gripper_close_threshold = "
+                             f"{gripper_close_threshold}] (None: no hysteresis), got {gripper_open_threshold}")
+        self.gripper_open_threshold = None if gripper_open_threshold is None else float(gripper_open_threshold)
         self.max_plans_per_step = int(max_plans_per_step)
 
     # ------------------------------------------------------------------ pieces
@@ -152,7 +161,8 @@ class FeedbackController:
         rows that need one are planned (the planner runs on a sub-batch of M); the others keep
         their flags and are planned at a later step, acting on their current plan meanwhile. That
         caps the planner's cost per step (the lever for an expensive planner) at the price of
-        batch-independence: when a row is planned then depends on its batch-mates."""
+        batch-independence: when a row is planned then depends on its batch-mates. A row waiting
+        for its first plan of the subtask holds still (no motion, gripper as last commanded)."""
         keys = jax.vmap(jax.random.split)(ls.rng)  # [B, 2, 2]
         b = need.shape[0]
         m = self.max_plans_per_step
@@ -198,15 +208,24 @@ class FeedbackController:
         e_cur = self.embed(rgb, depth, "cur")
         idx = jnp.minimum(ls.index, self.K - 1)
         d = cosine_distance(e_cur, ls.plan_emb[rows, idx])
-        advance = (d < ls.d_s) | ((ls.timeout > 0) & (ls.steps_on_subgoal + 1 >= ls.timeout))
+        # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
+        has_plan = ls.num_plans > 0
+        advance = has_plan & ((d < ls.d_s) | ((ls.timeout > 0) & (ls.steps_on_subgoal + 1 >= ls.timeout)))
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
         # the plan's goal embeddings are already at hand: act from them (equal to the full forward
         # pass to ~3e-6 with the same gripper decisions on 256 real scene-D pairs; tests/test_control)
+        closed = states.obs["robot_obs"][:, layout.GRIPPER_ACTION] < 0 if self.gripper_open_threshold is not None else None
         action = self.policy.predict_action_from_embeddings(self.params, e_cur, ls.plan_emb[rows, goal],
-                                                            self.gripper_close_threshold)
+                                                            self.gripper_close_threshold, closed,
+                                                            self.gripper_open_threshold)
+        robot = states.obs.get("robot_obs")
+        last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
+        hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
+        action = jnp.where(has_plan[:, None], action, hold)
         spent = jnp.minimum(ls.steps_on_subgoal + 1, SUBGOAL_HIST_BINS - 1)
-        ls = ls.replace(index=index, steps_on_subgoal=jnp.where(advance, 0, ls.steps_on_subgoal + 1), distance=d,
+        on_subgoal = jnp.where(advance, 0, ls.steps_on_subgoal + has_plan.astype(jnp.int32))
+        ls = ls.replace(index=index, steps_on_subgoal=on_subgoal, distance=d,
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32),
                         subgoal_steps=ls.subgoal_steps.at[rows, spent].add(advance.astype(jnp.int32)))
         return action, ls

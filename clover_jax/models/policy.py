@@ -272,13 +272,23 @@ class Policy:
         return _to_action(self.apply(params, batch), gripper_close_threshold)
 
     def predict_action_from_embeddings(self, params, e_cur: jax.Array, e_goal: jax.Array,
-                                       gripper_close_threshold: float = 0.4) -> jax.Array:
+                                       gripper_close_threshold: float = 0.4,
+                                       gripper_closed: jax.Array | None = None,
+                                       gripper_open_threshold: float | None = None) -> jax.Array:
         """predict_action of the IDM from embeddings already computed with `embed` (e_cur with the
-        "cur" query, e_goal with the "goal" query, [B,E]): the controller embeds every frame once."""
+        "cur" query, e_goal with the "goal" query, [B,E]): the controller embeds every frame once.
+
+        Gripper hysteresis (optional): with gripper_closed bool [B] (the last command) and
+        gripper_open_threshold <= gripper_close_threshold, a closed gripper opens only when
+        P(close) < gripper_open_threshold; an open one closes when P(close) > the close threshold."""
         if self.kind != "idm":
             raise ValueError(f"predict_action_from_embeddings needs the IDM, this policy is {self.kind!r}")
         out = self.module.apply(params, e_cur, e_goal, method="from_embeddings")
-        return _to_action(out, gripper_close_threshold)
+        if gripper_closed is None or gripper_open_threshold is None:
+            return _to_action(out, gripper_close_threshold)
+        p_close = 1.0 - jax.nn.sigmoid(out["gripper_logit"])
+        close = jnp.where(gripper_closed, p_close >= gripper_open_threshold, p_close > gripper_close_threshold)
+        return jnp.concatenate([out["action"], jnp.where(close, -1.0, 1.0)[:, None]], axis=-1)
 
 
 def _to_action(out: dict, gripper_close_threshold: float) -> jax.Array:
