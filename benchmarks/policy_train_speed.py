@@ -48,7 +48,7 @@ def main(argv=None):
     params = policy.init(jax.random.PRNGKey(0))
     n_params = sum(int(x.size) for x in jax.tree.leaves(params))
     state = replicate(create_train_state(params, tx, jax.random.PRNGKey(1)), mesh)
-    train_fn = make_train_fn(make_policy_loss(policy, config.loss), tx, ema_decay=config.ema.decay,
+    train_fn = make_train_fn(make_policy_loss(policy, config.loss, config.get("augment")), tx, ema_decay=config.ema.decay,
                              ema_every=config.ema.every, schedule=schedule, mesh=mesh)
     s = config.train.steps_per_call
     data = SyntheticMovingSquares(config.model.image_size, config.train.batch_size, num_distractors=config.data.num_distractors)
