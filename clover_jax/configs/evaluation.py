@@ -49,7 +49,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)
-    c.control.max_plans_per_step = 0  # 0: plan every episode that needs it (batch-independent)
+    # plan at most this many episodes per step (0: all that need it, batch-independent). On the CPU one
+    # oracle plan for 16 episodes costs ~25 control steps (benchmarks/closed_loop_speed.py), so the
+    # default caps it; an episode then may wait a step or two for a plan (holding still meanwhile)
+    c.control.max_plans_per_step = 4
 
     c.planner = ml_collections.ConfigDict()
     c.planner.ddim_steps = 5
@@ -69,10 +72,12 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.control.timeout = 3
         c.control.open_loop_dt = (2,)
         c.planner.ddim_steps = 2
+        c.control.max_plans_per_step = 0
         c.sweep.d_s = (0.0, 5.0)
         c.sweep.d_r = (float("inf"),)
     elif preset == "paper":
         c.chains = 1000
         c.batch = 250
+        c.control.max_plans_per_step = 0
         c.planner.ddim_steps = 20
     return c
