@@ -14,7 +14,8 @@ config, checkpoint identities, per method: SR_1..SR_5 and average length with 95
 intervals, per-task success, env failure counters, plans / transitions / D_R rejections per
 subtask, the steps-per-sub-goal histogram, failure modes of failed subtasks; paired differences
 against the reference method), `<out>/evaluation.md` (the tables) and
-`<out>/steps_per_subgoal.png` (paper Fig. 5b).
+`<out>/steps_per_subgoal.png` (paper Fig. 5b), and GIFs of the first `videos` chains per method
+(observation beside the current sub-goal) in `<out>/videos/`.
 """
 from __future__ import annotations
 
@@ -174,6 +175,55 @@ def plot_subgoal_steps(report: dict, path: str) -> None:
     plt.close(fig)
 
 
+def record_videos(env, controller, rows: list, chains: list, *, seed: int, budget: int, out_dir: str) -> list[str]:
+    """GIFs of `chains` (a few) under each feedback row: the observation beside the current
+    sub-goal, every subtask of the chain until its first failure. Runs the chain protocol once
+    more as fixed-length scans (same per-chain keys and settings as evaluate_rows). Returns paths."""
+    import jax.numpy as jnp
+
+    from clover_jax.envs import chains as chains_lib
+    from clover_jax.envs.env import InitialCondition
+    from clover_jax.envs.rollout import rollout_subtask
+    from clover_jax.visualize import save_gif
+
+    n, r = len(chains), len(rows)
+    task_ids = chains_lib.chain_task_ids(list(chains) * r)
+    conds = [InitialCondition.from_numeric(chains_lib.numeric_state(c.initial_state)) for c in list(chains) * r]
+    cond = jax.tree.map(lambda *x: jnp.stack(x), *conds)
+    rng = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(rng, i))(jnp.asarray(np.tile(np.arange(n), r), jnp.uint32))
+    settings = {k: jnp.asarray(v) for k, v in methods_lib.row_settings(rows, n).items()}
+
+    def frames(before, action, after, run, cs):
+        b = cs.index.shape[0]
+        goal = cs.plan_rgb[jnp.arange(b), jnp.minimum(cs.index, cs.plan_rgb.shape[1] - 1)]
+        return after.obs["rgb"], goal, run
+
+    sub = jax.jit(lambda tid, st, alive, k: rollout_subtask(env, controller, tid, st, budget, alive, k,
+                                                            init_kwargs=settings, loop="scan", record=frames))
+    st = jax.jit(jax.vmap(env.reset))(keys, cond)
+    alive = np.ones(n * r, bool)
+    clips = [[] for _ in range(n * r)]
+    for k in range(task_ids.shape[1]):
+        ctrl_keys = jax.vmap(lambda key: jax.random.fold_in(key, 1 + k))(keys)
+        res, (obs, goal, run) = sub(jnp.asarray(task_ids[:, k]), st, jnp.asarray(alive), ctrl_keys)
+        obs, goal, run = np.asarray(obs), np.asarray(goal), np.asarray(run)
+        for e in range(n * r):
+            for t in np.nonzero(run[:, e])[0][::2]:  # every second step
+                clips[e].append(np.concatenate([obs[t, e], np.full((obs.shape[2], 2, 3), 255, np.uint8), goal[t, e]], 1))
+        alive &= np.asarray(res.success)
+        st = res.final
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+    for e, clip in enumerate(clips):
+        if clip:
+            row, c = rows[e // n], e % n
+            path = os.path.join(out_dir, f"{row.label}_chain{c}.gif")
+            save_gif(path, [np.repeat(np.repeat(f, 2, 0), 2, 1) for f in clip], fps=15)
+            paths.append(path)
+    return paths
+
+
 def build_controller(planner_kind: str, cfg, env, *, size: int):
     """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None)."""
     c = cfg.control
@@ -246,7 +296,7 @@ def main(argv=None):
     if bad:
         p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
     cfg = apply_overrides(eval_configs.get_config(a.preset), rest)
-    report = run_evaluation(cfg, progress=not a.no_progress)
+    report = run_evaluation(cfg, progress=not a.no_progress, video_dir=os.path.join(a.out, "videos"))
     os.makedirs(a.out, exist_ok=True)
     emit_report(report, os.path.join(a.out, "evaluation.json"))
     with open(os.path.join(a.out, "evaluation.md"), "w") as f:
@@ -256,7 +306,7 @@ def main(argv=None):
     print(markdown(report), file=sys.stderr)
 
 
-def run_evaluation(cfg, progress: bool = True) -> dict:
+def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     """The whole evaluation of `cfg` (clover_jax.configs.evaluation) -> the report dict."""
     from clover_jax.envs import chains as chains_lib
     from clover_jax.envs.env import EnvConfig, PlayTableEnv
@@ -269,7 +319,7 @@ def run_evaluation(cfg, progress: bool = True) -> dict:
     size = int(read_meta(resolve_checkpoint_dir(cfg[ckpt_key], ckpt_key))["config"]["model"]["image_size"])
     env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size))
     t0 = time.time()
-    reports, walls = {}, {}
+    reports, walls, videos = {}, {}, []
     groups = {}
     for row in rows:
         groups.setdefault(row.planner, []).append(row)
@@ -278,6 +328,9 @@ def run_evaluation(cfg, progress: bool = True) -> dict:
         ctrl = build_controller(planner_kind, cfg, env, size=size)
         res = evaluate_rows(env, ctrl, group, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
                             batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
+        if planner_kind is not None and int(cfg.videos) > 0 and video_dir:
+            videos += record_videos(env, ctrl, group, chains[: int(cfg.videos)], seed=int(cfg.chain_seed),
+                                    budget=int(cfg.budget), out_dir=video_dir)
         ckpt = checkpoint_identity(cfg.bc_ckpt if planner_kind is None else cfg.idm_ckpt)["path"]
         for row in group:
             reports[row.label] = row_report(row, res[row.label], chains, seed=int(cfg.chain_seed), checkpoint=ckpt)
@@ -292,7 +345,7 @@ def run_evaluation(cfg, progress: bool = True) -> dict:
         ("planner_ckpt", any(r.planner == "diffusion" for r in rows))) if used}
     return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents, "num_chains": len(chains),
             "methods": reports, "reference": ref, "paired_vs_reference": paired,
-            "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls,
+            "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls, "videos": videos,
             "device": str(jax.devices()[0].platform)}
 
 

@@ -246,3 +246,18 @@ def test_rows_waiting_for_their_first_plan_hold_still(idm):
     np.testing.assert_array_equal(np.asarray(a[1:]), [[0, 0, 0, 0, 0, 0, 1.0]] * 2)
     np.testing.assert_array_equal(np.asarray(ls.num_transitions), [1, 0, 0])
     assert np.any(np.asarray(a[0, :6]) != 0)
+
+
+@pytest.mark.slow
+def test_record_videos_writes_a_gif_per_chain(env16, idm, tmp_path):
+    from clover_jax.envs import chains as chains_lib
+    from experiments.evaluate import record_videos
+
+    rows = [methods_lib.MethodRow("always", "clover_oracle", "oracle", 5.0, math.inf, 0)]
+    paths = record_videos(env16, _controller(idm), rows, chains_lib.generate_chains(1, seed=0), seed=0, budget=2,
+                          out_dir=str(tmp_path))
+    assert [p.rsplit("/", 1)[-1] for p in paths] == ["always_chain0.gif"]
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(paths[0])
+    assert len(frames) == 1 and frames[0].shape[:2] == (32, 2 * 34)  # 2 steps, every 2nd kept; zoom 2

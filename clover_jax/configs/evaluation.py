@@ -38,6 +38,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.bc_ckpt = "checkpoints/policy_bc_cpu"
     c.planner_ckpt = "checkpoints/planner_cpu"
     c.failures = True  # classify failed subtasks (clover_jax.evaluation.failures)
+    c.videos = 1  # GIFs of this many chains per feedback method (observation | current sub-goal)
 
     c.control = ml_collections.ConfigDict()
     c.control.num_subgoals = 8
@@ -66,6 +67,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     if preset == "tiny":
         c.chains = 2
         c.batch = 2
+        c.videos = 0
         c.budget = 8
         c.control.num_subgoals = 2
         c.control.stride = 2

@@ -38,7 +38,7 @@ class OraclePlanner:
         """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W]: the expert's
         frames after steps stride, 2 stride, ..., K stride (frozen after its success)."""
         del rng  # deterministic
-        frames = lambda before, action, after, run: (after.obs["rgb"], after.obs["depth"])
+        frames = lambda before, action, after, run, cs: (after.obs["rgb"], after.obs["depth"])
         _, (rgb, depth) = rollout_subtask(self.env, self.expert, jnp.asarray(task_ids, jnp.int32), states,
                                           budget=self.num_frames * self.stride, loop="scan", record=frames)
         pick = jnp.arange(1, self.num_frames + 1) * self.stride - 1

@@ -76,8 +76,8 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     track: fold every step into the failure-analysis aggregates (SubtaskResult.tracks).
     loop "while" returns the SubtaskResult; loop "scan" runs exactly `budget` steps and returns
     (SubtaskResult, trajectory), the trajectory stacking `record(states_before, actions,
-    states_after, running)` over the steps ([budget, B, ...]; states_after already frozen; default
-    record: (observation before the step, action, running))."""
+    states_after, running, controller_state_after)` over the steps ([budget, B, ...]; the "after"
+    values already frozen; default record: (observation before the step, action, running))."""
     from clover_jax.evaluation import failures
 
     if loop not in ("while", "scan"):
@@ -94,7 +94,7 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     start = oracle(states)
     step = jax.vmap(env.step)
     success = jax.vmap(tasks.task_success)
-    record = record or (lambda before, action, after, run: (before.obs, action, run))
+    record = record or (lambda before, action, after, run, cs: (before.obs, action, run))
 
     def running(done, steps):
         return active & ~done & (steps < budget)
@@ -110,7 +110,7 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
             lambda x, o: jnp.where(run.reshape((b,) + (1,) * (x.ndim - 1)), x, o), new, old)
         tr_new = failures.update_tracks(tr, start, info) if track else tr
         new = (keep(st_new, st), keep(cs_new, cs), done | (run & ok), steps + run.astype(jnp.int32), keep(tr_new, tr))
-        return new, (st, action, new[0], run)
+        return new, (st, action, new[0], run, new[1])
 
     tracks = failures.init_tracks(start) if track else None
     init = (states, cstate, jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32), tracks)
@@ -119,8 +119,8 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
         traj = None
     else:
         def body(c, _):
-            c, (before, action, after, run) = advance(c)
-            return c, record(before, action, after, run)
+            c, (before, action, after, run, cs) = advance(c)
+            return c, record(before, action, after, run, cs)
 
         carry, traj = jax.lax.scan(body, init, None, length=budget)
     final, cs, done, steps, tracks = carry
