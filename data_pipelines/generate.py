@@ -171,7 +171,9 @@ def generate(config, out: str, progress: bool = True) -> dict:
     return summary
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """Command line -> (config, out): --preset, --out, overrides as --set key=value ... or
+    --config.key=value (clover_jax.configs.overrides: typed, unknown keys refused)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="cpu")
     p.add_argument("--out", default="data/clover_rlds/1.0.0")
@@ -181,8 +183,12 @@ def main(argv=None):
     bad = [x for x in rest if not x.startswith("--config.")]
     if bad:
         p.error(f"unrecognised arguments: {' '.join(bad)}")
-    config = apply_overrides(get_config(args.preset), list(args.set) + rest)
-    generate(config, args.out)
+    return apply_overrides(get_config(args.preset), list(args.set) + rest), args.out
+
+
+def main(argv=None):
+    config, out = parse_args(argv)
+    generate(config, out)
 
 
 if __name__ == "__main__":

@@ -113,3 +113,15 @@ def test_replay_reproduces_success(tiny_dataset):
         total += len(ends)
         reproduced += len(done)
     assert total >= 1 and reproduced >= 0.75 * total, f"replay reproduced {reproduced} of {total} segment successes"
+
+
+def test_command_line_overrides_are_typed():
+    from data_pipelines.generate import parse_args
+
+    cfg, out = parse_args(["--preset", "tiny", "--out", "/tmp/x", "--set", "episodes_per_scene=3",
+                           "length_probs=0.5,0.5", "--config.noise_scale=0.2"])
+    assert (cfg.episodes_per_scene, cfg.length_probs, cfg.noise_scale, out) == (3, (0.5, 0.5), 0.2, "/tmp/x")
+    with pytest.raises(KeyError, match="unknown config key"):
+        parse_args(["--set", "episodes=3"])
+    with pytest.raises(ValueError, match="expected int"):
+        parse_args(["--set", "episodes_per_scene=many"])
