@@ -2,7 +2,7 @@
 
 A task succeeds when a specific change happened between a *start* info (taken when the subtask
 began) and an *end* info (the current step). The conditions follow CALVIN's
-``calvin_env/envs/tasks.py`` + ``new_playtable_tasks.yaml`` (see SPEC.md section 4), mapped onto
+``calvin_env/envs/tasks.py`` + ``new_playtable_tasks.yaml`` (the CALVIN benchmark, Mees et al., arXiv:2112.03227), mapped onto
 this project's state layout (``layout.py``).
 
 An *info* is a dict of arrays sharing leading batch dims ``...``:
