@@ -255,15 +255,34 @@ def build_controller(planner_kind: str, cfg, env, *, size: int):
                                       d_r=float(c.d_r), max_plans_per_step=int(c.max_plans_per_step), **grip)
 
 
+def check_run_settings(cfg) -> None:
+    """chains / batch / budget >= 1 (shared by the evaluation and the sweep)."""
+    for name in ("chains", "batch", "budget"):
+        if int(cfg[name]) < 1:
+            raise ValueError(f"{name} must be >= 1, got {cfg[name]}")
+
+
+def parse_cli(description: str, default_out: str, argv=None):
+    """(args, config) of an evaluation script: --preset, --out, --no_progress and --config.x=y
+    overrides of clover_jax.configs.evaluation (shared by evaluate and sweep_thresholds)."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--preset", default="cpu", choices=eval_configs.PRESETS)
+    p.add_argument("--out", default=default_out, help="output folder")
+    p.add_argument("--no_progress", action="store_true")
+    a, rest = p.parse_known_args(sys.argv[1:] if argv is None else argv)
+    bad = [x for x in rest if not x.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
+    return a, apply_overrides(eval_configs.get_config(a.preset), rest)
+
+
 def check_config(cfg) -> list:
     """Everything that can be refused before a compile: methods, thresholds, chains, checkpoints."""
     from clover_jax.envs import chains as chains_lib
     from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
     rows = methods_lib.expand_methods(methods_lib.parse_methods(cfg.methods), cfg.control)
-    for name in ("chains", "batch", "budget"):
-        if int(cfg[name]) < 1:
-            raise ValueError(f"{name} must be >= 1, got {cfg[name]}")
+    check_run_settings(cfg)
     if cfg.control.num_subgoals < 1 or cfg.control.stride < 1:
         raise ValueError("control.num_subgoals and control.stride must be >= 1")
     if cfg.control.max_plans_per_step < 0:
@@ -287,15 +306,7 @@ def check_config(cfg) -> list:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="cpu", choices=eval_configs.PRESETS)
-    p.add_argument("--out", default="outputs/eval", help="folder for evaluation.json / .md / .png")
-    p.add_argument("--no_progress", action="store_true")
-    a, rest = p.parse_known_args(sys.argv[1:] if argv is None else argv)
-    bad = [x for x in rest if not x.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
-    cfg = apply_overrides(eval_configs.get_config(a.preset), rest)
+    a, cfg = parse_cli(__doc__.split("\n")[0], "outputs/eval", argv)
     report = run_evaluation(cfg, progress=not a.no_progress, video_dir=os.path.join(a.out, "videos"))
     os.makedirs(a.out, exist_ok=True)
     emit_report(report, os.path.join(a.out, "evaluation.json"))

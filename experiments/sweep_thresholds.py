@@ -14,7 +14,6 @@ and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% interva
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -22,9 +21,7 @@ import time
 
 import numpy as np
 
-from clover_jax.configs import evaluation as eval_configs
-from clover_jax.configs.overrides import apply_overrides
-from clover_jax.control.methods import MethodRow
+from clover_jax.control.methods import MethodRow, check_threshold
 
 
 def sweep_rows(cfg) -> list[MethodRow]:
@@ -39,8 +36,7 @@ def sweep_rows(cfg) -> list[MethodRow]:
         raise ValueError("sweep.d_s and sweep.d_r need at least one value each")
     for name, vals in (("sweep.d_s", d_s), ("sweep.d_r", d_r)):
         for v in vals:
-            if math.isnan(v) or v < 0:
-                raise ValueError(f"{name} values must be non-negative numbers (inf: off), got {v}")
+            check_threshold(f"{name} values", v)
     return [MethodRow(f"d_s={s:g},d_r={r:g}", method, planner, s, r, 0) for r in d_r for s in d_s]
 
 
@@ -48,15 +44,13 @@ def run_sweep(cfg, progress: bool = True) -> dict:
     from clover_jax.envs import chains as chains_lib
     from clover_jax.envs.env import EnvConfig, PlayTableEnv
     from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
-    from experiments.evaluate import (_finite_json, build_controller, checkpoint_identity, evaluate_rows,
-                                      row_report)
+    from experiments.evaluate import (_finite_json, build_controller, check_run_settings, checkpoint_identity,
+                                      evaluate_rows, row_report)
 
     import json
 
     rows = sweep_rows(cfg)
-    for name in ("chains", "batch", "budget"):
-        if int(cfg[name]) < 1:
-            raise ValueError(f"{name} must be >= 1, got {cfg[name]}")
+    check_run_settings(cfg)
     chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
     size = int(read_meta(resolve_checkpoint_dir(cfg.idm_ckpt, "idm_ckpt"))["config"]["model"]["image_size"])
     env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size))
@@ -109,15 +103,9 @@ def plot(report: dict, path: str) -> None:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="cpu", choices=eval_configs.PRESETS)
-    p.add_argument("--out", default="outputs/sweep")
-    p.add_argument("--no_progress", action="store_true")
-    a, rest = p.parse_known_args(sys.argv[1:] if argv is None else argv)
-    bad = [x for x in rest if not x.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
-    cfg = apply_overrides(eval_configs.get_config(a.preset), rest)
+    from experiments.evaluate import parse_cli
+
+    a, cfg = parse_cli(__doc__.split("\n")[0], "outputs/sweep", argv)
     report = run_sweep(cfg, progress=not a.no_progress)
     from experiments.reporting import emit_report
 

@@ -215,12 +215,15 @@ class FeedbackController:
         goal = jnp.minimum(index, self.K - 1)
         # the plan's goal embeddings are already at hand: act from them (equal to the full forward
         # pass to ~3e-6 with the same gripper decisions on 256 real scene-D pairs; tests/test_control)
-        closed = states.obs["robot_obs"][:, layout.GRIPPER_ACTION] < 0 if self.gripper_open_threshold is not None else None
+        # the gripper's last command (+1 open / -1 closed): the hysteresis' memory and the hold action's
+        robot = states.obs.get("robot_obs")
+        if robot is None and self.gripper_open_threshold is not None:
+            raise ValueError("gripper hysteresis needs robot_obs in the observations (the last gripper command)")
+        last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
+        closed = last_grip < 0 if self.gripper_open_threshold is not None else None
         action = self.policy.predict_action_from_embeddings(self.params, e_cur, ls.plan_emb[rows, goal],
                                                             self.gripper_close_threshold, closed,
                                                             self.gripper_open_threshold)
-        robot = states.obs.get("robot_obs")
-        last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)
         spent = jnp.minimum(ls.steps_on_subgoal + 1, SUBGOAL_HIST_BINS - 1)

@@ -38,7 +38,7 @@ class MethodRow:
     timeout: int = 0
 
 
-def _check_threshold(name: str, v) -> float:
+def check_threshold(name: str, v) -> float:
     v = float(v)
     if math.isnan(v) or v < 0:
         raise ValueError(f"{name} must be a non-negative number (inf: off), got {v}")
@@ -61,8 +61,8 @@ def parse_methods(text: str) -> list[str]:
 def expand_methods(names: list[str], control) -> list[MethodRow]:
     """The rows for method `names` under the `control` config section (see
     clover_jax.configs.evaluation); bad thresholds / intervals are a ValueError."""
-    d_s = _check_threshold("control.d_s", control.d_s)
-    d_r = _check_threshold("control.d_r", control.d_r)
+    d_s = check_threshold("control.d_s", control.d_s)
+    d_r = check_threshold("control.d_r", control.d_r)
     ablation = str(control.ablation_planner)
     if ablation not in PLANNERS:
         raise ValueError(f"control.ablation_planner must be one of {PLANNERS}, got {ablation!r}")
