@@ -24,7 +24,7 @@ import numpy as np
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.planner import PRESETS, get_config
 from clover_jax.models.planner import build_planner, make_planner_loss
-from clover_jax.training.checkpoint import Checkpointer, config_to_dict
+from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_params
 from clover_jax.training.loop import MetricLogger, fit
 from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch
 from clover_jax.training.train_state import create_train_state, make_optimizer
@@ -73,12 +73,17 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
     mesh = make_mesh()
     tx, schedule = make_optimizer(config.optim, config.train.num_steps)
     init_rng, state_rng = jax.random.split(jax.random.PRNGKey(config.train.seed))
-    state = replicate(create_train_state(planner.init(init_rng), tx, state_rng), mesh)
+    params = planner.init(init_rng)
     train_data = make_clip_loader(config, "train", encoder)
     eval_data = make_clip_loader(config, "validation", encoder)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), config, builder=BUILDER,
                         dataset_stats=train_data.statistics(), max_to_keep=config.train.max_to_keep)
-    if ckpt.latest_step() is not None:
+    resuming = ckpt.latest_step() is not None
+    if config.train.init_from and not resuming:
+        params = warm_start_params(config.train.init_from, config, BUILDER, params)
+        print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
+    state = replicate(create_train_state(params, tx, state_rng), mesh)
+    if resuming:
         state = ckpt.restore(state)
         print(f"resumed from step {int(state.step)} in {ckpt.directory}", file=sys.stderr)
 

@@ -190,3 +190,37 @@ def test_gripper_hysteresis_keeps_the_last_command_between_thresholds(idm):
     plain = policy.predict_action_from_embeddings(params, e[0], e[1], 0.4)
     same = policy.predict_action_from_embeddings(params, e[0], e[1], 0.4, jnp.zeros(4, bool), 0.4)
     np.testing.assert_array_equal(np.asarray(plain), np.asarray(same))
+
+
+def test_distance_loss_matches_its_definition_and_trains_the_distance(idm):
+    config, policy, params, data = idm
+    batch = dict(data.batch_at(3))
+    batch["goal_steps"] = np.arange(batch["action"].shape[0], dtype=np.float32) % 5 + 1
+    cfg = config.loss.copy_and_resolve_references()
+    base_loss, base_m = make_policy_loss(policy, cfg)(params, batch, None)
+    assert "distance_loss" not in base_m  # off by default: the paper's recipe
+    cfg.distance_weight, cfg.distance_per_step = 0.5, 0.02
+    loss_fn = make_policy_loss(policy, cfg)
+    loss, m = loss_fn(params, batch, None)
+    out = policy.apply(params, batch)
+    d_k = np.asarray(cosine_distance(out["e_cur"], out["e_goal"])) / 0.02
+    d_0 = np.asarray(cosine_distance(out["e_cur"], out["e_goal_self"])) / 0.02
+    huber = lambda x: np.where(np.abs(x) < 1, 0.5 * x ** 2, np.abs(x) - 0.5)
+    expect = np.mean(huber(d_k - batch["goal_steps"])) + np.mean(huber(d_0))
+    np.testing.assert_allclose(m["distance_loss"], expect, rtol=1e-4)
+    np.testing.assert_allclose(loss, base_loss + 0.5 * expect, rtol=1e-4)
+    np.testing.assert_allclose(m["distance_err_steps"], np.mean(np.abs(d_k - batch["goal_steps"])), rtol=1e-4)
+    # the gradient of the distance term moves the distance towards its target
+    grads = jax.grad(lambda p: loss_fn(p, batch, None)[1]["distance_loss"])(params)
+    stepped = jax.tree.map(lambda p, g: p - 1e-2 * g, params, grads)
+    assert float(loss_fn(stepped, batch, None)[1]["distance_loss"]) < float(m["distance_loss"])
+    no_steps = {k: v for k, v in batch.items() if k != "goal_steps"}
+    with pytest.raises(ValueError, match="goal_steps"):
+        loss_fn(params, no_steps, None)
+    bad = cfg.copy_and_resolve_references()
+    bad.distance_weight = -1.0
+    with pytest.raises(ValueError, match="distance_weight"):
+        make_policy_loss(policy, bad)
+    bad.distance_weight, bad.distance_per_step = 1.0, 0.0
+    with pytest.raises(ValueError, match="distance_per_step"):
+        make_policy_loss(policy, bad)

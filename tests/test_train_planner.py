@@ -111,3 +111,28 @@ def test_text_embedding_of_wrong_width_is_refused(trained):
     with pytest.raises(ValueError, match="text embeddings must be"):
         planner_from_checkpoint(workdir, encoder=_WideEncoder())
     assert len(task_sentences()) == len(tasks.TASK_NAMES)
+
+
+def test_warm_start_takes_the_source_ema_params_and_refuses_another_architecture(trained, dataset, tmp_path):
+    from clover_jax.models.planner import build_planner
+    from clover_jax.training.checkpoint import CheckpointMismatchError, load_model_from_checkpoint, warm_start_params
+
+    config, workdir, state, _ = trained
+    src = os.path.join(workdir, "checkpoints")
+    planner = build_planner(config)
+    template = planner.init(jax.random.PRNGKey(5))
+    got = warm_start_params(workdir, config, train_planner.BUILDER, template)
+    _, ema, _ = load_model_from_checkpoint(src)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ema)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = config.copy_and_resolve_references()
+    other.model.channels = tuple(2 * c for c in config.model.channels)
+    with pytest.raises(CheckpointMismatchError, match="channels"):
+        warm_start_params(workdir, other, train_planner.BUILDER, build_planner(other).init(jax.random.PRNGKey(0)))
+    with pytest.raises(FileNotFoundError):
+        warm_start_params(str(tmp_path / "nothing"), config, train_planner.BUILDER, template)
+    # a fine-tuning run starts at step 0 from those parameters and trains on
+    ft = config.copy_and_resolve_references()
+    ft.train.update(dict(num_steps=1, ckpt_every=1, eval_every=1, sample_every=0, init_from=workdir))
+    st, ev = train_planner.run(ft, str(tmp_path / "ft"), progress=False, tensorboard=False, encoder=HashEncoder())
+    assert int(st.step) == 1 and np.isfinite(ev["loss"])

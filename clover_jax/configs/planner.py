@@ -91,6 +91,7 @@ def _base() -> ml_collections.ConfigDict:
     c.train.ckpt_every = 200
     c.train.max_to_keep = 2
     c.train.sample_every = 400  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
+    c.train.init_from = ""  # a checkpoint of the same architecture to fine-tune from (its EMA params); "" = scratch
 
     c.data = ml_collections.ConfigDict()
     c.data.path = ""

@@ -10,7 +10,8 @@
 
 Sections:
   model   architecture (everything here must match to resume or load a checkpoint)
-  loss    action loss ("huber" | "mse"), Huber delta, gripper BCE weight
+  loss    action loss ("huber" | "mse"), Huber delta, gripper BCE weight, and the optional
+          distance-calibration loss (distance_weight, distance_per_step; off by default)
   optim   AdamW with linear warm-up, step decay x decay_factor at decay_at * num_steps, clipping
   ema     EMA of params: decay, update every `every` steps, warm-up
   train   steps, batch size, steps per jit call (lax.scan), logging/eval/checkpoint intervals
@@ -53,6 +54,10 @@ def _base() -> ml_collections.ConfigDict:
     c.loss.action_loss = "huber"
     c.loss.huber_delta = 1.0
     c.loss.gripper_weight = 0.1
+    # Beyond the paper: calibrate the embedding distance to steps-to-goal (0 = off; see
+    # clover_jax.models.policy.make_policy_loss). distance_per_step matches the controller's D_S.
+    c.loss.distance_weight = 0.0
+    c.loss.distance_per_step = 0.02
 
     c.optim = ml_collections.ConfigDict()
     c.optim.lr = 3e-4

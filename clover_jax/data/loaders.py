@@ -477,6 +477,7 @@ class PolicyPairLoader(_IndexedLoader):
       depth_cur, depth_goal  float32 [B, H, W, 1]  (depth - depth_mean) / depth_std
       action                 float32 [B, 7]        action at the current frame (as recorded)
       lang_emb               float32 [B, 384]      stored language_embedding of the segment
+      goal_steps             float32 [B]           k, the goal's offset in steps
     Also has `statistics()` (JSON-able; saved in checkpoints) and `batch_at(step)`.
     """
 
@@ -511,12 +512,14 @@ class PolicyPairLoader(_IndexedLoader):
 
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]
-        g = t + self.goal_offsets(rows, epochs)
+        k = self.goal_offsets(rows, epochs)
+        g = t + k
         tb = self.table
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
         return {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
-                "action": tb.action[t].copy(), "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]]}
+                "action": tb.action[t].copy(), "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
+                "goal_steps": k.astype(np.float32)}
 
 
 def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> PolicyPairLoader:

@@ -110,7 +110,7 @@ class SyntheticMovingSquares:
         norm = lambda d: ((d - DEPTH_MEAN) / DEPTH_STD).astype(f32)
         return {"rgb_cur": np.clip(rgb_cur, -1, 1).astype(f32), "depth_cur": norm(depth_cur),
                 "rgb_goal": np.clip(rgb_goal, -1, 1).astype(f32), "depth_goal": norm(depth_goal),
-                "action": action, "lang_emb": lang.astype(f32)}
+                "action": action, "lang_emb": lang.astype(f32), "goal_steps": np.ones(b, f32)}
 
     def batches_from(self, start_step: int = 0) -> Iterator[dict]:
         step = int(start_step)

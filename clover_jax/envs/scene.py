@@ -80,6 +80,10 @@ LED_OFF_RGBA = (0.15, 0.25, 0.15, 1.0)
 LED_ON_RGBA = (0.10, 1.00, 0.10, 1.0)
 BULB_OFF_RGBA = (0.45, 0.45, 0.40, 1.0)
 BULB_ON_RGBA = (1.00, 0.95, 0.20, 1.0)
+# The hand's bar spans the finger axis (20 cm), so its colour makes the gripper's yaw visible at
+# low resolution; the fingers' colour makes the opening visible.
+HAND_RGBA = (0.10, 0.80, 0.85, 1.0)
+FINGER_RGBA = (1.00, 0.60, 0.05, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,13 +178,13 @@ def _arm_xml(hand_quat: np.ndarray) -> str:
     hand = (
         f'<body name="hand" pos="0 0 {PANDA_FLANGE}" quat="{_fmt(hand_quat)}" gravcomp="1">'
         '<inertial pos="0 0 0.04" mass="0.7" diaginertia="0.003 0.003 0.003"/>'
-        + _box("hand_geom", (0, 0, 0.045), (0.025, 0.1, 0.028), dark)
+        + _box("hand_geom", (0, 0, 0.045), (0.025, 0.1, 0.028), HAND_RGBA)
         + f'<site name="tcp" pos="0 0 {PANDA_TCP}" size="0.005"/>'
         + f'<body name="finger_left" pos="0 0 0" gravcomp="1">'
         '<inertial pos="0 0 0.1" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
         f'<joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_RANGE}" armature="0.01" damping="5"/>'
         + _box(
-            "finger_left_geom", (0, finger_half[1], finger_z), finger_half, dark,
+            "finger_left_geom", (0, finger_half[1], finger_z), finger_half, FINGER_RGBA,
             _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1" solref="0.017 1" solimp="0.95 0.99 0.001"',
         )
         + "</body>"
@@ -188,7 +192,7 @@ def _arm_xml(hand_quat: np.ndarray) -> str:
         '<inertial pos="0 0 0.1" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
         f'<joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_RANGE}" armature="0.01" damping="5"/>'
         + _box(
-            "finger_right_geom", (0, -finger_half[1], finger_z), finger_half, dark,
+            "finger_right_geom", (0, -finger_half[1], finger_z), finger_half, FINGER_RGBA,
             _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1" solref="0.017 1" solimp="0.95 0.99 0.001"',
         )
         + "</body></body>"
@@ -280,17 +284,26 @@ def _world_xml(v: SceneVariant) -> str:
     return "".join(g)
 
 
-def _camera_xml() -> str:
-    """A static third-person camera above the desk's front-right corner, looking at its centre, so
-    that the arm (standing at the front) hides as little of the desk as possible."""
-    pos = np.array([0.55, -0.75, 1.25])
-    target = np.array([-0.05, 0.0, 0.0])
+# Static camera: position, look-at point and vertical field of view (degrees). High above the
+# desk's front-right, framing the workspace (buttons to drawer) so that a 5 cm block covers about
+# 4 px at 64 px; a farther, wider view (fovy 50 from 1.6 m) left the gripper's yaw invisible.
+CAMERA_POS = np.array([0.45, -0.55, 1.45])
+CAMERA_TARGET = np.array([-0.02, -0.06, 0.0])
+CAMERA_FOVY = 38.0
+
+
+def _camera_xml(pos=None, target=None, fovy=None) -> str:
+    """The static third-person camera (defaults: CAMERA_POS, CAMERA_TARGET, CAMERA_FOVY), above
+    the desk's front-right, so that the arm (standing at the front) hides little of the desk."""
+    pos = np.asarray(CAMERA_POS if pos is None else pos, dtype=float)
+    target = np.asarray(CAMERA_TARGET if target is None else target, dtype=float)
+    fovy = CAMERA_FOVY if fovy is None else fovy
     fwd = target - pos
     fwd /= np.linalg.norm(fwd)
     right = np.cross(fwd, np.array([0.0, 0.0, 1.0]))
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
-    return f'<camera name="static" pos="{_fmt(pos)}" xyaxes="{_fmt(right)} {_fmt(up)}" fovy="50"/>'
+    return f'<camera name="static" pos="{_fmt(pos)}" xyaxes="{_fmt(right)} {_fmt(up)}" fovy="{fovy:g}"/>'
 
 
 def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | None = None,

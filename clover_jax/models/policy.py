@@ -24,6 +24,7 @@ from typing import Any, Callable
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from clover_jax.models.vit import Conv3x3, MlpBlock, ViT
@@ -159,7 +160,9 @@ class FeedbackPolicy(BackboneFields):
     """Inverse-dynamics policy pi(a | O_cur, O_goal) acting on the embedding error e_goal - e_cur.
 
     __call__(rgb_cur, depth_cur, rgb_goal, depth_goal) -> dict
-      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E]
+      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E], and e_goal_self [B,E] (the
+      goal query on the current frame: the embedding of "already at the goal", used only by
+      the optional distance loss; unused outputs cost nothing under jit)
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
     """
 
@@ -190,7 +193,8 @@ class FeedbackPolicy(BackboneFields):
         e_cur = self.encoder.aggregate(tokens[:b], "cur")
         e_goal = self.encoder.aggregate(tokens[b:], "goal")
         action, gripper = self.heads(e_goal - e_cur)
-        return {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal}
+        return {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal,
+                "e_goal_self": self.encoder.aggregate(tokens[:b], "goal")}
 
     def from_embeddings(self, e_cur, e_goal):
         """The heads alone on precomputed embeddings [B,E] (cur query, goal query)."""
@@ -324,14 +328,32 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     with `rng` identically to the current and goal frames (clover_jax.data.augment).
 
     loss = Huber(delta) (or MSE) on action[:, :6]  +  gripper_weight * BCE-with-logits, where the
-    gripper target is 1 when batch["action"][:, 6] > 0 (open). Metrics (scalars): loss,
-    action_loss, gripper_bce, action_mse, gripper_acc.
+    gripper target is 1 when batch["action"][:, 6] > 0 (open)
+      +  distance_weight * distance loss (IDM only; 0 = off, the paper's recipe).
+
+    The distance loss (beyond the paper) calibrates the controller's feedback signal: the cosine
+    distance d_k between the current frame's "cur" embedding and the "goal" embedding of the frame
+    k steps later (batch["goal_steps"] = k) is regressed onto k * distance_per_step, and the
+    distance to the goal query on the current frame itself onto 0, both with a Huber penalty
+    measured in steps (delta 1 step). With distance_per_step = D_S, "reached" (d < D_S) then
+    means "less than one step away". Metrics (scalars): loss, action_loss, gripper_bce,
+    action_mse, gripper_acc, and with the distance loss distance_loss, distance_err_steps (mean
+    |d_k / distance_per_step - k|).
     """
     kind = loss_config.action_loss
     if kind not in ("huber", "mse"):
         raise ValueError(f"loss.action_loss must be 'huber' or 'mse', got {kind!r}")
     delta = float(loss_config.huber_delta)
     w_grip = float(loss_config.gripper_weight)
+    w_dist = float(loss_config.get("distance_weight", 0.0))
+    per_step = float(loss_config.get("distance_per_step", 0.02))
+    if not (w_dist >= 0.0 and np.isfinite(w_dist)):
+        raise ValueError(f"loss.distance_weight must be a finite number >= 0, got {w_dist}")
+    if w_dist > 0 and not (per_step > 0.0 and np.isfinite(per_step)):
+        raise ValueError(f"loss.distance_per_step must be a finite number > 0, got {per_step}")
+    if w_dist > 0 and policy.kind != "idm":
+        raise ValueError(f"loss.distance_weight > 0 needs the IDM (current and goal embeddings); "
+                         f"this policy is {policy.kind!r}")
 
     shift = int(augment_config.shift) if augment_config is not None else 0
     jitter = float(augment_config.color_jitter) if augment_config is not None else 0.0
@@ -352,12 +374,23 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
         bce = jnp.mean(optax.sigmoid_binary_cross_entropy(out["gripper_logit"], g_target))
         loss = a_loss + w_grip * bce
         metrics = {
-            "loss": loss,
             "action_loss": a_loss,
             "gripper_bce": bce,
             "action_mse": jnp.mean(err ** 2),
             "gripper_acc": jnp.mean(((out["gripper_logit"] > 0).astype(jnp.float32) == g_target).astype(jnp.float32)),
         }
+        if w_dist > 0:
+            if "goal_steps" not in batch:
+                raise ValueError("loss.distance_weight > 0 needs batch['goal_steps'] (steps from the "
+                                 "current to the goal frame); this data source does not provide it")
+            steps = batch["goal_steps"].astype(jnp.float32)
+            d_k = cosine_distance(out["e_cur"], out["e_goal"]) / per_step
+            d_0 = cosine_distance(out["e_cur"], out["e_goal_self"]) / per_step
+            d_loss = jnp.mean(optax.huber_loss(d_k, steps, delta=1.0)) + jnp.mean(optax.huber_loss(d_0, 0.0, delta=1.0))
+            loss = loss + w_dist * d_loss
+            metrics["distance_loss"] = d_loss
+            metrics["distance_err_steps"] = jnp.mean(jnp.abs(d_k - steps))
+        metrics["loss"] = loss
         return loss, metrics
 
     return loss_fn

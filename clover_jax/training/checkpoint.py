@@ -11,6 +11,8 @@ Layout: `<dir>/<step>/` per saved step (orbax CheckpointManager), items
 restoring checks that the checkpoint's `model` config section and parameter shapes equal the
 current ones and raises CheckpointMismatchError naming each difference.
 `load_model_from_checkpoint(dir)` needs nothing but the folder.
+`warm_start_params(dir, config, builder, params)` reads another run's EMA parameters into a new
+run of the same architecture (fine-tuning: fresh optimiser, step 0).
 """
 from __future__ import annotations
 
@@ -195,6 +197,30 @@ def load_model_from_checkpoint(directory: str, step: int | None = None, use_ema:
     params = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))[item]
     mngr.close()
     return model, params, meta
+
+
+def warm_start_params(directory: str, config, builder: str, params_template):
+    """EMA parameters of the checkpoint in `directory` (a run or an exported model), restored
+    into the structure of `params_template`, for a new run that fine-tunes them.
+
+    The checkpoint must hold the same builder, the same `model` config section and the same
+    parameter shapes as the new run (CheckpointMismatchError naming each difference otherwise);
+    a missing folder raises FileNotFoundError. Optimiser state, step and rng are not taken."""
+    directory = resolve_checkpoint_dir(directory, "warm start")
+    meta = read_meta(directory)
+    problems = []
+    if meta.get("builder") != builder:
+        problems.append(f"builder: checkpoint {meta.get('builder')!r} vs this run {builder!r}")
+    problems += _diff(meta.get("config", {}).get(ARCH_SECTION), config_to_dict(config).get(ARCH_SECTION), ARCH_SECTION)
+    if not problems:
+        problems += _diff(meta.get("param_shapes"), param_shapes(params_template), "params")
+    if problems:
+        raise CheckpointMismatchError(f"cannot warm-start from {directory}: " + "; ".join(problems))
+    mngr = _manager(directory, create=False)
+    out = mngr.restore(meta["step"], args=ocp.args.Composite(
+        ema_params=ocp.args.StandardRestore(_abstract(params_template))))
+    mngr.close()
+    return out["ema_params"]
 
 
 def export_model(src: str, dst: str, step: int | None = None) -> str:
