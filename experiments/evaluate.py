@@ -178,44 +178,27 @@ def plot_subgoal_steps(report: dict, path: str) -> None:
 def record_videos(env, controller, rows: list, chains: list, *, seed: int, budget: int, out_dir: str) -> list[str]:
     """GIFs of `chains` (a few) under each feedback row: the observation beside the current
     sub-goal, every subtask of the chain until its first failure. Runs the chain protocol once
-    more as fixed-length scans (same per-chain keys and settings as evaluate_rows). Returns paths."""
+    more with recording on (same per-chain keys and settings as evaluate_rows). Returns paths."""
     import jax.numpy as jnp
 
-    from clover_jax.envs import chains as chains_lib
-    from clover_jax.envs.env import InitialCondition
-    from clover_jax.envs.rollout import rollout_subtask
+    from clover_jax.envs.rollout import evaluate_chains
     from clover_jax.visualize import save_gif
 
     n, r = len(chains), len(rows)
-    task_ids = chains_lib.chain_task_ids(list(chains) * r)
-    conds = [InitialCondition.from_numeric(chains_lib.numeric_state(c.initial_state)) for c in list(chains) * r]
-    cond = jax.tree.map(lambda *x: jnp.stack(x), *conds)
-    rng = jax.random.PRNGKey(seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(rng, i))(jnp.asarray(np.tile(np.arange(n), r), jnp.uint32))
-    settings = {k: jnp.asarray(v) for k, v in methods_lib.row_settings(rows, n).items()}
 
     def frames(before, action, after, run, cs):
         b = cs.index.shape[0]
         goal = cs.plan_rgb[jnp.arange(b), jnp.minimum(cs.index, cs.plan_rgb.shape[1] - 1)]
         return after.obs["rgb"], goal, run
 
-    sub = jax.jit(lambda tid, st, alive, k: rollout_subtask(env, controller, tid, st, budget, alive, k,
-                                                            init_kwargs=settings, loop="scan", record=frames))
-    st = jax.jit(jax.vmap(env.reset))(keys, cond)
-    alive = np.ones(n * r, bool)
-    clips = [[] for _ in range(n * r)]
-    for k in range(task_ids.shape[1]):
-        ctrl_keys = jax.vmap(lambda key: jax.random.fold_in(key, 1 + k))(keys)
-        res, (obs, goal, run) = sub(jnp.asarray(task_ids[:, k]), st, jnp.asarray(alive), ctrl_keys)
-        obs, goal, run = np.asarray(obs), np.asarray(goal), np.asarray(run)
-        for e in range(n * r):
-            for t in np.nonzero(run[:, e])[0][::2]:  # every second step
-                clips[e].append(np.concatenate([obs[t, e], np.full((obs.shape[2], 2, 3), 255, np.uint8), goal[t, e]], 1))
-        alive &= np.asarray(res.success)
-        st = res.final
+    res = evaluate_chains(env, controller, list(chains) * r, jax.random.PRNGKey(seed), budget=budget,
+                          batch_size=n * r, progress=False, row_params=methods_lib.row_settings(rows, n),
+                          chain_ids=np.tile(np.arange(n), r), record=frames)
     os.makedirs(out_dir, exist_ok=True)
     paths = []
-    for e, clip in enumerate(clips):
+    for e, subtasks in enumerate(res["recordings"]):
+        clip = [np.concatenate([obs[t], np.full((obs.shape[1], 2, 3), 255, np.uint8), goal[t]], 1)
+                for obs, goal, run in subtasks for t in np.nonzero(run)[0][::2]]  # every second step
         if clip:
             row, c = rows[e // n], e % n
             path = os.path.join(out_dir, f"{row.label}_chain{c}.gif")

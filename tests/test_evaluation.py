@@ -261,3 +261,24 @@ def test_record_videos_writes_a_gif_per_chain(env16, idm, tmp_path):
 
     frames = imageio.mimread(paths[0])
     assert len(frames) == 1 and frames[0].shape[:2] == (32, 2 * 34)  # 2 steps, every 2nd kept; zoom 2
+
+
+@pytest.mark.slow
+def test_recording_does_not_change_the_chain_results(env16, idm):
+    """evaluate_chains with a record function (fixed-length scans) scores exactly as without it
+    (while loop), and records one [budget, ...] entry per subtask each chain ran."""
+    from clover_jax.envs import chains as chains_lib
+    from clover_jax.envs.rollout import evaluate_chains
+
+    chains = chains_lib.generate_chains(2, seed=1)
+    ctrl = _controller(idm)
+    kw = dict(budget=3, batch_size=2, progress=False)
+    plain = evaluate_chains(env16, ctrl, chains, jax.random.PRNGKey(4), **kw)
+    rec = evaluate_chains(env16, ctrl, chains, jax.random.PRNGKey(4), record=lambda b, a, af, run, cs: (a, run), **kw)
+    np.testing.assert_array_equal(plain["num_successes"], rec["num_successes"])
+    np.testing.assert_array_equal(plain["steps"], rec["steps"])
+    for i, subtasks in enumerate(rec["recordings"]):
+        assert len(subtasks) == min(5, plain["num_successes"][i] + 1)
+        actions, run = subtasks[0]
+        assert actions.shape == (3, 7) and run.shape == (3,)
+        assert int(run.sum()) == plain["steps"][i, 0]

@@ -131,7 +131,7 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
 def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chains_lib.Chain], rng: jax.Array,
                     budget: int = 360, batch_size: int = 64, progress: bool = True, on_subtask=None,
                     track: bool = False, row_params: dict | None = None,
-                    chain_ids: np.ndarray | None = None) -> dict:
+                    chain_ids: np.ndarray | None = None, record=None) -> dict:
     """CALVIN's protocol over `chains`, batched. Returns dict(num_successes int[N], sr [5],
     avg_len, steps int[N, 5] (0 for subtasks never reached)), and with track=True also
     failures: one dict per failed subtask (chain, subtask, task, mode, wrong_object; modes in
@@ -146,12 +146,18 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
     chain repeated with several settings starts from the same state in every copy.
     Randomness is per chain, not per batch: chain i resets with fold_in(rng, chain_ids[i]) (default
     chain_ids = 0..N-1, so the first chains of a longer run start where a shorter run's do) and a
-    batched controller gets per-episode keys [B, 2] derived from it and the subtask position."""
+    batched controller gets per-episode keys [B, 2] derived from it and the subtask position.
+    record: a `rollout_subtask` record function (before, action, after, run, cstate_after) ->
+    pytree; the subtasks then run as fixed-length scans and out["recordings"][i] lists, per
+    subtask chain i ran, its per-step pytree as numpy arrays [budget, ...] (for videos: keep the
+    chains few)."""
     from tqdm import tqdm
 
     reset = jax.jit(jax.vmap(env.reset))
+    loop = "while" if record is None else "scan"
     sub = jax.jit(lambda tid, st, act, key, kw: rollout_subtask(env, controller, tid, st, budget, act, key,
-                                                                track=track, init_kwargs=kw))
+                                                                track=track, init_kwargs=kw, loop=loop,
+                                                                record=record))
     row_params = {k: np.asarray(v) for k, v in (row_params or {}).items()}
     for k, v in row_params.items():
         if v.shape != (len(chains),):
@@ -162,6 +168,7 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
     successes = np.zeros(n, np.int32)
     steps = np.zeros((n, length), np.int32)
     failure_records = []
+    recordings: list[list] = [[] for _ in range(n)]
     chain_ids = np.arange(n) if chain_ids is None else np.asarray(chain_ids)
     if chain_ids.shape != (n,):
         raise ValueError(f"chain_ids must have shape [{n}], got {chain_ids.shape}")
@@ -179,6 +186,11 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
             ctrl_keys = jax.vmap(lambda key: jax.random.fold_in(key, 1 + k))(keys[pad])
             res = sub(jnp.asarray(task_ids[pad, k]), st, jnp.asarray(alive), ctrl_keys,
                       {name: jnp.asarray(v[pad]) for name, v in row_params.items()})
+            if record is not None:
+                res, rec = res
+                rec = jax.device_get(rec)
+                for row in np.nonzero(alive[: len(idx)])[0]:
+                    recordings[idx[row]].append(jax.tree.map(lambda x: x[:, row], rec))
             ok = np.asarray(res.success)
             if on_subtask is not None:
                 on_subtask(res, alive.copy(), pad)
@@ -197,6 +209,8 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
            "steps": steps}
     if track:
         out["failures"] = failure_records
+    if record is not None:
+        out["recordings"] = recordings
     return out
 
 
