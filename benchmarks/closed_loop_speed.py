@@ -74,13 +74,14 @@ def measure(batch: int, steps: int, a) -> dict:
     rgb, depth = states.obs["rgb"], states.obs["depth"]
 
     def policy(rgb, depth):
-        e_cur = ctrl.embed(rgb, depth, "cur")
-        e_goal = ctrl.embed(rgb, depth, "goal")
-        return ctrl.policy.predict_action_from_embeddings(ctrl.params, e_cur, e_goal)
+        p = ctrl.params["policy"]
+        e_cur = ctrl.embed(p, rgb, depth, "cur")
+        e_goal = ctrl.embed(p, rgb, depth, "goal")
+        return ctrl.policy.predict_action_from_embeddings(p, e_cur, e_goal)
 
     _, out["policy_s"] = _time(jax.jit(policy), rgb, depth)
     keys = jax.random.split(jax.random.PRNGKey(2), batch)
-    _, out["planner_s"] = _time(jax.jit(planner.plan), tid, states, keys)
+    _, out["planner_s"] = _time(jax.jit(planner.plan), planner.params, tid, states, keys)
     loop = jax.jit(lambda st, key: rollout_subtask(env, ctrl, tid, st, budget=steps, rng=key).steps)
     out["loop_compile_s"], out["loop_s"] = _time(loop, states, keys)
     out["loop_steps_per_s"] = batch * steps / out["loop_s"]

@@ -6,6 +6,7 @@ Unit tests drive FeedbackController with a tiny random IDM and a fake planner on
 from __future__ import annotations
 
 import types
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,9 @@ class FakePlanner:
     def __init__(self, seed=0):
         self.seed = seed
 
-    def plan(self, task_ids, states, rng):
+    params = None
+
+    def plan(self, params, task_ids, states, rng):
         assert rng.shape == (task_ids.shape[0], 2)  # one key per episode
 
         def one(key):
@@ -66,15 +69,15 @@ def _controller(idm, **kw):
 def ctrl(idm):
     """One controller (one compiled act) for the tests that only vary D_S / D_R (loop-state arrays)."""
     c = _controller(idm)
-    c.jit_act = jax.jit(c.act)
+    c.jit_act = jax.jit(partial(c.act, c.params))
     return c
 
 
 def _run(ctrl, steps, d_s=None, d_r=None, b=B):
     """`steps` controller steps on fixed fake observations; returns (actions [T,B,7], states list)."""
     st = fake_states(1, b)
-    ls = ctrl.init(jnp.zeros((b,), jnp.int32), st, jax.random.PRNGKey(3), d_s=d_s, d_r=d_r)
-    act = getattr(ctrl, "jit_act", None) or jax.jit(ctrl.act)
+    ls = ctrl.init(ctrl.params, jnp.zeros((b,), jnp.int32), st, jax.random.PRNGKey(3), d_s=d_s, d_r=d_r)
+    act = getattr(ctrl, "jit_act", None) or jax.jit(partial(ctrl.act, ctrl.params))
     acts, hist = [], []
     for _ in range(steps):
         a, ls = act(ls, st)
@@ -134,9 +137,9 @@ def test_bad_inputs_are_clear_errors(idm):
     ctrl = _controller(idm)
     bad = types.SimpleNamespace(obs={"rgb": jnp.zeros((2, 32, 32, 3), jnp.uint8), "depth": jnp.zeros((2, 32, 32))})
     with pytest.raises(ValueError, match=r"rgb \[B, 16, 16, 3\]"):
-        ctrl.init(jnp.zeros((2,), jnp.int32), bad, jax.random.PRNGKey(0))
+        ctrl.init(ctrl.params, jnp.zeros((2,), jnp.int32), bad, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="RGB-D observations"):
-        ctrl.init(jnp.zeros((2,), jnp.int32), types.SimpleNamespace(obs={}), jax.random.PRNGKey(0))
+        ctrl.init(ctrl.params, jnp.zeros((2,), jnp.int32), types.SimpleNamespace(obs={}), jax.random.PRNGKey(0))
     cfg = get_config("tiny")
     cfg.model.kind = "bc"
     bc = build_policy(cfg)
@@ -226,7 +229,7 @@ def test_closed_loop_subtask_with_the_oracle_planner(env16, idm):
 
 def test_inactive_episodes_never_plan(ctrl):
     st = fake_states(2)
-    ls = ctrl.init(jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(0), d_s=-1.0, d_r=-1.0)
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(0), d_s=-1.0, d_r=-1.0)
     act = ctrl.jit_act
     for _ in range(3):
         _, ls = act(ls, st, jnp.array([True, False, True]))
@@ -236,7 +239,7 @@ def test_inactive_episodes_never_plan(ctrl):
 def test_max_plans_per_step_plans_a_sub_batch_round_robin(idm):
     """max_plans_per_step = 1: one planner row per step; with every plan failing D_R, the rows take turns."""
     c = _controller(idm, max_plans_per_step=1)
-    c.jit_act = jax.jit(c.act)
+    c.jit_act = jax.jit(partial(c.act, c.params))
     _, hist = _run(c, 3 * B, d_s=-1.0, d_r=-1.0)
     plans = np.stack([h.num_plans for h in hist])  # [T, B]
     np.testing.assert_array_equal(plans.sum(axis=1), np.arange(1, 3 * B + 1))  # exactly one plan per step

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import types
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -146,8 +147,8 @@ def test_open_loop_advances_exactly_every_dt(idm):
     steps and a new plan comes when the plan is used up."""
     ctrl = _controller(idm, d_s=0.0, d_r=math.inf)
     st = fake_states(1, 2)
-    ls = ctrl.init(jnp.zeros((2,), jnp.int32), st, jax.random.PRNGKey(0), timeout=jnp.array([2, 3]))
-    act = jax.jit(ctrl.act)
+    ls = ctrl.init(ctrl.params, jnp.zeros((2,), jnp.int32), st, jax.random.PRNGKey(0), timeout=jnp.array([2, 3]))
+    act = jax.jit(partial(ctrl.act, ctrl.params))
     idx, plans = [], []
     for _ in range(12):
         _, ls = act(ls, st)
@@ -169,9 +170,9 @@ def test_an_episode_does_not_depend_on_its_batch_mates(idm):
     big = fake_states(4, 3)
     one = FakeStates(obs={k: v[1:2] for k, v in big.obs.items()})
     keys = jax.random.split(jax.random.PRNGKey(7), 3)
-    act = jax.jit(ctrl.act)
-    ls3 = ctrl.init(jnp.array([0, 5, 9]), big, keys)
-    ls1 = ctrl.init(jnp.array([5]), one, keys[1:2])
+    act = jax.jit(partial(ctrl.act, ctrl.params))
+    ls3 = ctrl.init(ctrl.params, jnp.array([0, 5, 9]), big, keys)
+    ls1 = ctrl.init(ctrl.params, jnp.array([5]), one, keys[1:2])
     for _ in range(4):
         a3, ls3 = act(ls3, big)
         a1, ls1 = act(ls1, one)
@@ -191,8 +192,8 @@ def test_bc_controller_acts_from_the_instruction():
     enc = types.SimpleNamespace(encode=lambda s: {"pooled": np.random.default_rng(0).normal(size=(len(s), 384))})
     ctrl = BCController(policy, params, NORM, encoder=enc)
     st = fake_states(2, 3)
-    cs = ctrl.init(jnp.array([0, 1, 2]), st)
-    a, cs = jax.jit(ctrl.act)(cs, st)
+    cs = ctrl.init(ctrl.params, jnp.array([0, 1, 2]), st)
+    a, cs = jax.jit(partial(ctrl.act, ctrl.params))(cs, st)
     assert a.shape == (3, 7) and np.all(np.isfinite(np.asarray(a)))
     assert set(np.unique(np.asarray(a[:, 6]))) <= {-1.0, 1.0}
     with pytest.raises(ValueError, match="behaviour-cloning"):
@@ -240,8 +241,8 @@ def test_rows_waiting_for_their_first_plan_hold_still(idm):
     sub-goal clock does not run."""
     ctrl = _controller(idm, max_plans_per_step=1, d_s=0.0, d_r=math.inf, subgoal_timeout=1)
     st = fake_states(3, 3)
-    ls = ctrl.init(jnp.zeros((3,), jnp.int32), st, jax.random.PRNGKey(0))
-    a, ls = jax.jit(ctrl.act)(ls, st)
+    ls = ctrl.init(ctrl.params, jnp.zeros((3,), jnp.int32), st, jax.random.PRNGKey(0))
+    a, ls = jax.jit(partial(ctrl.act, ctrl.params))(ls, st)
     np.testing.assert_array_equal(np.asarray(ls.num_plans), [1, 0, 0])
     np.testing.assert_array_equal(np.asarray(a[1:]), [[0, 0, 0, 0, 0, 0, 1.0]] * 2)
     np.testing.assert_array_equal(np.asarray(ls.num_transitions), [1, 0, 0])

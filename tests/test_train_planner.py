@@ -78,16 +78,16 @@ def test_diffusion_planner_from_checkpoint(trained):
     rgb = r.integers(0, 256, (b, H, W, 3)).astype(np.uint8)
     depth = r.uniform(0.8, 1.8, (b, H, W)).astype(np.float32)
     keys = jax.random.split(jax.random.PRNGKey(0), b)
-    plan = jax.jit(planner.plan_from_frames)(np.array([0, 5, 33], np.int32), rgb, depth, keys)
+    plan = jax.jit(planner.plan_from_frames)(planner.params, np.array([0, 5, 33], np.int32), rgb, depth, keys)
     k = config.model.num_frames
     assert plan["rgb"].shape == (b, k, H, W, 3) and plan["rgb"].dtype == np.uint8
     assert plan["depth"].shape == (b, k, H, W) and plan["depth"].dtype == np.float32
     assert np.all(np.isfinite(np.asarray(plan["depth"])))
     # bad input: clear errors before anything compiles
     with pytest.raises(ValueError, match="unknown task id"):
-        planner.plan_from_frames(np.array([34]), rgb[:1], depth[:1], keys[:1])
+        planner.plan_from_frames(planner.params, np.array([34]), rgb[:1], depth[:1], keys[:1])
     with pytest.raises(ValueError, match="image size"):
-        planner.plan_from_frames(np.array([0]), rgb[:1, :8, :8], depth[:1, :8, :8], keys[:1])
+        planner.plan_from_frames(planner.params, np.array([0]), rgb[:1, :8, :8], depth[:1, :8, :8], keys[:1])
     with pytest.raises(ValueError, match="guidance"):
         DiffusionPlanner(planner.planner, planner.params, planner.norm, guidance=-1.0, encoder=HashEncoder())
     with pytest.raises(ValueError, match="num_steps"):

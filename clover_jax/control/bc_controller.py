@@ -56,20 +56,21 @@ class BCController:
             raise ValueError(f"sentence embeddings must be [{len(sentences)}, {policy.lang_dim}], got {pooled.shape}")
         self.lang = jnp.asarray(pooled)
 
-    def init(self, task_ids: jax.Array, states, rng: jax.Array | None = None) -> BCState:
-        del rng  # deterministic
+    def init(self, params, task_ids: jax.Array, states, rng: jax.Array | None = None) -> BCState:
+        del params, rng  # nothing to precompute; deterministic
         b = states.obs["rgb"].shape[0]
         tid = jnp.broadcast_to(jnp.asarray(task_ids, jnp.int32), (b,))
         return BCState(task_id=tid, steps=jnp.zeros((b,), jnp.int32))
 
-    def act(self, cs: BCState, states, active: jax.Array | None = None) -> tuple[jax.Array, BCState]:
+    def act(self, params, cs: BCState, states, active: jax.Array | None = None) -> tuple[jax.Array, BCState]:
+        """params: the BC policy's parameters (self.params for the checkpoint's)."""
         obs = states.obs
         s = self.policy.image_size
         if obs["rgb"].ndim != 4 or obs["rgb"].shape[1:] != (s, s, 3):
             raise ValueError(f"observations must be batched rgb [B, {s}, {s}, 3] (the policy's image size), "
                              f"got {tuple(obs['rgb'].shape)}")
         rgb, depth = normalize_policy_frames(obs["rgb"], obs["depth"], self.norm)
-        action = self.policy.predict_action(self.params, {"rgb_cur": rgb, "depth_cur": depth,
+        action = self.policy.predict_action(params, {"rgb_cur": rgb, "depth_cur": depth,
                                                           "lang_emb": self.lang[cs.task_id]},
                                             self.gripper_close_threshold)
         return action, cs.replace(steps=cs.steps + 1)

@@ -14,8 +14,10 @@ D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop
 threshold sweep is one batch of (episode, threshold) pairs.
 
 The controller follows the batched protocol of `clover_jax.envs.rollout` (`batched = True`):
-  init(task_ids int32 [B], states State [B], rng) -> LoopState
-  act(loop_state, states, active bool [B] = all) -> (actions float32 [B, 7], loop_state)
+  init(params, task_ids int32 [B], states State [B], rng) -> LoopState
+  act(params, loop_state, states, active bool [B] = all) -> (actions float32 [B, 7], loop_state)
+with params = {"policy": IDM parameters, "planner": the planner's} (`controller.params`: the ones
+it was built with).
 Inactive episodes (finished, or padding) never trigger a planner call; their outputs are
 computed but meant to be discarded by the caller.
 """
@@ -81,7 +83,7 @@ class FeedbackController:
     """Algorithm 1 over a batch; see the module docstring.
 
     policy/params: a trained IDM (clover_jax.models.policy, kind "idm"); depth_norm: the depth
-    statistics it was trained with (its checkpoint's dataset_stats); planner: `.plan(task_ids,
+    statistics it was trained with (its checkpoint's dataset_stats); planner: `.plan(params, task_ids,
     states, rng)` (clover_jax.control.oracle_planner); num_subgoals: the planner's K.
     gripper_open_threshold: gripper hysteresis (None: off): a gripper whose last command was
     "close" (the env's robot_obs, the controller's own last action) opens only when the policy's
@@ -105,7 +107,8 @@ class FeedbackController:
         for name, v in (("d_s", d_s), ("d_r", d_r)):
             if not (v == v) or v < 0:
                 raise ValueError(f"{name} must be a non-negative number, got {v}")
-        self.policy, self.params, self.planner = policy, params, planner
+        self.policy, self.planner = policy, planner
+        self.params = {"policy": params, "planner": getattr(planner, "params", None)}
         self.norm = policy_depth_norm(depth_norm)
         self.K = int(num_subgoals)
         self.d_s, self.d_r = float(d_s), float(d_r)
@@ -118,10 +121,10 @@ class FeedbackController:
         self.max_plans_per_step = int(max_plans_per_step)
 
     # ------------------------------------------------------------------ pieces
-    def embed(self, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
+    def embed(self, policy_params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
         """rgb uint8 [N,H,W,3], depth metres [N,H,W] -> embeddings [N,E] with query `which`."""
         r, d = normalize_policy_frames(rgb, depth, self.norm)
-        return self.policy.embed(self.params, r, d, which)
+        return self.policy.embed(policy_params, r, d, which)
 
     def _check_obs(self, states) -> tuple[jax.Array, jax.Array]:
         obs = states.obs
@@ -134,13 +137,13 @@ class FeedbackController:
         return obs["rgb"], obs["depth"]
 
     # ------------------------------------------------------------------ protocol
-    def init(self, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None) -> LoopState:
+    def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout: scalars or
         [B] arrays (default: the controller's), so one batch can hold several settings. rng: one
         key (split into B episode keys) or per-episode keys [B, 2]."""
         rgb, _ = self._check_obs(states)
         b, s = rgb.shape[0], self.policy.image_size
-        e = jax.eval_shape(lambda: self.embed(rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
+        e = jax.eval_shape(lambda: self.embed(params["policy"], rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
         full = lambda v, default: jnp.broadcast_to(jnp.asarray(default if v is None else v, jnp.float32), (b,))
         zi = jnp.zeros((b,), jnp.int32)
         return LoopState(
@@ -156,7 +159,7 @@ class FeedbackController:
             subgoal_steps=jnp.zeros((b, SUBGOAL_HIST_BINS), jnp.int32),
             rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b))
 
-    def _replan(self, ls: LoopState, states, need: jax.Array) -> LoopState:
+    def _replan(self, params, ls: LoopState, states, need: jax.Array) -> LoopState:
         """New plans for the rows in `need`. With max_plans_per_step = M < B, only the first M
         rows that need one are planned (the planner runs on a sub-batch of M); the others keep
         their flags and are planned at a later step, acting on their current plan meanwhile. That
@@ -176,11 +179,11 @@ class FeedbackController:
         else:
             rows, planned = jnp.arange(b), need
         sub = jax.tree.map(lambda x: x[rows], states)
-        plan = self.planner.plan(ls.task_id[rows], sub, keys[rows, 1])
+        plan = self.planner.plan(params["planner"], ls.task_id[rows], sub, keys[rows, 1])
         n, k = plan["rgb"].shape[:2]
         if k != self.K:
             raise ValueError(f"the planner returned {k} sub-goals, the controller was built for {self.K}")
-        emb = self.embed(plan["rgb"].reshape((n * k,) + plan["rgb"].shape[2:]),
+        emb = self.embed(params["policy"], plan["rgb"].reshape((n * k,) + plan["rgb"].shape[2:]),
                          plan["depth"].reshape((n * k,) + plan["depth"].shape[2:]), "goal").reshape(n, k, -1)
         if k > 1:
             consistency = jnp.max(cosine_distance(emb[:, :-1], emb[:, 1:]), axis=-1)
@@ -196,16 +199,16 @@ class FeedbackController:
                          num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32), rng=keys[:, 0])
         return _where(planned, new, ls)
 
-    def act(self, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
+    def act(self, params, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
         rgb, depth = self._check_obs(states)
         need = ls.replan | (ls.index >= self.K)
         if active is not None:
             need &= jnp.asarray(active)
-        ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(l, states, need), lambda l: l, ls)
+        ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(params, l, states, need), lambda l: l, ls)
 
         b = rgb.shape[0]
         rows = jnp.arange(b)
-        e_cur = self.embed(rgb, depth, "cur")
+        e_cur = self.embed(params["policy"], rgb, depth, "cur")
         idx = jnp.minimum(ls.index, self.K - 1)
         d = cosine_distance(e_cur, ls.plan_emb[rows, idx])
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
@@ -221,7 +224,7 @@ class FeedbackController:
             raise ValueError("gripper hysteresis needs robot_obs in the observations (the last gripper command)")
         last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
         closed = last_grip < 0 if self.gripper_open_threshold is not None else None
-        action = self.policy.predict_action_from_embeddings(self.params, e_cur, ls.plan_emb[rows, goal],
+        action = self.policy.predict_action_from_embeddings(params["policy"], e_cur, ls.plan_emb[rows, goal],
                                                             self.gripper_close_threshold, closed,
                                                             self.gripper_open_threshold)
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)

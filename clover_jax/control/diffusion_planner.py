@@ -1,9 +1,10 @@
 """The learned visual planner behind the closed-loop controller's planner interface.
 
-    plan(task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
+    plan(params, task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
         -> {"rgb": uint8 [B, K, H, W, 3], "depth": float32 [B, K, H, W] (metres)}
 
-the same interface as `OraclePlanner`. Each task id maps to an instruction (by default the task's
+the same interface as `OraclePlanner`; `params` are the UNet's (EMA) parameters, by default
+`planner.params` (the checkpoint's). Each task id maps to an instruction (by default the task's
 held-out validation sentence, never seen in training; any sentence per task can be given), whose
 frozen MiniLM token states are computed once at construction. A plan is a guided DDIM sample of
 K future RGB-D frames from the episode's current observation; depth is mapped back to metres
@@ -91,7 +92,7 @@ class DiffusionPlanner:
             raise ValueError(f"observations must be rgb [B, {s}, {s}, 3] and depth [B, {s}, {s}] (the planner's image "
                              f"size), got {tuple(rgb.shape)} and {tuple(depth.shape)}")
 
-    def plan_from_frames(self, task_ids: jax.Array, rgb: jax.Array, depth: jax.Array, rng: jax.Array) -> dict:
+    def plan_from_frames(self, params, task_ids: jax.Array, rgb: jax.Array, depth: jax.Array, rng: jax.Array) -> dict:
         """rgb uint8 [B, H, W, 3], depth metres [B, H, W] -> plan dict (see the module docstring)."""
         self.check_observation(rgb, depth)
         task_ids = jnp.asarray(task_ids, jnp.int32)
@@ -100,17 +101,17 @@ class DiffusionPlanner:
             if bad.size:
                 raise ValueError(f"unknown task id(s) {bad.tolist()}; valid ids are 0..{len(tasks.TASK_NAMES) - 1}")
         cond = normalize_planner_frames(rgb, depth, self.norm)
-        frames = self.planner.sample(self.params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
+        frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
                                      num_steps=self.num_steps, guidance=self.guidance, loop=self.loop)
         out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
         return {"rgb": out_rgb, "depth": out_depth}
 
-    def plan(self, task_ids: jax.Array, states, rng: jax.Array) -> dict:
+    def plan(self, params, task_ids: jax.Array, states, rng: jax.Array) -> dict:
         """Batched: task_ids [B], states [B], rng [B, 2] -> rgb [B, K, H, W, 3], depth [B, K, H, W]."""
         obs = states.obs
         if "rgb" not in obs or "depth" not in obs:
             raise ValueError("the diffusion planner needs RGB-D observations: build the env with EnvConfig(image_size=...)")
-        return self.plan_from_frames(task_ids, obs["rgb"], obs["depth"], rng)
+        return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng)
 
 
 def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:

@@ -3,8 +3,10 @@
 The planner interface the closed-loop controller uses (the video-diffusion planner implements the
 same one):
 
-    plan(task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
+    plan(params, task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
         -> {"rgb": uint8 [B, K, H, W, 3], "depth": float32 [B, K, H, W] (metres)}
+
+with `planner.params` the planner's own parameters (None here: the oracle has none).
 
 `OraclePlanner` rolls a copy of each episode's env state forward with the task's scripted expert
 for K * stride control steps and keeps the frames at steps stride, 2 stride, ..., K stride (the
@@ -26,6 +28,8 @@ from clover_jax.envs.rollout import rollout_subtask
 class OraclePlanner:
     """Expert-rollout sub-goals; see the module docstring. `env` must render images."""
 
+    params = None
+
     def __init__(self, env: PlayTableEnv, num_frames: int = 8, stride: int = 5, expert: ScriptedExpert | None = None):
         if env.camera is None:
             raise ValueError("OraclePlanner needs an env with a camera (EnvConfig(image_size=...))")
@@ -34,10 +38,10 @@ class OraclePlanner:
         self.env, self.num_frames, self.stride = env, int(num_frames), int(stride)
         self.expert = expert or ScriptedExpert(env)
 
-    def plan(self, task_ids: jax.Array, states: State, rng: jax.Array | None = None) -> dict:
+    def plan(self, params, task_ids: jax.Array, states: State, rng: jax.Array | None = None) -> dict:
         """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W]: the expert's
         frames after steps stride, 2 stride, ..., K stride (frozen after its success)."""
-        del rng  # deterministic
+        del params, rng  # no parameters; deterministic
         frames = lambda before, action, after, run, cs: (after.obs["rgb"], after.obs["depth"])
         _, (rgb, depth) = rollout_subtask(self.env, self.expert, jnp.asarray(task_ids, jnp.int32), states,
                                           budget=self.num_frames * self.stride, loop="scan", record=frames)

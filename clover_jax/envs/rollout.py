@@ -8,9 +8,13 @@ state and step count stop changing), so each episode's result equals a run alone
 that also returns a per-step record (loop="scan"). The chain protocol (`evaluate_chains`), the
 oracle planner, the evaluation methods and the expert benchmark all call it.
 
-Controllers are *batched*: `init(task_ids [B], states [B], rng, **settings) -> cstate` and
-`act(cstate, states [B], running bool [B]) -> (actions [B, 7], cstate)`, called on the whole batch
-so they can branch on batch-level conditions (plan only when some running episode needs a plan).
+Controllers are *batched* and take their parameters as arguments (brax's make_policy(params)
+shape): `init(params, task_ids [B], states [B], rng, **settings) -> cstate` and
+`act(params, cstate, states [B], running bool [B]) -> (actions [B, 7], cstate)`, called on the
+whole batch so they can branch on batch-level conditions (plan only when some running episode
+needs a plan). `controller.params` holds the parameters it was built with (a pytree; None when it
+has none), which `rollout_subtask` passes unless given others: jitted with the parameters as an
+argument, a new checkpoint of the same architecture is not a retrace.
 A per-episode controller (`init(task_id, state)`, `act(cstate, state)`: the scripted experts) is
 made batched by vmapping it: `as_batched(controller)`.
 A subtask runs until the oracle reports success or the step budget (CALVIN: 360) runs out; a chain
@@ -35,14 +39,15 @@ class _Vmapped:
     """A per-episode controller, vmapped over the batch (see `as_batched`)."""
 
     batched = True
+    params = None
 
     def __init__(self, controller):
         self.controller = controller
 
-    def init(self, task_ids, states, rng=None):
+    def init(self, params, task_ids, states, rng=None):
         return jax.vmap(self.controller.init)(task_ids, states)
 
-    def act(self, cstate, states, running=None):
+    def act(self, params, cstate, states, running=None):
         return jax.vmap(self.controller.act)(cstate, states)
 
 
@@ -67,13 +72,14 @@ class SubtaskResult:
 def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: State, budget: int = 360,
                     active: jax.Array | bool = True, rng: jax.Array | None = None, *, track: bool = False,
                     init_kwargs: dict | None = None, loop: str = "while",
-                    record: Callable | None = None) -> SubtaskResult | tuple[SubtaskResult, Any]:
+                    record: Callable | None = None, params: Any = None) -> SubtaskResult | tuple[SubtaskResult, Any]:
     """Run one subtask for a batch [B] of episodes (see the module docstring).
 
     controller: batched or per-episode (wrapped with `as_batched`); active: which episodes run at
     all; rng: the controller's key (one, or per-episode keys [B, 2]); init_kwargs: per-episode
     controller settings for `init` (e.g. FeedbackController's d_s / d_r / timeout arrays [B]);
-    track: fold every step into the failure-analysis aggregates (SubtaskResult.tracks).
+    track: fold every step into the failure-analysis aggregates (SubtaskResult.tracks);
+    params: the controller's parameters (default: controller.params).
     loop "while" returns the SubtaskResult; loop "scan" runs exactly `budget` steps and returns
     (SubtaskResult, trajectory), the trajectory stacking `record(states_before, actions,
     states_after, running, controller_state_after)` over the steps ([budget, B, ...]; the "after"
@@ -85,11 +91,12 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     if record is not None and loop != "scan":
         raise ValueError("record needs loop='scan' (a while loop has no per-step outputs)")
     controller = as_batched(controller)
+    params = controller.params if params is None else params
     task_ids = jnp.asarray(task_ids, jnp.int32)
     b = task_ids.shape[0]
     active = jnp.broadcast_to(jnp.asarray(active), (b,))
     rng = jax.random.PRNGKey(0) if rng is None else rng
-    cstate = controller.init(task_ids, states, rng, **(init_kwargs or {}))
+    cstate = controller.init(params, task_ids, states, rng, **(init_kwargs or {}))
     oracle = jax.vmap(env.oracle_info)
     start = oracle(states)
     step = jax.vmap(env.step)
@@ -102,7 +109,7 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     def advance(carry):
         st, cs, done, steps, tr = carry
         run = running(done, steps)
-        action, cs_new = controller.act(cs, st, run)
+        action, cs_new = controller.act(params, cs, st, run)
         st_new = step(st, action)
         info = oracle(st_new)
         ok = success(task_ids, start, info)
@@ -155,9 +162,10 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
 
     reset = jax.jit(jax.vmap(env.reset))
     loop = "while" if record is None else "scan"
-    sub = jax.jit(lambda tid, st, act, key, kw: rollout_subtask(env, controller, tid, st, budget, act, key,
-                                                                track=track, init_kwargs=kw, loop=loop,
-                                                                record=record))
+    controller = as_batched(controller)
+    sub = jax.jit(lambda params, tid, st, act, key, kw: rollout_subtask(
+        env, controller, tid, st, budget, act, key, track=track, init_kwargs=kw, loop=loop, record=record,
+        params=params))
     row_params = {k: np.asarray(v) for k, v in (row_params or {}).items()}
     for k, v in row_params.items():
         if v.shape != (len(chains),):
@@ -184,7 +192,7 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
         alive[len(idx):] = False
         for k in range(length):
             ctrl_keys = jax.vmap(lambda key: jax.random.fold_in(key, 1 + k))(keys[pad])
-            res = sub(jnp.asarray(task_ids[pad, k]), st, jnp.asarray(alive), ctrl_keys,
+            res = sub(controller.params, jnp.asarray(task_ids[pad, k]), st, jnp.asarray(alive), ctrl_keys,
                       {name: jnp.asarray(v[pad]) for name, v in row_params.items()})
             if record is not None:
                 res, rec = res
