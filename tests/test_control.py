@@ -169,7 +169,7 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
                                               block_location=[0, 0, 0]))
     st = env16.reset(jax.random.PRNGKey(0), cond)
     tid = jnp.int32(tasks.task_index("open_drawer"))
-    plan = jax.jit(planner.plan)(tid[None], jax.tree.map(lambda x: x[None], st))
+    plan = jax.jit(planner.plan)(planner.params, tid[None], jax.tree.map(lambda x: x[None], st))
     _, (obs, _, _) = jax.jit(lambda s: rollout_subtask(env16, ScriptedExpert(env16), tid[None], s, budget=6,
                                                        loop="scan"))(jax.tree.map(lambda x: x[None], st))
     obs = jax.tree.map(lambda x: x[:, 0], obs)
