@@ -132,7 +132,8 @@ def test_policy_pairs(table):
     for k in ("depth_cur", "depth_goal"):
         assert b[k].shape == (7, H, W, 1) and b[k].dtype == np.float32
     assert b["action"].shape == (7, 7) and b["lang_emb"].shape == (7, 384)
-    assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb"}
+    assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb", "goal_steps"}
+    assert b["goal_steps"].shape == (7,) and b["goal_steps"].dtype == np.float32
     s = ld.statistics()
     json.dumps(s)
     np.testing.assert_allclose(b["depth_cur"].mean(), 0.0, atol=1.5)
@@ -146,6 +147,7 @@ def test_policy_pairs(table):
         bb = ld.batch_at(step)
         np.testing.assert_array_equal(bb["action"], table.action[t])
         np.testing.assert_allclose(bb["rgb_goal"], table.rgb[t + k] / 127.5 - 1, atol=1e-6)
+        np.testing.assert_array_equal(bb["goal_steps"], k)
     ks = np.concatenate([ld.goal_offsets(*ld.sample_ids(s)) for s in range(40)])
     assert set(ks.tolist()) == {1, 2, 3, 4, 5}
     b2 = PolicyPairLoader(table, 7, seed=3).batch_at(0)
