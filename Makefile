@@ -28,7 +28,7 @@ data:
 # committed IDM in closed loop (Algorithm 1) on 4 scene-D chains with oracle sub-goals and with the
 # committed diffusion planner (CLOVER), and plans of the planner from fresh scene-D frames (GIFs)
 demo:
-	$(PY) -m benchmarks.expert_success --scenes "" --chains 32 --chain-scene D
+	$(PY) -m benchmarks.expert_success --scenes "" --chains 8 --chain-scene D
 	$(PY) -m experiments.render_rollout --scenes D --steps 90 --out outputs/demo
 	$(PY) -m experiments.evaluate --config.chains=4 --config.batch=4 --config.methods=clover_oracle,clover --config.control.max_plans_per_step=2 --out outputs/demo/eval
 	$(PY) -m experiments.plan_demo --planner_ckpt checkpoints/planner_cpu --chains 4 --out outputs/demo/plans
