@@ -67,6 +67,18 @@ def _diff(a: Any, b: Any, prefix: str) -> list[str]:
     return [] if a == b else [f"{prefix}: checkpoint {a!r} vs this run {b!r}"]
 
 
+def _architecture_problems(meta: dict, config: dict, builder: str, params) -> list[str]:
+    """Differences between a checkpoint's metadata and a run (builder, `model` config section,
+    then parameter shapes), one string each; empty when they match."""
+    problems = []
+    if meta.get("builder") != builder:
+        problems.append(f"builder: checkpoint {meta.get('builder')!r} vs this run {builder!r}")
+    problems += _diff(meta.get("config", {}).get(ARCH_SECTION), config.get(ARCH_SECTION), ARCH_SECTION)
+    if not problems:
+        problems += _diff(meta.get("param_shapes"), param_shapes(params), "params")
+    return problems
+
+
 def _abstract(tree):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), tree)
 
@@ -134,11 +146,7 @@ class Checkpointer:
         problems = []
         if meta.get("format") != FORMAT:
             problems.append(f"format: checkpoint {meta.get('format')!r} vs this run {FORMAT!r}")
-        if meta.get("builder") != self.builder:
-            problems.append(f"builder: checkpoint {meta.get('builder')!r} vs this run {self.builder!r}")
-        problems += _diff(meta.get("config", {}).get(ARCH_SECTION), self.config.get(ARCH_SECTION), ARCH_SECTION)
-        if not problems:
-            problems += _diff(meta.get("param_shapes"), param_shapes(params), "params")
+        problems += _architecture_problems(meta, self.config, self.builder, params)
         if problems:
             raise CheckpointMismatchError(
                 f"checkpoint in {self.directory} was written for another architecture: " + "; ".join(problems))
@@ -208,12 +216,7 @@ def warm_start_params(directory: str, config, builder: str, params_template):
     a missing folder raises FileNotFoundError. Optimiser state, step and rng are not taken."""
     directory = resolve_checkpoint_dir(directory, "warm start")
     meta = read_meta(directory)
-    problems = []
-    if meta.get("builder") != builder:
-        problems.append(f"builder: checkpoint {meta.get('builder')!r} vs this run {builder!r}")
-    problems += _diff(meta.get("config", {}).get(ARCH_SECTION), config_to_dict(config).get(ARCH_SECTION), ARCH_SECTION)
-    if not problems:
-        problems += _diff(meta.get("param_shapes"), param_shapes(params_template), "params")
+    problems = _architecture_problems(meta, config_to_dict(config), builder, params_template)
     if problems:
         raise CheckpointMismatchError(f"cannot warm-start from {directory}: " + "; ".join(problems))
     mngr = _manager(directory, create=False)
