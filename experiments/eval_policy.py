@@ -14,6 +14,9 @@ Figures (JSON on stdout and in --out):
   gripper_acc         sign of the gripper logit == recorded gripper command (open = +1)
   gripper_acc_at_threshold  the controller's rule (close when 1 - sigmoid > control threshold)
   per_k               action_mse and gripper_acc per goal offset k
+  gripper_by_context  gripper_acc (controller rule) split by what the recorded command does over
+                      [t, t + k): "steady_open", "steady_closed" (no change) or "changes" (it
+                      switches before the goal frame), each with its pair count; and per task
   baselines           the same MSE for predicting 0 and for predicting the train split's mean
                       action, and the majority-class gripper accuracy, to read the figures against
 """
@@ -56,6 +59,29 @@ def enumerate_pairs(table: FrameTable, k_max: int, scene: str | None) -> tuple[n
         ts.append(sel)
         gs.append(sel + k)
     return np.concatenate(ts), np.concatenate(gs)
+
+
+def gripper_breakdown(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_open: np.ndarray) -> dict:
+    """Gripper accuracy of `pred_open` (bool [P], the prediction for pair (t, g)) by context: the
+    recorded command (open = action[..., 6] > 0) over frames t..g-1 stays open, stays closed, or
+    changes; and per task of the pair's segment. {"steady_open" | "steady_closed" | "changes":
+    {"n", "acc"}, "per_task": {task: {"n", "closed_share", "acc"}}} (acc None where n = 0)."""
+    cmd_open = table.action[:, 6] > 0
+    # a switch inside [t, g - 1]: compare against a prefix count of switches between neighbours
+    switches = np.r_[0, np.cumsum(cmd_open[1:] != cmd_open[:-1])]
+    changes = switches[g - 1] != switches[t]
+    label = cmd_open[t]
+    right = pred_open == label
+
+    def cell(m):
+        n = int(m.sum())
+        return {"n": n, "acc": float(right[m].mean()) if n else None}
+
+    out = {"steady_open": cell(~changes & label), "steady_closed": cell(~changes & ~label), "changes": cell(changes)}
+    task = np.asarray(table.seg_task)[table.frame_seg[t]]
+    out["per_task"] = {str(k): dict(cell(task == k), closed_share=float(np.mean(~label[task == k])))
+                       for k in sorted(set(task.tolist()))}
+    return out
 
 
 def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | None = "D", batch_size: int = 256,
@@ -127,6 +153,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "action_mse_per_dim": {nm: float(v) for nm, v in zip(DIM_NAMES, err2.mean(0))},
         "gripper_acc": float(acc.mean()),
         "gripper_acc_at_threshold": float(acc_thr.mean()), "gripper_close_threshold": threshold,
+        "gripper_by_context": gripper_breakdown(table, t, g, p_close <= threshold),
         "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
         "baselines": {

@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -239,6 +240,23 @@ def test_eval_policy_report_matches_a_direct_computation(dataset, checkpoints, k
     assert 0 <= rep["gripper_acc"] <= 1 and set(rep["per_k"]) == {"1", "2", "3", "4", "5"}
     assert sum(v["n"] for v in rep["per_k"].values()) == len(t)
     assert rep["baselines"]["zero_action_mse"] == pytest.approx(float(np.mean(table.action[t, :6] ** 2)), rel=1e-5)
+
+
+def test_gripper_breakdown_counts_contexts_by_hand():
+    from experiments.eval_policy import gripper_breakdown
+
+    # one segment of 6 frames; commands open, open, closed, closed, closed, open
+    grip = np.array([1, 1, -1, -1, -1, 1], np.float32)
+    table = SimpleNamespace(action=np.c_[np.zeros((6, 6), np.float32), grip], frame_seg=np.zeros(6, np.int32),
+                            seg_task=["lift_red_block_table"])
+    t = np.array([0, 0, 2, 3, 1])
+    g = np.array([1, 3, 4, 5, 2])  # [t, g): steady open, changes, steady closed, steady closed, steady open
+    pred_open = np.array([True, True, False, True, False])
+    rep = gripper_breakdown(table, t, g, pred_open)
+    assert rep["steady_open"] == {"n": 2, "acc": 0.5}
+    assert rep["steady_closed"] == {"n": 2, "acc": 0.5}
+    assert rep["changes"] == {"n": 1, "acc": 1.0}
+    assert rep["per_task"]["lift_red_block_table"] == {"n": 5, "acc": 0.6, "closed_share": 0.4}
 
 
 def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsys):
