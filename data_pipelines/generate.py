@@ -30,6 +30,7 @@ import ml_collections
 import numpy as np
 
 from clover_jax.envs import chains as chains_lib
+from clover_jax.envs import scene as scene_lib
 from clover_jax.envs import tasks
 from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
@@ -146,7 +147,8 @@ def generate(config, out: str, progress: bool = True) -> dict:
                              ("validation", config.val_scenes, config.val_episodes_per_scene)):
         scenes = [s for s in scenes.split(",") if s]
         writer = RLDSWriter(out, split, height=config.image_size, width=config.image_size,
-                            episodes_per_shard=config.episodes_per_shard, progress=progress)
+                            episodes_per_shard=config.episodes_per_shard, progress=progress,
+                            scene_signature=scene_lib.appearance_signature())
         if writer.complete:
             print(f"split {split!r} already complete in {out}")
             continue

@@ -219,8 +219,11 @@ def _locked(path: str):
 
 
 def write_tfds_metadata(path: str, height: int, width: int, lang_dim: int = LANG_DIM,
-                        description: str = "") -> None:
+                        description: str = "", scene_signature: str | None = None) -> None:
     """(Re)write dataset_info.json, features.json, metadata.json for every split's completed shards.
+
+    scene_signature: `clover_jax.envs.scene.appearance_signature()` of the scenes the frames were
+    rendered from (None: not rendered from them, e.g. synthetic test data; the key is left out).
 
     Call under the directory lock. Files are produced in a staging folder and renamed into place
     (dataset_info.json last), so a reader sees either the old or the new metadata.
@@ -247,7 +250,8 @@ def write_tfds_metadata(path: str, height: int, width: int, lang_dim: int = LANG
         builder=identity, description=description or "CLOVER-JAX scripted-expert demonstrations (RLDS episodes).",
         features=make_features(height, width, lang_dim),
         metadata=tfds.core.MetadataDict(height=int(height), width=int(width), lang_dim=int(lang_dim),
-                                        format_version=FORMAT_VERSION),
+                                        format_version=FORMAT_VERSION,
+                                        **({"scene_signature": scene_signature} if scene_signature else {})),
         split_dict=splits_lib.SplitDict(split_infos), disable_shuffling=True)
     info.set_file_format("array_record")
     stage = os.path.join(path, f".meta-tmp-{os.getpid()}")
@@ -271,10 +275,14 @@ class RLDSWriter:
         encoder: anything with `.encode(list[str]) -> {"pooled": [N, 384], ...}`; default: the
             project's MiniLM (:func:`default_encoder`, loaded on first use).
         progress: show a tqdm bar (episodes/s).
+        scene_signature: the appearance signature of the scenes the frames come from
+            (`clover_jax.envs.scene.appearance_signature()`), recorded in metadata.json; a split
+            of another signature cannot join the directory or resume it.
     """
 
     def __init__(self, path: str, split: str, *, height: int, width: int, episodes_per_shard: int = 64,
-                 encoder: Any = None, progress: bool = True, description: str = ""):
+                 encoder: Any = None, progress: bool = True, description: str = "",
+                 scene_signature: str | None = None):
         if not split or not split.replace("_", "").isalnum():
             raise ValueError(f"split name must be alphanumeric/underscore, got {split!r}")
         if episodes_per_shard < 1:
@@ -291,6 +299,9 @@ class RLDSWriter:
                        "lang_dim": LANG_DIM, "format_version": FORMAT_VERSION,
                        "features_sha256": hashlib.sha256(json.dumps(self._features.to_json(), sort_keys=True)
                                                          .encode()).hexdigest()}
+        self.scene_signature = scene_signature or None
+        if self.scene_signature:
+            self.config["scene_signature"] = self.scene_signature
         with _locked(self.path):
             self._check_other_splits()
             prog = read_json(progress_path(self.path, split))
@@ -311,6 +322,9 @@ class RLDSWriter:
         if meta and (meta.get("height"), meta.get("width")) != (self.height, self.width):
             raise DatasetFormatError(f"{self.path!r} holds a dataset at {meta.get('height')}x{meta.get('width')}; "
                                      f"cannot add split {self.split!r} at {self.height}x{self.width}")
+        if meta and meta.get("scene_signature") != self.scene_signature:
+            raise DatasetFormatError(f"{self.path!r} holds frames of scene appearance {meta.get('scene_signature')}; "
+                                     f"cannot add split {self.split!r} rendered with {self.scene_signature}")
 
     def _verify_shards(self):
         for s in self._prog["shards"]:
@@ -363,7 +377,8 @@ class RLDSWriter:
         with _locked(self.path):
             self._prog["shards"].append(entry)
             write_json_atomic(progress_path(self.path, self.split), self._prog)
-            write_tfds_metadata(self.path, self.height, self.width, description=self.description)
+            write_tfds_metadata(self.path, self.height, self.width, description=self.description,
+                                scene_signature=self.scene_signature)
 
     def write(self, episodes: Iterable[dict], total: int | None = None) -> dict:
         """Write all `episodes` (fixed order) and mark the split complete; returns a summary dict.
@@ -421,7 +436,8 @@ class RLDSWriter:
             with _locked(self.path):
                 self._prog["complete"] = True
                 write_json_atomic(progress_path(self.path, self.split), self._prog)
-                write_tfds_metadata(self.path, self.height, self.width, description=self.description)
+                write_tfds_metadata(self.path, self.height, self.width, description=self.description,
+                                scene_signature=self.scene_signature)
         finally:
             if bar is not None:
                 bar.close()
@@ -434,8 +450,8 @@ class RLDSWriter:
 
 def write_split(path: str, split: str, episodes: Iterable[dict], *, height: int, width: int,
                 episodes_per_shard: int = 64, encoder: Any = None, progress: bool = True,
-                total: int | None = None) -> dict:
+                total: int | None = None, scene_signature: str | None = None) -> dict:
     """Convenience: RLDSWriter(...).write(episodes); resumes when `path` holds a partial split."""
     w = RLDSWriter(path, split, height=height, width=width, episodes_per_shard=episodes_per_shard,
-                   encoder=encoder, progress=progress)
+                   encoder=encoder, progress=progress, scene_signature=scene_signature)
     return w.write(episodes, total=total)

@@ -293,3 +293,20 @@ def test_errors(tmp_path, dataset):
     bad["task"] = "fly_away"
     with pytest.raises(EpisodeError, match="unknown task 'fly_away'"):
         write_split(str(tmp_path / "bad2"), "train", [bad], height=H, width=W, encoder=HashEncoder(), progress=False)
+
+
+def test_scene_signature_is_recorded_and_guards_the_directory(tmp_path):
+    from clover_jax.data.loaders import compute_statistics
+
+    path = str(tmp_path / "signed")
+    _write(path, "train", n=2, scene_signature="abc123")
+    with open(os.path.join(path, "metadata.json")) as f:
+        assert json.load(f)["scene_signature"] == "abc123"
+    t = FrameTable.load(path, "train", height=H, width=W)
+    assert t.scene_signature == "abc123" and compute_statistics(t)["scene_signature"] == "abc123"
+    with pytest.raises(DatasetFormatError, match="scene appearance abc123.*rendered with def456"):
+        RLDSWriter(path, "validation", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(),
+                   scene_signature="def456")
+    unsigned = str(tmp_path / "unsigned")
+    _write(unsigned, "train", n=2)
+    assert FrameTable.load(unsigned, "train", height=H, width=W).scene_signature is None

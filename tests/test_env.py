@@ -181,3 +181,53 @@ def test_random_actions_stay_finite_10k(env, batched, scan_random):
     st = _random_stress(env, batched, scan_random, 10_000, 4)
     # the divergence guard is a last resort, not the normal path
     assert np.asarray(st.metrics["diverged_steps"]).max() <= 10, np.asarray(st.metrics["diverged_steps"])
+
+
+def test_appearance_signature_tracks_what_the_camera_sees(monkeypatch):
+    base = scene.appearance_signature()
+    assert len(base) == 16
+    try:
+        monkeypatch.setattr(scene, "FINGER_RGBA", (0.2, 0.9, 0.2, 1.0))
+        scene.appearance_signature.cache_clear()
+        assert scene.appearance_signature() != base
+        monkeypatch.undo()
+        monkeypatch.setattr(scene, "FINGER_RANGE", 0.03)  # physics only: the joint's range
+        scene.appearance_signature.cache_clear()
+        assert scene.appearance_signature() == base
+    finally:
+        monkeypatch.undo()
+        scene.appearance_signature.cache_clear()
+    assert scene.appearance_signature() == base
+
+
+def test_check_appearance_refuses_other_scenes_and_warns_when_unknown():
+    sig = scene.appearance_signature()
+    scene.check_appearance({"scene_signature": sig}, "m")
+    scene.check_appearance({"dataset": {"scene_signature": sig}}, "m")  # loaders nest the dataset's figures
+    with pytest.raises(ValueError, match="IDM ckpt was trained on frames of a scene that looks different.*0000"):
+        scene.check_appearance({"dataset": {"scene_signature": "0000"}}, "IDM ckpt")
+    with pytest.warns(UserWarning, match="no scene appearance signature"):
+        scene.check_appearance({}, "old ckpt")
+
+
+def test_gripper_opening_is_visible_from_the_static_camera():
+    """The hand's bar hides the fingers from above; the finger tabs must make open and closed
+    differ in more than a handful of pixels at the policy's 64 px."""
+    import mujoco
+    from mujoco import mjx
+
+    from clover_jax.render import RGBDCamera
+
+    m = mujoco.MjModel.from_xml_string(scene.build_scene_xml("D"))
+    cam = RGBDCamera.create(m, "static", 64, 64)
+    render = jax.jit(cam.render)
+    frames = []
+    for q in (scene.FINGER_RANGE, 0.0):
+        d = mujoco.MjData(m)
+        d.qpos[:7] = scene.HOME_QPOS
+        for name in ("finger_left", "finger_right"):
+            d.qpos[m.joint(name).qposadr[0]] = q
+        mujoco.mj_forward(m, d)
+        frames.append(np.asarray(render(mjx.put_model(m), mjx.put_data(m, d))[0]).astype(int))
+    changed = np.count_nonzero(np.abs(frames[0] - frames[1]).sum(-1))
+    assert changed >= 15, changed

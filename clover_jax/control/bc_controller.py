@@ -16,7 +16,7 @@ import numpy as np
 from flax import struct
 
 from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
-from clover_jax.envs import tasks
+from clover_jax.envs import scene, tasks
 from clover_jax.models.policy import Policy
 
 
@@ -82,5 +82,6 @@ def bc_controller_from_checkpoint(path: str, **kwargs) -> BCController:
 
     d = resolve_checkpoint_dir(path, "BC checkpoint")
     policy, params, meta = load_model_from_checkpoint(d)
+    scene.check_appearance(meta.get("dataset_stats"), f"BC checkpoint {d!r}")
     kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
     return BCController(policy, params, meta.get("dataset_stats") or {}, **kwargs)

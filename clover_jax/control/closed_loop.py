@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
-from clover_jax.envs import layout
+from clover_jax.envs import layout, scene
 from clover_jax.models.policy import Policy, cosine_distance
 
 
@@ -244,6 +244,7 @@ def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, **kwa
 
     d = resolve_checkpoint_dir(path, "checkpoint")
     policy, params, meta = load_model_from_checkpoint(d)
+    scene.check_appearance(meta.get("dataset_stats"), f"IDM checkpoint {d!r}")
     kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
     return FeedbackController(policy, params, meta.get("dataset_stats") or {}, planner, num_subgoals, **kwargs)
 

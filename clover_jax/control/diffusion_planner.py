@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
-from clover_jax.envs import tasks
+from clover_jax.envs import scene, tasks
 
 
 def task_sentences(which: str = "validation", overrides: Mapping[str, str] | None = None) -> list[str]:
@@ -122,6 +122,7 @@ def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:
 
     d = resolve_checkpoint_dir(path, "planner checkpoint")
     planner, params, meta = load_model_from_checkpoint(d)
+    scene.check_appearance(meta.get("dataset_stats"), f"planner checkpoint {d!r}")
     sample = meta["config"].get("sample", {})
     kwargs.setdefault("num_steps", int(sample.get("num_steps", 10)))
     kwargs.setdefault("guidance", float(sample.get("guidance", 4.0)))

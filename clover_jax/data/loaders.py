@@ -47,7 +47,7 @@ import numpy as np
 
 from clover_jax.data.rlds_format import DatasetFormatError, open_split, read_json, write_json_atomic
 
-STATS_VERSION = 2
+STATS_VERSION = 3
 DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
 # Depth beyond this many metres is clipped to it before any statistic or normalisation. The scene
 # has no floor, so rays that miss everything read the renderer's far plane (~90 m): about 60% of
@@ -76,6 +76,8 @@ class FrameTable:
     sentence_emb float32 [S, 384]    the stored (pooled) language_embedding of each sentence
     episode_ids list[str] [E]; episode_scene list[str] [E]
     fingerprint: sha256 over the split's shard hashes (identifies the data for caches)
+    scene_signature: the appearance signature the frames were rendered with (metadata.json;
+        None for data that predates it or was not rendered from the scenes)
     """
 
     path: str
@@ -95,6 +97,7 @@ class FrameTable:
     episode_ids: list
     episode_scene: list
     fingerprint: str
+    scene_signature: str | None = None
 
     @property
     def num_frames(self) -> int:
@@ -155,7 +158,8 @@ class FrameTable:
         return cls(path=path, split=split, height=H, width=W, rgb=rgb, depth=depth, action=action,
                    frame_seg=frame_seg, seg_start=np.asarray(seg_start, np.int64), seg_end=np.asarray(seg_end, np.int64),
                    seg_sentence=np.asarray(seg_sentence, np.int32), seg_task=seg_task, sentences=list(sentences),
-                   sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp)
+                   sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp,
+                   scene_signature=meta.get("scene_signature"))
 
 
 def compute_statistics(table: FrameTable) -> dict:
@@ -191,6 +195,7 @@ def compute_statistics(table: FrameTable) -> dict:
         scenes[s] = scenes.get(s, 0) + 1
     return {
         "version": STATS_VERSION, "split": table.split, "fingerprint": table.fingerprint,
+        "scene_signature": table.scene_signature,
         "height": table.height, "width": table.width,
         "num_episodes": len(table.episode_ids), "num_steps": table.num_frames, "num_segments": int(len(seg_len)),
         "segment_length": {"min": int(seg_len.min()), "max": int(seg_len.max()), "mean": float(seg_len.mean())},

@@ -13,6 +13,9 @@ fingers vs (desk top, drawer handle, door handle, button, switch knob).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
+import warnings
 
 import numpy as np
 
@@ -374,3 +377,48 @@ def _compute_hand_quat() -> np.ndarray:
 
 HAND_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 HAND_QUAT = _compute_hand_quat()
+
+
+# --- appearance signature ------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
+def appearance_signature() -> str:
+    """16 hex digits of sha256 over what the static camera sees in every scene variant: each geom's
+    type, size, pose in its body, body, colour and material colour, the bodies' poses and tree, and
+    the cameras' poses and fields of view. Physics-only settings (friction, gains, masses) do not
+    enter. A dataset records it, and every model trained on that data inherits it through its
+    checkpoint's dataset statistics, so a model trained on frames that looked different (another
+    camera, other colours, the hand without its finger tabs) is refused rather than silently
+    evaluated on images it never saw (`check_appearance`)."""
+    import mujoco
+
+    h = hashlib.sha256()
+    for name in sorted(SCENES):
+        m = mujoco.MjModel.from_xml_string(build_scene_xml(name))
+        for arr in (m.geom_type, m.geom_size, m.geom_pos, m.geom_quat, m.geom_bodyid, m.geom_rgba, m.geom_matid,
+                    m.mat_rgba, m.body_pos, m.body_quat, m.body_parentid, m.cam_pos, m.cam_quat, m.cam_fovy):
+            a = np.asarray(arr)
+            h.update(np.ascontiguousarray(a.astype(np.float64) if a.dtype.kind == "f" else a.astype(np.int64)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def recorded_appearance(dataset_stats: dict | None) -> str | None:
+    """The appearance signature in a checkpoint's dataset statistics (policy and planner loaders
+    nest the dataset's figures under "dataset"), or None when the data predates signatures or was
+    not rendered from this scene (synthetic test data)."""
+    s = dataset_stats or {}
+    return s.get("scene_signature") or (s.get("dataset") or {}).get("scene_signature")
+
+
+def check_appearance(dataset_stats: dict | None, what: str) -> None:
+    """Refuse a model (`what`, for the message) whose training data was rendered from scenes that
+    look different from this code's; warn when its data records no signature."""
+    have = recorded_appearance(dataset_stats)
+    want = appearance_signature()
+    if have is None:
+        warnings.warn(f"{what}: its training data records no scene appearance signature (made before signatures "
+                      f"existed, or not rendered from this scene); it may have seen frames that look different "
+                      f"from this env's (signature {want})", stacklevel=2)
+    elif have != want:
+        raise ValueError(f"{what} was trained on frames of a scene that looks different from this env's "
+                         f"(appearance signature {have}, this code renders {want}: another camera, other colours "
+                         f"or geometry); regenerate the data with this version and retrain")
