@@ -344,4 +344,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
 
 
 if __name__ == "__main__":
+    from clover_jax.compile_cache import enable_compilation_cache
+
+    enable_compilation_cache()
     main()

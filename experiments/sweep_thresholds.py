@@ -118,4 +118,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from clover_jax.compile_cache import enable_compilation_cache
+
+    enable_compilation_cache()
     main()

@@ -202,3 +202,16 @@ def test_four_device_mesh_matches_one_device(runs, tmp_path):
     assert [r["step"] for r in mesh_log] == [4, 8]
     np.testing.assert_allclose([r["loss"] for r in mesh_log], [r["loss"] for r in one_log], rtol=1e-4)
     np.testing.assert_allclose([r["action_mse"] for r in mesh_log], [r["action_mse"] for r in one_log], rtol=1e-4)
+
+
+def test_compilation_cache_switch(tmp_path, monkeypatch):
+    from clover_jax.compile_cache import enable_compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        assert enable_compilation_cache("off") is None and jax.config.jax_compilation_cache_dir == before
+        monkeypatch.setenv("CLOVER_JAX_CACHE", str(tmp_path / "c"))
+        assert enable_compilation_cache() == str(tmp_path / "c")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
