@@ -283,3 +283,34 @@ def test_recording_does_not_change_the_chain_results(env16, idm):
         actions, run = subtasks[0]
         assert actions.shape == (3, 7) and run.shape == (3,)
         assert int(run.sum()) == plain["steps"][i, 0]
+
+
+def test_compare_evaluations_pairs_the_common_chains(tmp_path):
+    import json
+
+    from clover_jax.evaluation import stats
+    from experiments import compare_evaluations as ce
+
+    def report(succ, **cfg):
+        return {"config": {"scene": "D", "chain_seed": 0, "budget": 360, **cfg},
+                "methods": {"clover_oracle": {"chain_successes": succ}, "bc": {"chain_successes": succ}}}
+
+    a = report([2, 0, 5, 1])
+    b = report([1, 0, 3])  # a shorter run: the first 3 chains are the same chains
+    res = ce.compare(a, b, ["clover_oracle"])
+    want = stats.paired_difference([2, 0, 5], [1, 0, 3])
+    assert list(res["methods"]) == ["clover_oracle"] and res["methods"]["clover_oracle"] == want
+    assert res["methods"]["clover_oracle"]["avg_len_diff"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="chain_seed"):
+        ce.compare(a, report([1, 0, 3], chain_seed=1))
+    with pytest.raises(ValueError, match="not in both"):
+        ce.compare(a, b, ["timeout"])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    with pytest.raises(ValueError, match="not a JSON evaluation report"):
+        ce.load_report(str(bad))
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(a))
+    pb.write_text(json.dumps(b))
+    ce.main([str(pa), str(pb), "--out", str(tmp_path / "d.json")])
+    assert json.loads((tmp_path / "d.json").read_text())["methods"]["bc"] == want
