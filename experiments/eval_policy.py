@@ -17,6 +17,10 @@ Figures (JSON on stdout and in --out):
   gripper_by_context  gripper_acc (controller rule) split by what the recorded command does over
                       [t, t + k): "steady_open", "steady_closed" (no change) or "changes" (it
                       switches before the goal frame), each with its pair count; and per task
+  gripper_hysteresis  accuracy of the controller's two-threshold rule (an open gripper closes when
+                      P(close) > c, a closed one opens when P(close) < o) for a grid of (c, o),
+                      with the recorded previous command as the rule's memory (optimistic: in
+                      closed loop the memory is the policy's own last command)
   baselines           the same MSE for predicting 0 and for predicting the train split's mean
                       action, and the majority-class gripper accuracy, to read the figures against
 """
@@ -81,6 +85,24 @@ def gripper_breakdown(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_open
     task = np.asarray(table.seg_task)[table.frame_seg[t]]
     out["per_task"] = {str(k): dict(cell(task == k), closed_share=float(np.mean(~label[task == k])))
                        for k in sorted(set(task.tolist()))}
+    return out
+
+
+HYSTERESIS_GRID = ((0.4, 0.4), (0.4, 0.1), (0.6, 0.1), (0.8, 0.1), (0.9, 0.1), (0.95, 0.05))
+
+
+def gripper_hysteresis(table: FrameTable, t: np.ndarray, p_close: np.ndarray, grid=HYSTERESIS_GRID) -> dict:
+    """{"close>c,open<o": accuracy} of the two-threshold gripper rule on pairs anchored at t
+    (p_close [P]); the memory is the recorded command of frame t - 1 (the table's previous frame:
+    at an episode's first frame, one per episode, that is the previous episode's last command).
+    (0.4, 0.4) is the plain single-threshold rule."""
+    cmd_open = table.action[:, 6] > 0
+    prev_open = np.where(t > 0, cmd_open[np.maximum(t - 1, 0)], True)
+    label = cmd_open[t]
+    out = {}
+    for c, o in grid:
+        pred_open = np.where(prev_open, p_close <= c, p_close < o)
+        out[f"close>{c:g},open<{o:g}"] = float(np.mean(pred_open == label))
     return out
 
 
@@ -154,6 +176,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "gripper_acc": float(acc.mean()),
         "gripper_acc_at_threshold": float(acc_thr.mean()), "gripper_close_threshold": threshold,
         "gripper_by_context": gripper_breakdown(table, t, g, p_close <= threshold),
+        "gripper_hysteresis": gripper_hysteresis(table, t, p_close),
         "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
         "baselines": {

@@ -259,6 +259,20 @@ def test_gripper_breakdown_counts_contexts_by_hand():
     assert rep["per_task"]["lift_red_block_table"] == {"n": 5, "acc": 0.6, "closed_share": 0.4}
 
 
+def test_gripper_hysteresis_rule_by_hand():
+    from experiments.eval_policy import gripper_hysteresis
+
+    grip = np.array([1, 1, -1, -1, -1, 1], np.float32)  # open, open, closed, closed, closed, open
+    table = SimpleNamespace(action=np.c_[np.zeros((6, 6), np.float32), grip], num_frames=6)
+    t = np.array([1, 2, 3, 5])  # memories (frame t-1): open, open, closed, closed
+    p_close = np.array([0.5, 0.85, 0.3, 0.05])  # labels: open, closed, closed, open
+    rep = gripper_hysteresis(table, t, p_close, grid=((0.4, 0.4), (0.8, 0.1)))
+    # single threshold 0.4: close, close, open, open -> right on t=2 and t=5
+    assert rep["close>0.4,open<0.4"] == 0.5
+    # open needs > 0.8 to close (t=1 stays open, t=2 closes), closed needs < 0.1 to open (t=3 stays, t=5 opens)
+    assert rep["close>0.8,open<0.1"] == 1.0
+
+
 def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsys):
     from experiments import eval_policy
 
