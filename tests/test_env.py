@@ -208,26 +208,3 @@ def test_check_appearance_refuses_other_scenes_and_warns_when_unknown():
         scene.check_appearance({"dataset": {"scene_signature": "0000"}}, "IDM ckpt")
     with pytest.warns(UserWarning, match="no scene appearance signature"):
         scene.check_appearance({}, "old ckpt")
-
-
-def test_gripper_opening_is_visible_from_the_static_camera():
-    """The hand's bar hides the fingers from above; the finger tabs must make open and closed
-    differ in more than a handful of pixels at the policy's 64 px."""
-    import mujoco
-    from mujoco import mjx
-
-    from clover_jax.render import RGBDCamera
-
-    m = mujoco.MjModel.from_xml_string(scene.build_scene_xml("D"))
-    cam = RGBDCamera.create(m, "static", 64, 64)
-    render = jax.jit(cam.render)
-    frames = []
-    for q in (scene.FINGER_RANGE, 0.0):
-        d = mujoco.MjData(m)
-        d.qpos[:7] = scene.HOME_QPOS
-        for name in ("finger_left", "finger_right"):
-            d.qpos[m.joint(name).qposadr[0]] = q
-        mujoco.mj_forward(m, d)
-        frames.append(np.asarray(render(mjx.put_model(m), mjx.put_data(m, d))[0]).astype(int))
-    changed = np.count_nonzero(np.abs(frames[0] - frames[1]).sum(-1))
-    assert changed >= 15, changed

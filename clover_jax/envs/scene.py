@@ -87,12 +87,6 @@ BULB_ON_RGBA = (1.00, 0.95, 0.20, 1.0)
 # low resolution; the fingers' colour makes the opening visible.
 HAND_RGBA = (0.10, 0.80, 0.85, 1.0)
 FINGER_RGBA = (1.00, 0.60, 0.05, 1.0)
-# The bar hides the fingers from above (open and closed differed in 3 of 4096 pixels at 64 px), so
-# each finger carries a visual-only tab (no contacts; the bodies' explicit inertials keep the physics
-# unchanged) that sticks out 3.5 cm on both sides of the bar, at the bar's height (hand frame, z
-# down): open, two tabs ~10 cm apart; closed, one merged tab. The opening is then visible at 64 px.
-FINGER_TAB_HALF = (0.06, 0.015, 0.01)
-FINGER_TAB_Z = 0.03
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,7 +190,6 @@ def _arm_xml(hand_quat: np.ndarray) -> str:
             "finger_left_geom", (0, finger_half[1], finger_z), finger_half, FINGER_RGBA,
             _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1" solref="0.017 1" solimp="0.95 0.99 0.001"',
         )
-        + _box("finger_left_tab", (0, finger_half[1], FINGER_TAB_Z), FINGER_TAB_HALF, FINGER_RGBA)
         + "</body>"
         + f'<body name="finger_right" pos="0 0 0" gravcomp="1">'
         '<inertial pos="0 0 0.1" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
@@ -205,7 +198,6 @@ def _arm_xml(hand_quat: np.ndarray) -> str:
             "finger_right_geom", (0, -finger_half[1], finger_z), finger_half, FINGER_RGBA,
             _FINGER, _BLOCK | _MECHANISM | _DESK, 'condim="4" friction="1.5 0.02 0.002" priority="1" solref="0.017 1" solimp="0.95 0.99 0.001"',
         )
-        + _box("finger_right_tab", (0, -finger_half[1], FINGER_TAB_Z), FINGER_TAB_HALF, FINGER_RGBA)
         + "</body></body>"
     )
     return "".join(parts) + hand + "</body>" * 7
@@ -387,7 +379,7 @@ def appearance_signature() -> str:
     the cameras' poses and fields of view. Physics-only settings (friction, gains, masses) do not
     enter. A dataset records it, and every model trained on that data inherits it through its
     checkpoint's dataset statistics, so a model trained on frames that looked different (another
-    camera, other colours, the hand without its finger tabs) is refused rather than silently
+    camera, other colours, extra geoms on the hand) is refused rather than silently
     evaluated on images it never saw (`check_appearance`)."""
     import mujoco
 
