@@ -437,7 +437,7 @@ class RLDSWriter:
                 self._prog["complete"] = True
                 write_json_atomic(progress_path(self.path, self.split), self._prog)
                 write_tfds_metadata(self.path, self.height, self.width, description=self.description,
-                                scene_signature=self.scene_signature)
+                                    scene_signature=self.scene_signature)
         finally:
             if bar is not None:
                 bar.close()

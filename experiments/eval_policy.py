@@ -95,13 +95,15 @@ def gripper_hysteresis(table: FrameTable, t: np.ndarray, p_close: np.ndarray, gr
     """{"close>c,open<o": accuracy} of the two-threshold gripper rule on pairs anchored at t
     (p_close [P]); the memory is the recorded command of frame t - 1 (the table's previous frame:
     at an episode's first frame, one per episode, that is the previous episode's last command).
-    (0.4, 0.4) is the plain single-threshold rule."""
+    The rule is the controller's (`clover_jax.models.policy.gripper_closes`)."""
+    from clover_jax.models.policy import gripper_closes
+
     cmd_open = table.action[:, 6] > 0
     prev_open = np.where(t > 0, cmd_open[np.maximum(t - 1, 0)], True)
     label = cmd_open[t]
     out = {}
     for c, o in grid:
-        pred_open = np.where(prev_open, p_close <= c, p_close < o)
+        pred_open = ~gripper_closes(p_close, c, ~prev_open, o)
         out[f"close>{c:g},open<{o:g}"] = float(np.mean(pred_open == label))
     return out
 
@@ -111,6 +113,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     import jax
     import jax.numpy as jnp
 
+    from clover_jax.models.policy import gripper_closes
     from clover_jax.training.checkpoint import load_model_from_checkpoint
 
     t0 = time.time()
@@ -163,7 +166,8 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     open_t = target[:, 6] > 0
     acc = (pred_l > 0) == open_t
     p_close = 1.0 - 1.0 / (1.0 + np.exp(-pred_l.astype(np.float64)))
-    acc_thr = (p_close <= threshold) == open_t
+    pred_open = ~gripper_closes(p_close, threshold)
+    acc_thr = pred_open == open_t
     k = g - t
     st = meta.get("dataset_stats") or {}
     mean_a = np.asarray(st.get("action_mean") or np.zeros(7), np.float32)[:6]
@@ -175,7 +179,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "action_mse_per_dim": {nm: float(v) for nm, v in zip(DIM_NAMES, err2.mean(0))},
         "gripper_acc": float(acc.mean()),
         "gripper_acc_at_threshold": float(acc_thr.mean()), "gripper_close_threshold": threshold,
-        "gripper_by_context": gripper_breakdown(table, t, g, p_close <= threshold),
+        "gripper_by_context": gripper_breakdown(table, t, g, pred_open),
         "gripper_hysteresis": gripper_hysteresis(table, t, p_close),
         "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},

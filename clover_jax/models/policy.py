@@ -288,19 +288,28 @@ class Policy:
         if self.kind != "idm":
             raise ValueError(f"predict_action_from_embeddings needs the IDM, this policy is {self.kind!r}")
         out = self.module.apply(params, e_cur, e_goal, method="from_embeddings")
-        if gripper_closed is None or gripper_open_threshold is None:
-            return _to_action(out, gripper_close_threshold)
-        p_close = 1.0 - jax.nn.sigmoid(out["gripper_logit"])
-        close = jnp.where(gripper_closed, p_close >= gripper_open_threshold, p_close > gripper_close_threshold)
-        return jnp.concatenate([out["action"], jnp.where(close, -1.0, 1.0)[:, None]], axis=-1)
+        return _to_action(out, gripper_close_threshold, gripper_closed, gripper_open_threshold)
 
 
-def _to_action(out: dict, gripper_close_threshold: float) -> jax.Array:
-    """Heads' outputs -> 7-D action: 6-D relative action, gripper -1 (close) when
-    1 - sigmoid(gripper_logit) > threshold, else +1."""
+def gripper_closes(p_close, close_threshold: float, closed=None, open_threshold: float | None = None):
+    """The controller's gripper rule, bool [B] (True: command "close"), for numpy or jax arrays.
+
+    Without memory (closed or open_threshold None): close when p_close > close_threshold. With
+    hysteresis (closed bool [B]: the last command was "close"): a closed gripper stays closed while
+    p_close >= open_threshold, an open one closes when p_close > close_threshold."""
+    if closed is None or open_threshold is None:
+        return p_close > close_threshold
+    where = np.where if isinstance(p_close, np.ndarray) else jnp.where
+    return where(closed, p_close >= open_threshold, p_close > close_threshold)
+
+
+def _to_action(out: dict, gripper_close_threshold: float, gripper_closed=None,
+               gripper_open_threshold: float | None = None) -> jax.Array:
+    """Heads' outputs -> 7-D action: 6-D relative action, gripper -1 (close) where
+    `gripper_closes(1 - sigmoid(gripper_logit), ...)`, else +1."""
     p_close = 1.0 - jax.nn.sigmoid(out["gripper_logit"])
-    grip = jnp.where(p_close > gripper_close_threshold, -1.0, 1.0)
-    return jnp.concatenate([out["action"], grip[:, None]], axis=-1)
+    close = gripper_closes(p_close, gripper_close_threshold, gripper_closed, gripper_open_threshold)
+    return jnp.concatenate([out["action"], jnp.where(close, -1.0, 1.0)[:, None]], axis=-1)
 
 
 def build_policy(config) -> Policy:
