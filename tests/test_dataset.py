@@ -132,8 +132,10 @@ def test_policy_pairs(table):
     for k in ("depth_cur", "depth_goal"):
         assert b[k].shape == (7, H, W, 1) and b[k].dtype == np.float32
     assert b["action"].shape == (7, 7) and b["lang_emb"].shape == (7, 384)
-    assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb", "goal_steps"}
+    assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb", "goal_steps",
+                      "gripper_open_cur", "gripper_open_goal"}
     assert b["goal_steps"].shape == (7,) and b["goal_steps"].dtype == np.float32
+    assert table.robot_obs.shape == (table.num_frames, 15) and table.robot_obs.dtype == np.float32
     s = ld.statistics()
     json.dumps(s)
     np.testing.assert_allclose(b["depth_cur"].mean(), 0.0, atol=1.5)
@@ -148,6 +150,9 @@ def test_policy_pairs(table):
         np.testing.assert_array_equal(bb["action"], table.action[t])
         np.testing.assert_allclose(bb["rgb_goal"], table.rgb[t + k] / 127.5 - 1, atol=1e-6)
         np.testing.assert_array_equal(bb["goal_steps"], k)
+        for key, frame in (("gripper_open_cur", t), ("gripper_open_goal", t + k)):  # width / 8 cm, clipped
+            np.testing.assert_allclose(bb[key], np.clip(table.robot_obs[frame, 6] / 0.08, 0, 1), rtol=1e-6)
+            assert bb[key].dtype == np.float32 and bb[key].min() >= 0 and bb[key].max() <= 1
     ks = np.concatenate([ld.goal_offsets(*ld.sample_ids(s)) for s in range(40)])
     assert set(ks.tolist()) == {1, 2, 3, 4, 5}
     b2 = PolicyPairLoader(table, 7, seed=3).batch_at(0)

@@ -224,3 +224,45 @@ def test_distance_loss_matches_its_definition_and_trains_the_distance(idm):
     bad.distance_weight, bad.distance_per_step = 1.0, 0.0
     with pytest.raises(ValueError, match="distance_per_step"):
         make_policy_loss(policy, bad)
+
+
+def test_gripper_probe_loss_matches_its_definition_and_needs_its_switches(idm):
+    config = get_config("tiny")
+    config.model.gripper_probe = True
+    config.loss.gripper_probe_weight = 0.5
+    policy = build_policy(config)
+    params = policy.init(jax.random.PRNGKey(1))
+    batch = dict(idm[3].batch_at(2))
+    b = batch["action"].shape[0]
+    batch["gripper_open_cur"] = np.linspace(0, 1, b, dtype=np.float32)
+    batch["gripper_open_goal"] = np.linspace(1, 0, b, dtype=np.float32)
+    loss_fn = make_policy_loss(policy, config.loss)
+    loss, m = loss_fn(params, batch, None)
+    out = policy.apply(params, batch)
+    assert out["gripper_open_cur_pred"].shape == (b,) and out["gripper_open_goal_pred"].shape == (b,)
+    expect = (np.mean((np.asarray(out["gripper_open_cur_pred"]) - batch["gripper_open_cur"]) ** 2)
+              + np.mean((np.asarray(out["gripper_open_goal_pred"]) - batch["gripper_open_goal"]) ** 2))
+    np.testing.assert_allclose(m["probe_loss"], expect, rtol=1e-5)
+    off = config.loss.copy_and_resolve_references()
+    off.gripper_probe_weight = 0.0
+    base, base_m = make_policy_loss(policy, off)(params, batch, None)
+    assert "probe_loss" not in base_m
+    np.testing.assert_allclose(loss, base + 0.5 * expect, rtol=1e-5)
+    # the probes' gradient reaches the shared encoder (that is the point of the target)
+    grads = jax.grad(lambda p: loss_fn(p, batch, None)[1]["probe_loss"])(params)
+    enc = jax.tree_util.tree_leaves(grads["params"]["encoder"])
+    assert max(float(jnp.max(jnp.abs(g))) for g in enc) > 0
+    # the old architecture (no probes) loads unchanged; bad switches fail clearly
+    assert "probe_cur" not in idm[2]["params"]
+    with pytest.raises(ValueError, match="gripper_open_cur"):
+        loss_fn(params, {k: v for k, v in batch.items() if not k.startswith("gripper_open")}, None)
+    with pytest.raises(ValueError, match="model.gripper_probe"):
+        make_policy_loss(idm[1], config.loss)
+    bad = config.loss.copy_and_resolve_references()
+    bad.gripper_probe_weight = float("nan")
+    with pytest.raises(ValueError, match="gripper_probe_weight"):
+        make_policy_loss(policy, bad)
+    bc_config = get_config("tiny")
+    bc_config.model.kind, bc_config.model.gripper_probe = "bc", True
+    with pytest.raises(ValueError, match="gripper_probe needs the IDM"):
+        build_policy(bc_config)

@@ -11,7 +11,8 @@
 Sections:
   model   architecture (everything here must match to resume or load a checkpoint)
   loss    action loss ("huber" | "mse"), Huber delta, gripper BCE weight, and the optional
-          distance-calibration loss (distance_weight, distance_per_step; off by default)
+          distance-calibration loss (distance_weight, distance_per_step; off by default), and
+          the optional gripper-state probe loss (gripper_probe_weight with model.gripper_probe)
   optim   AdamW with linear warm-up, step decay x decay_factor at decay_at * num_steps, clipping
   ema     EMA of params: decay, update every `every` steps, warm-up
   train   steps, batch size, steps per jit call (lax.scan), logging/eval/checkpoint intervals
@@ -49,6 +50,9 @@ def _base() -> ml_collections.ConfigDict:
     c.model.rgb_stem = ()  # conv-stem channels before the RGB patchify, e.g. (32, 64); () = plain ViT
     c.model.depth_stem = ()
     c.model.lang_dim = 384
+    # IDM only, beyond the paper: linear probes of e_cur / e_goal onto the recorded gripper
+    # opening, trained with loss.gripper_probe_weight (training-only target; see make_policy_loss)
+    c.model.gripper_probe = False
 
     c.loss = ml_collections.ConfigDict()
     c.loss.action_loss = "huber"
@@ -58,6 +62,7 @@ def _base() -> ml_collections.ConfigDict:
     # clover_jax.models.policy.make_policy_loss). distance_per_step matches the controller's D_S.
     c.loss.distance_weight = 0.0
     c.loss.distance_per_step = 0.02
+    c.loss.gripper_probe_weight = 0.0  # > 0 needs model.gripper_probe (0 = off, the paper's recipe)
 
     c.optim = ml_collections.ConfigDict()
     c.optim.lr = 3e-4

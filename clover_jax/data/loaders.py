@@ -45,7 +45,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from clover_jax.data.rlds_format import DatasetFormatError, open_split, read_json, write_json_atomic
+from clover_jax.data.rlds_format import ROBOT_OBS_DIM, DatasetFormatError, open_split, read_json, write_json_atomic
+from clover_jax.envs.layout import GRIPPER_MAX_WIDTH, GRIPPER_WIDTH
 
 STATS_VERSION = 3
 DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
@@ -68,6 +69,8 @@ class FrameTable:
     rgb        uint8   [N, H, W, 3]
     depth      float32 [N, H, W]     metres
     action     float32 [N, 7]
+    robot_obs  float32 [N, 15]   proprioception as recorded (clover_jax.envs.layout); training
+                                 targets only (the policies never see it as an input)
     frame_seg  int32   [N]           segment of each frame
     seg_start, seg_end  int64 [G]    global frame range [start, end) of each segment
     seg_sentence int32 [G]           index into `sentences` of each segment's instruction
@@ -87,6 +90,7 @@ class FrameTable:
     rgb: np.ndarray
     depth: np.ndarray
     action: np.ndarray
+    robot_obs: np.ndarray
     frame_seg: np.ndarray
     seg_start: np.ndarray
     seg_end: np.ndarray
@@ -115,6 +119,7 @@ class FrameTable:
         rgb = np.empty((n_frames, H, W, 3), np.uint8)
         depth = np.empty((n_frames, H, W), np.float32)
         action = np.empty((n_frames, 7), np.float32)
+        robot_obs = np.empty((n_frames, ROBOT_OBS_DIM), np.float32)
         frame_seg = np.empty((n_frames,), np.int32)
         seg_start, seg_end, seg_sentence, seg_task = [], [], [], []
         sentences: dict[str, int] = {}
@@ -137,6 +142,7 @@ class FrameTable:
                 rgb[f + t] = st["observation"]["rgb"]
                 depth[f + t] = st["observation"]["depth"]
                 action[f + t] = st["action"]
+                robot_obs[f + t] = st["observation"]["robot_obs"]
             bounds = [int(b) for b in md["task_boundaries"]] + [T]
             tasks = [_text(x) for x in md["tasks"]]
             for g, (b0, b1) in enumerate(zip(bounds[:-1], bounds[1:])):
@@ -156,7 +162,7 @@ class FrameTable:
             raise DatasetFormatError(f"{path!r} split {split!r}: read {f} steps, manifest lists {n_frames}")
         fp = hashlib.sha256("".join(s["sha256"] for s in prog["shards"]).encode()).hexdigest()
         return cls(path=path, split=split, height=H, width=W, rgb=rgb, depth=depth, action=action,
-                   frame_seg=frame_seg, seg_start=np.asarray(seg_start, np.int64), seg_end=np.asarray(seg_end, np.int64),
+                   robot_obs=robot_obs, frame_seg=frame_seg, seg_start=np.asarray(seg_start, np.int64), seg_end=np.asarray(seg_end, np.int64),
                    seg_sentence=np.asarray(seg_sentence, np.int32), seg_task=seg_task, sentences=list(sentences),
                    sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp,
                    scene_signature=meta.get("scene_signature"))
@@ -483,6 +489,9 @@ class PolicyPairLoader(_IndexedLoader):
       action                 float32 [B, 7]        action at the current frame (as recorded)
       lang_emb               float32 [B, 384]      stored language_embedding of the segment
       goal_steps             float32 [B]           k, the goal's offset in steps
+      gripper_open_cur, gripper_open_goal  float32 [B]  recorded gripper opening width of the
+                             current / goal frame over its maximum (0 closed .. 1 open); targets of
+                             the optional gripper-state probe loss, never a policy input
     Also has `statistics()` (JSON-able; saved in checkpoints) and `batch_at(step)`.
     """
 
@@ -524,7 +533,14 @@ class PolicyPairLoader(_IndexedLoader):
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
         return {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
                 "action": tb.action[t].copy(), "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
-                "goal_steps": k.astype(np.float32)}
+                "goal_steps": k.astype(np.float32),
+                "gripper_open_cur": gripper_opening(tb.robot_obs[t]),
+                "gripper_open_goal": gripper_opening(tb.robot_obs[g])}
+
+
+def gripper_opening(robot_obs: np.ndarray) -> np.ndarray:
+    """robot_obs [..., 15] -> gripper opening in [0, 1] [...]: width / GRIPPER_MAX_WIDTH, clipped."""
+    return np.clip(robot_obs[..., GRIPPER_WIDTH] / GRIPPER_MAX_WIDTH, 0.0, 1.0).astype(np.float32)
 
 
 def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> PolicyPairLoader:

@@ -28,6 +28,7 @@ BLOCKS = ("red", "blue", "pink")
 TCP_POS = slice(0, 3)
 TCP_EULER = slice(3, 6)
 GRIPPER_WIDTH = 6
+GRIPPER_MAX_WIDTH = 0.08  # both fingers fully open (scene.FINGER_RANGE each)
 ARM_JOINTS = slice(7, 14)
 GRIPPER_ACTION = 14
 ROBOT_OBS_DIM = 15

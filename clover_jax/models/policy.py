@@ -162,15 +162,22 @@ class FeedbackPolicy(BackboneFields):
     __call__(rgb_cur, depth_cur, rgb_goal, depth_goal) -> dict
       action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E], and e_goal_self [B,E] (the
       goal query on the current frame: the embedding of "already at the goal", used only by
-      the optional distance loss; unused outputs cost nothing under jit)
+      the optional distance loss; unused outputs cost nothing under jit); with gripper_probe,
+      also gripper_open_cur_pred / gripper_open_goal_pred [B]: linear probes of e_cur / e_goal
+      regressed onto the recorded gripper opening (training-only auxiliary target: it makes the
+      embeddings carry the finger state, which the action heads never read directly)
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
     """
 
     head_hidden: tuple
+    gripper_probe: bool = False
 
     def setup(self):
         self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=2)
         self.heads = ActionHeads(tuple(self.head_hidden))
+        if self.gripper_probe:
+            self.probe_cur = nn.Dense(1)
+            self.probe_goal = nn.Dense(1)
 
     def _check(self, rgb, depth, suffix=""):
         _check_image("rgb" + suffix, rgb, self.image_size, 3)
@@ -193,8 +200,12 @@ class FeedbackPolicy(BackboneFields):
         e_cur = self.encoder.aggregate(tokens[:b], "cur")
         e_goal = self.encoder.aggregate(tokens[b:], "goal")
         action, gripper = self.heads(e_goal - e_cur)
-        return {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal,
-                "e_goal_self": self.encoder.aggregate(tokens[:b], "goal")}
+        out = {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal,
+               "e_goal_self": self.encoder.aggregate(tokens[:b], "goal")}
+        if self.gripper_probe:
+            out["gripper_open_cur_pred"] = self.probe_cur(e_cur)[:, 0]
+            out["gripper_open_goal_pred"] = self.probe_goal(e_goal)[:, 0]
+        return out
 
     def from_embeddings(self, e_cur, e_goal):
         """The heads alone on precomputed embeddings [B,E] (cur query, goal query)."""
@@ -321,9 +332,12 @@ def build_policy(config) -> Policy:
                   agg_heads=m.agg_heads, agg_mlp_ratio=float(m.agg_mlp_ratio), embed_dim=m.embed_dim,
                   head_hidden=tuple(m.head_hidden), rgb_stem=tuple(m.get("rgb_stem", ())),
                   depth_stem=tuple(m.get("depth_stem", ())))
+    probe = bool(m.get("gripper_probe", False))
     if m.kind == "idm":
-        module = FeedbackPolicy(**kwargs)
+        module = FeedbackPolicy(**kwargs, gripper_probe=probe)
     elif m.kind == "bc":
+        if probe:
+            raise ValueError("model.gripper_probe needs the IDM (it probes the current and goal embeddings)")
         module = BCPolicy(**kwargs, lang_dim=m.lang_dim)
     else:
         raise ValueError(f"unknown policy kind {m.kind!r}; expected 'idm' or 'bc'")
@@ -338,7 +352,12 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
 
     loss = Huber(delta) (or MSE) on action[:, :6]  +  gripper_weight * BCE-with-logits, where the
     gripper target is 1 when batch["action"][:, 6] > 0 (open)
-      +  distance_weight * distance loss (IDM only; 0 = off, the paper's recipe).
+      +  distance_weight * distance loss (IDM only; 0 = off, the paper's recipe)
+      +  gripper_probe_weight * gripper-state probe loss (IDM with model.gripper_probe; 0 = off).
+
+    The gripper-state probe loss (beyond the paper; training only, no proprioception at test
+    time): MSE of the linear probes of e_cur and e_goal against the recorded gripper opening of
+    the current and goal frames (batch["gripper_open_cur"], ["gripper_open_goal"], 0..1).
 
     The distance loss (beyond the paper) calibrates the controller's feedback signal: the cosine
     distance d_k between the current frame's "cur" embedding and the "goal" embedding of the frame
@@ -347,7 +366,8 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     measured in steps (delta 1 step). With distance_per_step = D_S, "reached" (d < D_S) then
     means "less than one step away". Metrics (scalars): loss, action_loss, gripper_bce,
     action_mse, gripper_acc, and with the distance loss distance_loss, distance_err_steps (mean
-    |d_k / distance_per_step - k|).
+    |d_k / distance_per_step - k|), and with the probe loss probe_loss, probe_mae_goal (mean
+    |predicted - recorded| opening of the goal frame, 0..1).
     """
     kind = loss_config.action_loss
     if kind not in ("huber", "mse"):
@@ -360,6 +380,11 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
         raise ValueError(f"loss.distance_weight must be a finite number >= 0, got {w_dist}")
     if w_dist > 0 and not (per_step > 0.0 and np.isfinite(per_step)):
         raise ValueError(f"loss.distance_per_step must be a finite number > 0, got {per_step}")
+    w_probe = float(loss_config.get("gripper_probe_weight", 0.0))
+    if not (w_probe >= 0.0 and np.isfinite(w_probe)):
+        raise ValueError(f"loss.gripper_probe_weight must be a finite number >= 0, got {w_probe}")
+    if w_probe > 0 and not getattr(policy.module, "gripper_probe", False):
+        raise ValueError("loss.gripper_probe_weight > 0 needs model.gripper_probe = True (the IDM's probes)")
     if w_dist > 0 and policy.kind != "idm":
         raise ValueError(f"loss.distance_weight > 0 needs the IDM (current and goal embeddings); "
                          f"this policy is {policy.kind!r}")
@@ -399,6 +424,17 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             loss = loss + w_dist * d_loss
             metrics["distance_loss"] = d_loss
             metrics["distance_err_steps"] = jnp.mean(jnp.abs(d_k - steps))
+        if w_probe > 0:
+            missing = [k for k in ("gripper_open_cur", "gripper_open_goal") if k not in batch]
+            if missing:
+                raise ValueError(f"loss.gripper_probe_weight > 0 needs batch keys {missing} (the recorded "
+                                 "gripper opening); this data source does not provide them")
+            err_cur = out["gripper_open_cur_pred"] - batch["gripper_open_cur"]
+            err_goal = out["gripper_open_goal_pred"] - batch["gripper_open_goal"]
+            p_loss = jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2)
+            loss = loss + w_probe * p_loss
+            metrics["probe_loss"] = p_loss
+            metrics["probe_mae_goal"] = jnp.mean(jnp.abs(err_goal))
         metrics["loss"] = loss
         return loss, metrics
 
