@@ -21,6 +21,10 @@ Figures (JSON on stdout and in --out):
                       P(close) > c, a closed one opens when P(close) < o) for a grid of (c, o),
                       with the recorded previous command as the rule's memory (optimistic: in
                       closed loop the memory is the policy's own last command)
+  gripper_probe       (IDMs trained with the gripper-state probe only) the probes' mean absolute
+                      error on the recorded opening (0 closed .. 1 open) of the current and the
+                      goal frame, and how often "opening > 0.5" is right, overall and for
+                      frames whose recorded opening is above / below 0.5
   baselines           the same MSE for predicting 0 and for predicting the train split's mean
                       action, and the majority-class gripper accuracy, to read the figures against
 """
@@ -33,7 +37,7 @@ import time
 
 import numpy as np
 
-from clover_jax.data.loaders import FrameTable, normalize_policy_frames
+from clover_jax.data.loaders import FrameTable, gripper_opening, normalize_policy_frames
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
 from experiments.reporting import emit_report
@@ -108,6 +112,20 @@ def gripper_hysteresis(table: FrameTable, t: np.ndarray, p_close: np.ndarray, gr
     return out
 
 
+def probe_report(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_w: np.ndarray) -> dict:
+    """The gripper-state probes against the recorded opening; pred_w [2, N] (current, goal frame)."""
+    out = {}
+    for j, (name, frames) in enumerate((("cur", t), ("goal", g))):
+        true = gripper_opening(table.robot_obs[frames])
+        pred = pred_w[j]
+        right = (pred > 0.5) == (true > 0.5)
+        out[name] = {"mae": float(np.mean(np.abs(pred - true))), "open_closed_acc": float(right.mean()),
+                     "acc_when_open": float(right[true > 0.5].mean()) if np.any(true > 0.5) else None,
+                     "acc_when_closed": float(right[true <= 0.5].mean()) if np.any(true <= 0.5) else None,
+                     "fraction_open": float(np.mean(true > 0.5))}
+    return out
+
+
 def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | None = "D", batch_size: int = 256,
              use_ema: bool = True, progress: bool = True, max_pairs: int = 0, seed: int = 0) -> dict:
     import jax
@@ -130,15 +148,19 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         t, g = t[sel], g[sel]
     norm = depth_normalisation(meta, table)
 
+    probe = bool(getattr(policy.module, "gripper_probe", False))
+
     @jax.jit
     def predict(p, batch):
         out = policy.apply(p, batch)
-        return out["action"], out["gripper_logit"]
+        widths = (out["gripper_open_cur_pred"], out["gripper_open_goal_pred"]) if probe else ()
+        return out["action"], out["gripper_logit"], widths
 
     n = len(t)
     bs = min(batch_size, n)
     pred_a = np.empty((n, 6), np.float32)
     pred_l = np.empty((n,), np.float32)
+    pred_w = np.empty((2, n), np.float32)
     starts = range(0, n, bs)
     if progress:
         from tqdm import tqdm
@@ -155,9 +177,11 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
             batch.update(rgb_goal=rg, depth_goal=dg)
         else:
             batch["lang_emb"] = table.sentence_emb[table.seg_sentence[table.frame_seg[t[idx_p]]]]
-        a, lg = predict(params, jax.tree.map(jnp.asarray, batch))
+        a, lg, w = predict(params, jax.tree.map(jnp.asarray, batch))
         pred_a[idx] = np.asarray(a)[:len(idx)]
         pred_l[idx] = np.asarray(lg)[:len(idx)]
+        for j, wj in enumerate(w):
+            pred_w[j, idx] = np.asarray(wj)[:len(idx)]
     if not (np.all(np.isfinite(pred_a)) and np.all(np.isfinite(pred_l))):
         raise FloatingPointError(f"{d}: the policy produced non-finite outputs on {split} pairs")
 
@@ -183,6 +207,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "gripper_hysteresis": gripper_hysteresis(table, t, p_close),
         "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
+        **({"gripper_probe": probe_report(table, t, g, pred_w)} if probe else {}),
         "baselines": {
             "zero_action_mse": float((target[:, :6] ** 2).mean()),
             "train_mean_action_mse": float(((target[:, :6] - mean_a) ** 2).mean()),

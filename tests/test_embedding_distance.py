@@ -42,9 +42,11 @@ def dataset(tmp_path_factory):
     return path
 
 
-def _train(dataset, workdir, kind):
+def _train(dataset, workdir, kind, probe=False):
     c = get_config("tiny")
     c.model.kind = kind
+    c.model.gripper_probe = probe
+    c.loss.gripper_probe_weight = 0.5 if probe else 0.0
     c.data.path = dataset
     c.train.update(dict(num_steps=4, steps_per_call=2, batch_size=8, log_every=2, eval_every=4, eval_batches=1,
                         ckpt_every=4))
@@ -282,3 +284,31 @@ def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsy
     with open(out) as f:
         rep = json.load(f)
     assert json.loads(capsys.readouterr().out) == rep and rep["kind"] == "idm" and rep["num_pairs"] > 0
+    assert "gripper_probe" not in rep
+
+
+def test_eval_policy_reports_the_probes_of_a_probe_trained_idm(dataset, tmp_path):
+    """Training with the probe on real (RLDS) pairs end to end, then the probes' figures."""
+    from experiments.eval_policy import evaluate, probe_report
+
+    ckpt = _train(dataset, str(tmp_path / "probe"), "idm", probe=True)
+    with open(os.path.join(ckpt, "metrics.jsonl")) as f:
+        assert any("probe_loss" in json.loads(line) for line in f)
+    rep = evaluate(ckpt, dataset, split="validation", scene="D", batch_size=16, progress=False)
+    pr = rep["gripper_probe"]
+    assert set(pr) == {"cur", "goal"} and 0 <= pr["goal"]["open_closed_acc"] <= 1 and pr["cur"]["mae"] >= 0
+
+
+def test_probe_report_by_hand():
+    from experiments.eval_policy import probe_report
+
+    widths = np.array([0.08, 0.0, 0.04, 0.08], np.float32)  # opening 1, 0, 0.5 (closed side), 1
+    robot = np.zeros((4, 15), np.float32)
+    robot[:, 6] = widths
+    table = SimpleNamespace(robot_obs=robot)
+    t, g = np.array([0, 1]), np.array([2, 3])
+    rep = probe_report(table, t, g, np.array([[0.9, 0.6], [0.2, 0.7]], np.float32))
+    assert rep["cur"]["mae"] == pytest.approx((0.1 + 0.6) / 2)
+    assert rep["cur"]["open_closed_acc"] == 0.5 and rep["cur"]["acc_when_closed"] == 0.0
+    assert rep["goal"]["mae"] == pytest.approx((0.3 + 0.3) / 2)
+    assert rep["goal"]["open_closed_acc"] == 1.0 and rep["goal"]["fraction_open"] == 0.5
