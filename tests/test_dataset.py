@@ -315,3 +315,40 @@ def test_scene_signature_is_recorded_and_guards_the_directory(tmp_path):
     unsigned = str(tmp_path / "unsigned")
     _write(unsigned, "train", n=2)
     assert FrameTable.load(unsigned, "train", height=H, width=W).scene_signature is None
+
+
+def test_concatenated_tables_and_the_mixture_loader(dataset, table, tmp_path):
+    from clover_jax.configs.policy import get_config
+    from clover_jax.data.loaders import policy_data_source
+
+    extra_path = str(tmp_path / "extra" / "1.0.0")
+    write_split(extra_path, "train", synthetic_episodes(3, height=H, width=W, num_steps=T, scene="B", seed=7),
+                height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(), progress=False)
+    extra = FrameTable.load(extra_path, "train", height=H, width=W)
+    cat = FrameTable.concatenate([table, extra])
+    n0 = table.num_frames
+    assert cat.num_frames == n0 + extra.num_frames and cat.path == table.path
+    np.testing.assert_array_equal(cat.rgb[n0:], extra.rgb)
+    np.testing.assert_array_equal(cat.robot_obs[:n0], table.robot_obs)
+    g0 = len(table.seg_start)
+    np.testing.assert_array_equal(cat.seg_start[g0:], extra.seg_start + n0)
+    np.testing.assert_array_equal(cat.frame_seg[n0:], extra.frame_seg + g0)
+    for g in (0, g0, len(cat.seg_start) - 1):  # every segment keeps its own sentence and embedding
+        src, j = (table, g) if g < g0 else (extra, g - g0)
+        assert cat.sentences[cat.seg_sentence[g]] == src.sentences[src.seg_sentence[j]]
+        np.testing.assert_array_equal(cat.sentence_emb[cat.seg_sentence[g]], src.sentence_emb[src.seg_sentence[j]])
+    assert len(set(cat.sentences)) == len(cat.sentences) and cat.fingerprint not in (table.fingerprint, extra.fingerprint)
+    other = FrameTable.load(extra_path, "train", height=H, width=W)
+    other.scene_signature = "0000"
+    with pytest.raises(ValueError, match="scene signature"):
+        FrameTable.concatenate([table, other])
+    # the training source: the demonstrations' statistics normalise the mixture, their cache is untouched
+    stats_before = dataset_statistics(table)
+    c = get_config("tiny")
+    c.model.image_size = H
+    c.data.path, c.data.extra_train_paths = dataset, extra_path
+    src = policy_data_source(c, "train")
+    assert src.table.num_frames == cat.num_frames and src.statistics()["extra_paths"] == [extra_path]
+    assert src.statistics()["dataset"]["fingerprint"] == table.fingerprint == dataset_statistics(table)["fingerprint"]
+    assert src.norm["depth_mean"] == stats_before["depth_mean"]
+    assert policy_data_source(c, "eval").table.split == "validation"

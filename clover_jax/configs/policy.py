@@ -97,6 +97,9 @@ def _base() -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict()
     c.data.path = ""  # empty: synthetic moving squares
     c.data.k_max = 5
+    # further training datasets appended to data.path's train split, comma-separated (e.g. the
+    # expert-relabelled on-policy data of data_pipelines.dagger; beyond the paper; "" = none)
+    c.data.extra_train_paths = ""
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

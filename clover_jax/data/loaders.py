@@ -167,6 +167,48 @@ class FrameTable:
                    sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp,
                    scene_signature=meta.get("scene_signature"))
 
+    @classmethod
+    def concatenate(cls, tables: list["FrameTable"]) -> "FrameTable":
+        """One table holding the frames of `tables` in order (e.g. demonstrations plus expert-relabelled
+        on-policy data). Path and split are the first table's (its statistics normalise the mixture);
+        the fingerprint hashes all fingerprints. Tables of another resolution or scene appearance
+        raise ValueError."""
+        if not tables:
+            raise ValueError("FrameTable.concatenate needs at least one table")
+        first = tables[0]
+        if len(tables) == 1:
+            return first
+        for tb in tables[1:]:
+            if (tb.height, tb.width) != (first.height, first.width):
+                raise ValueError(f"cannot mix {tb.path!r} ({tb.height}x{tb.width}) with {first.path!r} "
+                                 f"({first.height}x{first.width}): the resolutions differ")
+            if tb.scene_signature != first.scene_signature:
+                raise ValueError(f"cannot mix {tb.path!r} (scene signature {tb.scene_signature}) with {first.path!r} "
+                                 f"({first.scene_signature}): the frames were rendered from different scenes")
+        sentences: dict[str, int] = {}
+        emb, seg_sentence, offsets = [], [], np.cumsum([0] + [tb.num_frames for tb in tables])
+        seg_counts = np.cumsum([0] + [len(tb.seg_start) for tb in tables])
+        for tb in tables:
+            remap = []
+            for j, sent in enumerate(tb.sentences):
+                if sent not in sentences:
+                    sentences[sent] = len(sentences)
+                    emb.append(tb.sentence_emb[j])
+                remap.append(sentences[sent])
+            seg_sentence.append(np.asarray(remap, np.int32)[tb.seg_sentence])
+        cat = lambda name: np.concatenate([getattr(tb, name) for tb in tables])
+        fp = hashlib.sha256("".join(tb.fingerprint for tb in tables).encode()).hexdigest()
+        return cls(path=first.path, split=first.split, height=first.height, width=first.width,
+                   rgb=cat("rgb"), depth=cat("depth"), action=cat("action"), robot_obs=cat("robot_obs"),
+                   frame_seg=np.concatenate([tb.frame_seg + seg_counts[i] for i, tb in enumerate(tables)]).astype(np.int32),
+                   seg_start=np.concatenate([tb.seg_start + offsets[i] for i, tb in enumerate(tables)]),
+                   seg_end=np.concatenate([tb.seg_end + offsets[i] for i, tb in enumerate(tables)]),
+                   seg_sentence=np.concatenate(seg_sentence), seg_task=sum((list(tb.seg_task) for tb in tables), []),
+                   sentences=list(sentences), sentence_emb=np.stack(emb),
+                   episode_ids=sum((list(tb.episode_ids) for tb in tables), []),
+                   episode_scene=sum((list(tb.episode_scene) for tb in tables), []), fingerprint=fp,
+                   scene_signature=first.scene_signature)
+
 
 def compute_statistics(table: FrameTable) -> dict:
     """Dataset statistics (JSON-able): action mean/std/min/max [7], depth min/max/mean/std/percentiles, counts.
@@ -508,10 +550,12 @@ class PolicyPairLoader(_IndexedLoader):
             raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment has two frames")
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_mean", "depth_std"))
         self.norm = policy_depth_norm(self.stats)
+        self.extra_paths: list[str] = []  # further train datasets mixed into `table` (policy_data_source)
 
     def statistics(self) -> dict:
         s = self.stats
         return {"source": "rlds_policy_pairs", "path": self.table.path, "split": self.table.split,
+                "extra_paths": list(self.extra_paths),
                 **self.norm, "k_max": self.k_max,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
@@ -548,9 +592,18 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
 
     split "train" -> dataset split "train" (seed config.train.seed); "eval" -> "validation"
     (seed + seed_offset). Resolution is config.model.image_size (checked against the data).
+    config.data.extra_train_paths (comma-separated datasets, e.g. data_pipelines.dagger's) are
+    appended to the train split; the demonstrations' statistics normalise the mixture.
     """
     ds_split = {"train": "train", "eval": "validation"}.get(split, split)
     size = int(config.model.image_size)
     table = FrameTable.load(config.data.path, ds_split, height=size, width=size)
     seed = int(config.train.seed) + (seed_offset if split == "eval" else 0)
-    return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max))
+    extra = [p for p in str(config.data.get("extra_train_paths", "")).split(",") if p]
+    stats = None
+    if extra and ds_split == "train":
+        stats = dataset_statistics(table)  # the demonstrations normalise the mixture
+        table = FrameTable.concatenate([table] + [FrameTable.load(p, "train", height=size, width=size) for p in extra])
+    loader = PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats)
+    loader.extra_paths = extra if ds_split == "train" else []
+    return loader

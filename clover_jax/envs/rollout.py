@@ -69,7 +69,7 @@ class SubtaskResult:
     tracks: Any = None
 
 
-def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: State, budget: int = 360,
+def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: State, budget: int | jax.Array = 360,
                     active: jax.Array | bool = True, rng: jax.Array | None = None, *, track: bool = False,
                     init_kwargs: dict | None = None, loop: str = "while",
                     record: Callable | None = None, params: Any = None) -> SubtaskResult | tuple[SubtaskResult, Any]:
@@ -80,6 +80,7 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     controller settings for `init` (e.g. FeedbackController's d_s / d_r / timeout arrays [B]);
     track: fold every step into the failure-analysis aggregates (SubtaskResult.tracks);
     params: the controller's parameters (default: controller.params).
+    budget: an int, or (loop "while" only) per-episode budgets int [B].
     loop "while" returns the SubtaskResult; loop "scan" runs exactly `budget` steps and returns
     (SubtaskResult, trajectory), the trajectory stacking `record(states_before, actions,
     states_after, running, controller_state_after)` over the steps ([budget, B, ...]; the "after"
@@ -94,6 +95,12 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     params = controller.params if params is None else params
     task_ids = jnp.asarray(task_ids, jnp.int32)
     b = task_ids.shape[0]
+    if jnp.ndim(budget) != 0:
+        if loop != "while":
+            raise ValueError("per-episode budgets [B] need loop='while' (a scan has one length)")
+        if jnp.shape(budget) != (b,):
+            raise ValueError(f"budget must be an int or an int array [{b}], got shape {jnp.shape(budget)}")
+        budget = jnp.asarray(budget, jnp.int32)
     active = jnp.broadcast_to(jnp.asarray(active), (b,))
     rng = jax.random.PRNGKey(0) if rng is None else rng
     cstate = controller.init(params, task_ids, states, rng, **(init_kwargs or {}))

@@ -1,0 +1,65 @@
+"""Expert-relabelled on-policy data (data_pipelines.dagger): episode assembly, per-episode budgets,
+and (slow) the whole collector on a tiny config with a tiny trained IDM."""
+import json
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from clover_jax.envs.rollout import rollout_subtask
+from data_pipelines.dagger import _episodes_from_expert
+
+
+def test_expert_episodes_keep_only_the_steps_each_row_ran():
+    T, B = 5, 3
+    obs = {"rgb": np.arange(T * B).reshape(T, B, 1, 1, 1).repeat(3, -1).astype(np.uint8),
+           "depth": np.zeros((T, B, 1, 1), np.float32), "robot_obs": np.zeros((T, B, 15), np.float32),
+           "scene_obs": np.zeros((T, B, 24), np.float32)}
+    action = np.arange(T * B * 7, dtype=np.float32).reshape(T, B, 7)
+    run = np.zeros((T, B), bool)
+    run[:3, 0] = True  # row 0 ran 3 steps, row 2 all 5, row 1 none
+    run[:, 2] = True
+    eps = _episodes_from_expert(obs, action, run, [0, 2])
+    assert [len(e["action"]) for e in eps] == [3, 5]
+    np.testing.assert_array_equal(eps[0]["rgb"][:, 0, 0, 0], [0, 3, 6])
+    np.testing.assert_array_equal(eps[1]["action"], action[:, 2])
+    assert eps[0]["action"].dtype == np.float32
+
+
+def test_per_episode_budgets_are_checked_before_anything_runs():
+    class Batched:
+        batched, params = True, None
+
+    with pytest.raises(ValueError, match="loop='while'"):
+        rollout_subtask(None, Batched(), jnp.zeros(2, jnp.int32), None, budget=jnp.array([1, 2]), loop="scan")
+    with pytest.raises(ValueError, match=r"int array \[2\]"):
+        rollout_subtask(None, Batched(), jnp.zeros(2, jnp.int32), None, budget=jnp.array([1, 2, 3]))
+
+
+@pytest.mark.slow
+def test_dagger_collects_expert_finishes_from_policy_states(tmp_path):
+    """Tiny IDM (a few steps of training on synthetic data) acts, the expert finishes; the written
+    episodes load as a FrameTable and mix into the policy's training source."""
+    from clover_jax.configs.policy import get_config as policy_config
+    from clover_jax.data.loaders import FrameTable
+    from data_pipelines import dagger
+    from experiments.train_policy import run
+
+    pc = policy_config("tiny")
+    pc.train.update(dict(num_steps=2, steps_per_call=2, batch_size=4, log_every=2, eval_every=2, eval_batches=1,
+                         ckpt_every=2))
+    run(pc, str(tmp_path / "idm"), progress=False, tensorboard=False)
+    config = dagger.get_config("tiny")
+    config.idm_ckpt = str(tmp_path / "idm")
+    config.length_probs = (0.0, 1.0, 0.0, 0.0, 0.0)
+    out = str(tmp_path / "dagger")
+    stats = dagger.collect(config, out, progress=False)
+    assert stats["subtasks"] >= 2 and stats["by_policy"] + stats["by_expert"] <= stats["subtasks"]
+    with open(os.path.join(out, "dagger-train.json")) as f:
+        assert json.load(f)["by_expert"] == stats["by_expert"]
+    if stats["by_expert"]:
+        table = FrameTable.load(out, "train", height=16, width=16)
+        assert all(e.startswith("dagger-A-") for e in table.episode_ids)
+        assert table.num_frames == stats["expert_steps"] and len(table.seg_start) == len(table.episode_ids)
+    assert dagger.collect(config, out, progress=False) == {}  # complete: nothing to redo
