@@ -51,7 +51,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.batch_size = 16 if preset != "tiny" else 2
     c.length_probs = (0.0, 0.0, 0.0, 0.0, 1.0)
     c.noise_fraction = 0.0
-    c.policy_steps_min = 5
+    c.policy_steps_min = 5 if preset != "tiny" else 2
     c.policy_steps_max = 60 if preset != "tiny" else 4
     c.expert_budget = c.subtask_budget
     c.max_plans_per_step = 4  # planner rows per control step (as experiments.evaluate at batch 16)
@@ -90,8 +90,6 @@ def scene_episodes(config, scene: str, scene_index: int, n: int, start: int, sta
     specs = generate.episode_plan(config, scene_index, "train", n)
     bs = int(config.batch_size)
     lo_m, hi_m = int(config.policy_steps_min), int(config.policy_steps_max)
-    if not 1 <= lo_m <= hi_m:
-        raise ValueError(f"need 1 <= policy_steps_min <= policy_steps_max, got {lo_m}, {hi_m}")
     for lo in range((start // bs) * bs, n, bs):
         batch = specs[lo: lo + bs]
         pad = batch + [batch[-1]] * (bs - len(batch))
@@ -141,6 +139,11 @@ def collect(config, out: str, progress: bool = True) -> dict:
     """Write the train split of the DAgger dataset into `out`; returns the collection counts."""
     scenes = [s for s in config.train_scenes.split(",") if s]
     n = int(config.episodes_per_scene)
+    if not 1 <= int(config.policy_steps_min) <= int(config.policy_steps_max):
+        raise ValueError(f"need 1 <= policy_steps_min <= policy_steps_max, got {config.policy_steps_min}, "
+                         f"{config.policy_steps_max}")
+    if not os.path.isdir(config.idm_ckpt):
+        raise FileNotFoundError(f"no IDM checkpoint at {config.idm_ckpt!r} (config.idm_ckpt / --idm_ckpt)")
     writer = RLDSWriter(out, "train", height=config.image_size, width=config.image_size,
                         episodes_per_shard=config.episodes_per_shard, progress=progress,
                         scene_signature=scene_lib.appearance_signature())

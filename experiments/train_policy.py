@@ -6,6 +6,8 @@
 With --data_path DIR it reads the RLDS demonstration dataset there (clover_jax.data.loaders);
 without, the synthetic moving-squares source (clover_jax.data.synthetic) is used.
 Re-running with the same --workdir resumes from its latest checkpoint (same state, same data).
+--config.train.init_from=DIR starts a new run from the EMA parameters of another run of the same
+architecture (fresh optimizer and schedule), e.g. to fine-tune on added data.
 --stop_at_step N ends this process after step N without changing the schedule (as if killed
 right after a checkpoint); it is how the resume tests interrupt a run.
 Writes <workdir>/config.json, metrics.jsonl, tb/ (TensorBoard) and checkpoints/.
@@ -24,7 +26,7 @@ from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.policy import PRESETS, get_config
 from clover_jax.data.synthetic import SyntheticMovingSquares
 from clover_jax.models.policy import build_policy, make_policy_loss
-from clover_jax.training.checkpoint import Checkpointer, config_to_dict
+from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_params
 from clover_jax.training.loop import MetricLogger, fit
 from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch
 from clover_jax.training.train_state import create_train_state, make_optimizer
@@ -63,6 +65,10 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
     if ckpt.latest_step() is not None:
         state = ckpt.restore(state)
         print(f"resumed from step {int(state.step)} in {ckpt.directory}", file=sys.stderr)
+    elif config.train.get("init_from"):
+        params = warm_start_params(config.train.init_from, config, BUILDER, state.params)
+        state = replicate(create_train_state(params, tx, state_rng), mesh)
+        print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
 
     loss_fn = make_policy_loss(policy, config.loss, config.get("augment"))
     train_fn = make_train_fn(loss_fn, tx, ema_decay=config.ema.decay, ema_every=config.ema.every,

@@ -183,6 +183,32 @@ def test_mismatched_checkpoint_is_a_clear_error(runs):
     ckpt.close()
 
 
+def test_policy_warm_start_takes_the_ema_params_and_tolerates_a_later_switch_left_off(runs, tmp_path):
+    """init_from: the new run starts from run B's EMA parameters with a fresh optimizer; a model
+    switch absent from an older checkpoint matches while it is off here, and is refused when on."""
+    from clover_jax.training.checkpoint import read_meta, warm_start_params
+
+    src = os.path.join(runs["b"], "checkpoints")
+    meta = read_meta(src)
+    config = _config()
+    policy = build_policy(config)
+    template = policy.init(jax.random.PRNGKey(3))
+    old = json.loads(json.dumps(meta))
+    del old["config"]["model"]["gripper_probe"]  # as written before the switch existed
+    from clover_jax.training import checkpoint as ck
+
+    assert ck._architecture_problems(old, ck.config_to_dict(config), BUILDER, template) == []
+    on = _config()
+    on.model.gripper_probe = True
+    assert any("gripper_probe" in p for p in ck._architecture_problems(old, ck.config_to_dict(on), BUILDER, template))
+    got = warm_start_params(src, config, BUILDER, template)
+    _assert_trees_equal(jax.device_get(got), runs["state_b16"].ema_params)
+    ft = _config()
+    ft.train.update(dict(num_steps=4, init_from=runs["b"]))
+    state, _ = run(ft, str(tmp_path / "ft"), progress=False, tensorboard=False)
+    assert int(state.step) == 4
+
+
 def test_missing_checkpoint_directory_is_a_clear_error(tmp_path):
     missing = str(tmp_path / "nope")
     with pytest.raises(FileNotFoundError, match="no checkpoint directory at .*nope"):

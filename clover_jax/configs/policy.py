@@ -89,6 +89,7 @@ def _base() -> ml_collections.ConfigDict:
     c.train.eval_batches = 4
     c.train.ckpt_every = 1000
     c.train.max_to_keep = 3
+    c.train.init_from = ""  # a run/checkpoint of the same architecture to fine-tune from (its EMA params)
 
     c.augment = ml_collections.ConfigDict()
     c.augment.shift = 4  # pixels, same random shift for current and goal frame (0: off)

@@ -58,6 +58,8 @@ def _diff(a: Any, b: Any, prefix: str) -> list[str]:
         for k in sorted(set(a) | set(b)):
             key = f"{prefix}.{k}" if prefix else str(k)
             if k not in a:
+                if not b[k] and prefix == ARCH_SECTION:
+                    continue  # a switch added after the checkpoint, off here (parameter shapes are compared next)
                 out.append(f"{key}: absent in checkpoint, {b[k]!r} in this run")
             elif k not in b:
                 out.append(f"{key}: {a[k]!r} in checkpoint, absent in this run")
