@@ -18,7 +18,8 @@ recorded: their goal frames show where the policy went, not what the expert's ac
 subtask the policy completes itself records nothing; one the expert fails ends the chain.
 
 Deterministic for a seed and checkpoint, resumable (a re-run continues after the writer's last
-complete shard), counts in `dagger-train.json`.
+complete shard), counts in `dagger-train.json` (expert_steps: the steps of the written episodes;
+after a resume the counts cover only the chains this process ran, from `first_chain` per scene).
 """
 from __future__ import annotations
 
@@ -94,7 +95,7 @@ def scene_episodes(config, scene: str, scene_index: int, n: int, start: int, sta
         batch = specs[lo: lo + bs]
         pad = batch + [batch[-1]] * (bs - len(batch))
         keys = jnp.stack([jax.random.PRNGKey(sp["seed"]) for sp in pad])
-        cond = jax.tree.map(lambda *x: jnp.stack(x), *[InitialCondition.from_numeric(sp["condition"]) for sp in pad])
+        cond = generate._stack([InitialCondition.from_numeric(sp["condition"]) for sp in pad])
         st = reset(keys, cond)
         alive = np.arange(bs) < len(batch)
         m_rng = np.random.default_rng([int(config.seed), scene_index, lo])
@@ -115,9 +116,9 @@ def scene_episodes(config, scene: str, scene_index: int, n: int, start: int, sta
             rows = np.nonzero(by_expert)[0]
             for r, ep in zip(rows, _episodes_from_expert(obs, action, run, rows)):
                 sp = pad[r]
-                stats["expert_steps"] += int(len(ep["action"]))
                 if len(ep["action"]) < 2:  # no (current, goal) pair in it
                     continue
+                stats["expert_steps"] += int(len(ep["action"]))
                 yield {**ep, "task": sp["tasks"][k], "tasks": [sp["tasks"][k]], "task_boundaries": [0],
                        "instruction": [sp["instructions"][k]], "scene": scene, "seed": sp["seed"],
                        "episode_id": f"dagger-{scene}-{sp['index']:06d}-{k}"}
@@ -153,13 +154,15 @@ def collect(config, out: str, progress: bool = True) -> dict:
     done = writer.done_episode_ids
     t0 = time.time()
     stats = {"idm_ckpt": os.path.abspath(config.idm_ckpt), "chains": 0, "subtasks": 0, "by_policy": 0,
-             "by_expert": 0, "expert_steps": 0, "per_task": {}}
+             "by_expert": 0, "expert_steps": 0, "first_chain": {}, "per_task": {}}
 
     def episodes():
         for scene in scenes:
             written = [int(e.split("-")[2]) for e in done if e.startswith(f"dagger-{scene}-")]
+            first = max(written) + 1 if written else 0
             stats["chains"] += n
-            yield from scene_episodes(config, scene, "ABCD".index(scene), n, max(written) + 1 if written else 0, stats)
+            stats["first_chain"][scene] = (first // int(config.batch_size)) * int(config.batch_size)
+            yield from scene_episodes(config, scene, "ABCD".index(scene), n, first, stats)
 
     result = writer.write(episodes(), total=None)
     stats["seconds"] = time.time() - t0

@@ -58,17 +58,18 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
     mesh = make_mesh()
     tx, schedule = make_optimizer(config.optim, config.train.num_steps)
     init_rng, state_rng = jax.random.split(jax.random.PRNGKey(config.train.seed))
-    state = replicate(create_train_state(policy.init(init_rng), tx, state_rng), mesh)
+    params = policy.init(init_rng)
     train_data, eval_data = make_data_source(config, "train"), make_data_source(config, "eval")
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), config, builder=BUILDER,
                         dataset_stats=train_data.statistics(), max_to_keep=config.train.max_to_keep)
-    if ckpt.latest_step() is not None:
+    resuming = ckpt.latest_step() is not None
+    if config.train.get("init_from") and not resuming:
+        params = warm_start_params(config.train.init_from, config, BUILDER, params)
+        print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
+    state = replicate(create_train_state(params, tx, state_rng), mesh)
+    if resuming:
         state = ckpt.restore(state)
         print(f"resumed from step {int(state.step)} in {ckpt.directory}", file=sys.stderr)
-    elif config.train.get("init_from"):
-        params = warm_start_params(config.train.init_from, config, BUILDER, state.params)
-        state = replicate(create_train_state(params, tx, state_rng), mesh)
-        print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
 
     loss_fn = make_policy_loss(policy, config.loss, config.get("augment"))
     train_fn = make_train_fn(loss_fn, tx, ema_decay=config.ema.decay, ema_every=config.ema.every,

@@ -538,7 +538,8 @@ class PolicyPairLoader(_IndexedLoader):
     """
 
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
-                 stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4):
+                 stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
+                 extra_paths: tuple = ()):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
@@ -550,7 +551,7 @@ class PolicyPairLoader(_IndexedLoader):
             raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment has two frames")
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_mean", "depth_std"))
         self.norm = policy_depth_norm(self.stats)
-        self.extra_paths: list[str] = []  # further train datasets mixed into `table` (policy_data_source)
+        self.extra_paths = list(extra_paths)  # further datasets concatenated into `table` (recorded only)
 
     def statistics(self) -> dict:
         s = self.stats
@@ -604,6 +605,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
     if extra and ds_split == "train":
         stats = dataset_statistics(table)  # the demonstrations normalise the mixture
         table = FrameTable.concatenate([table] + [FrameTable.load(p, "train", height=size, width=size) for p in extra])
-    loader = PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats)
-    loader.extra_paths = extra if ds_split == "train" else []
-    return loader
+    return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats,
+                            extra_paths=extra if ds_split == "train" else ())
