@@ -113,7 +113,8 @@ def row_report(row, result: dict, chains: list, *, seed: int, checkpoint: str) -
 
     sub = max(result["subtasks"], 1)
     extra = {"method": row.method, "d_s": row.d_s, "d_r": row.d_r if np.isfinite(row.d_r) else "off",
-             "subgoal_timeout": row.timeout, "subtasks_run": result["subtasks"],
+             "subgoal_timeout": row.timeout, "reach_query": row.reach_query, "d_s_relative": row.d_s_relative,
+             "subtasks_run": result["subtasks"],
              "chain_successes": [int(x) for x in result["num_successes"]]}
     if row.planner is not None:
         hist = result["subgoal_steps"]
@@ -133,6 +134,10 @@ def markdown(report: dict) -> str:
     rows = report["methods"]
     lines = [f"# Evaluation on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
              f"{report['config']['chain_seed']}\n", stats.format_metrics_table(rows), ""]
+    c = report["config"]["control"]
+    if c.get("reach_query", "cur") != "cur" or c.get("d_s_relative"):
+        lines += [f"Reach test (beyond the paper): reach query `{c.get('reach_query', 'cur')}`"
+                  + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else "") + "\n"]
     ref = report.get("reference")
     if ref and len(rows) > 1:
         lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",

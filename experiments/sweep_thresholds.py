@@ -8,7 +8,8 @@ Every (chain, D_S, D_R) triple is one episode of a single batch through one comp
 (D_S and D_R are per-episode arrays of the controller's loop state), so a sweep costs one compile
 and the grid's episodes share their chains and reset states. `sweep.method` names the planner:
 clover_oracle (oracle sub-goals, the default) or clover (the diffusion planner); D_R = inf is
-"no replanning". Writes `<out>/sweep.json` (every grid point's report: SR_i, average length with
+"no replanning". The reach test (control.reach_query, control.d_s_relative) is the same for the
+whole grid. Writes `<out>/sweep.json` (every grid point's report: SR_i, average length with
 95% bootstrap interval, per-task success, failure modes, controller figures), `<out>/sweep.md`
 and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% intervals).
 """
@@ -21,6 +22,7 @@ import time
 
 import numpy as np
 
+from clover_jax.control.closed_loop import reach_query_flag
 from clover_jax.control.methods import MethodRow, check_threshold
 
 
@@ -37,7 +39,9 @@ def sweep_rows(cfg) -> list[MethodRow]:
     for name, vals in (("sweep.d_s", d_s), ("sweep.d_r", d_r)):
         for v in vals:
             check_threshold(f"{name} values", v)
-    return [MethodRow(f"d_s={s:g},d_r={r:g}", method, planner, s, r, 0) for r in d_r for s in d_s]
+    reach = dict(reach_query=str(cfg.control.reach_query), d_s_relative=bool(cfg.control.d_s_relative))
+    reach_query_flag(reach["reach_query"])
+    return [MethodRow(f"d_s={s:g},d_r={r:g}", method, planner, s, r, 0, **reach) for r in d_r for s in d_s]
 
 
 def run_sweep(cfg, progress: bool = True) -> dict:
@@ -73,8 +77,11 @@ def run_sweep(cfg, progress: bool = True) -> dict:
 def markdown(report: dict) -> str:
     from clover_jax.evaluation import stats
 
+    c = report["config"]["control"]
+    reach = (f"reach query {c.get('reach_query', 'cur')}"
+             + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else ""))
     return (f"# Threshold sweep on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
-            f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}\n\n"
+            f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}, {reach}\n\n"
             + stats.format_metrics_table(report["points"]))
 
 

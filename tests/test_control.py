@@ -128,6 +128,64 @@ def test_subgoal_timeout_advances(idm):
     np.testing.assert_array_equal(np.stack([h.index for h in hist])[:, 0], [0, 1, 1, 2])
 
 
+class CopyPlanner:
+    """Every sub-goal is the current frame (the goal-query reach distance is then 0)."""
+
+    params = None
+
+    def plan(self, params, task_ids, states, rng):
+        rep = lambda x: jnp.repeat(x[:, None], K, axis=1)
+        return {"rgb": rep(states.obs["rgb"]), "depth": rep(states.obs["depth"])}
+
+
+def _embeddings(ctrl, rgb, depth):
+    from clover_jax.data.loaders import normalize_policy_frames
+
+    r, d = normalize_policy_frames(jnp.asarray(rgb), jnp.asarray(depth), ctrl.norm)
+    return ctrl.policy.embed_both(ctrl.params["policy"], r, d)
+
+
+def test_reach_query_selects_which_embedding_of_the_current_frame_is_compared(idm):
+    policy, params = idm
+    ctrl = FeedbackController(policy, params, NORM, CopyPlanner(), K)
+    st = fake_states(1, 2)
+    from clover_jax.models.policy import cosine_distance
+
+    e_cur, e_goal = _embeddings(ctrl, st.obs["rgb"], st.obs["depth"])
+    paper = np.asarray(cosine_distance(e_cur, e_goal))
+    assert np.all(paper > 1e-6)  # the two queries differ on the same frame (slightly, at random init)
+    d_s = float(paper.min()) / 2
+    ls = ctrl.init(ctrl.params, jnp.zeros((2,), jnp.int32), st, jax.random.PRNGKey(0), d_s=d_s, d_r=10.0,
+                   reach_goal_query=jnp.asarray([False, True]))
+    _, ls = jax.jit(partial(ctrl.act, ctrl.params))(ls, st)
+    np.testing.assert_allclose(ls.distance[0], paper[0], atol=3e-7)  # the paper's pair (1 - cos near 1: float32)
+    assert abs(float(ls.distance[1])) < d_s / 4  # goal query on both sides: the same embedding
+    np.testing.assert_array_equal(ls.index, [0, 1])
+
+
+def test_relative_d_s_scales_with_each_subgoals_own_step(idm):
+    policy, params = idm
+    from clover_jax.models.policy import cosine_distance
+
+    ctrl = _controller(idm)
+    st = fake_states(1)
+    act = jax.jit(partial(ctrl.act, ctrl.params))
+    ls0 = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3), d_s=-1.0, d_r=10.0)
+    _, ls = act(ls0, st)
+    # step_dist: D(g(O_k-1), g(O_k)) of the plan, O_-1 the frame it was planned from
+    _, e_now = _embeddings(ctrl, st.obs["rgb"], st.obs["depth"])
+    chain = jnp.concatenate([e_now[:, None], ls.plan_emb], axis=1)
+    np.testing.assert_allclose(ls.step_dist, cosine_distance(chain[:, :-1], chain[:, 1:]), rtol=1e-4, atol=1e-6)
+    ratio = np.asarray(ls.distance / ls.step_dist[:, 0])
+    # the same plans again (same keys): relative D_S just above / below the ratio advances / stays
+    factor = jnp.asarray([1.01, 0.99, 1.01])
+    ls1 = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3), d_s=ratio * factor,
+                    d_r=10.0, d_s_relative=jnp.asarray([True, True, False]))
+    _, ls1 = act(ls1, st)
+    want_abs = float(ls.distance[2]) < float(ratio[2] * 1.01)
+    np.testing.assert_array_equal(ls1.index, [1, 0, int(want_abs)])
+
+
 def test_bad_inputs_are_clear_errors(idm):
     policy, params = idm
     with pytest.raises(ValueError, match="num_subgoals"):
@@ -145,6 +203,8 @@ def test_bad_inputs_are_clear_errors(idm):
     bc = build_policy(cfg)
     with pytest.raises(ValueError, match="IDM"):
         FeedbackController(bc, None, NORM, FakePlanner(), K)
+    with pytest.raises(ValueError, match="reach_query must be one of"):
+        FeedbackController(policy, params, NORM, FakePlanner(), K, reach_query="now")
 
 
 # ---------------------------------------------------------------------------------------------- with the env

@@ -121,6 +121,14 @@ def test_methods_are_controller_settings():
     assert by["open_loop_dt3"].planner == "oracle" and by["bc"].planner is None
     s = methods_lib.row_settings(rows[1:3], 2)
     np.testing.assert_array_equal(s["timeout"], [3, 3, 5, 5])
+    # the reach-test switches reach every row that uses D_S, not open loop
+    c.reach_query, c.d_s_relative = "goal", True
+    by = {r.label: r for r in methods_lib.expand_methods(["clover_oracle", "open_loop", "timeout"], c)}
+    assert (by["clover_oracle"].reach_query, by["clover_oracle"].d_s_relative) == ("goal", True)
+    assert (by["timeout"].reach_query, by["open_loop_dt5"].reach_query) == ("goal", "cur")
+    s = methods_lib.row_settings(list(by.values()), 1)
+    np.testing.assert_array_equal(s["reach_goal_query"], [True, False, False, True])
+    np.testing.assert_array_equal(s["d_s_relative"], [True, False, False, True])
 
 
 def test_bad_method_settings_are_clear_errors():
@@ -130,7 +138,8 @@ def test_bad_method_settings_are_clear_errors():
     with pytest.raises(ValueError, match="twice"):
         methods_lib.parse_methods("bc,bc")
     for key, value, match in (("d_s", float("nan"), "d_s"), ("d_r", -1.0, "d_r"), ("open_loop_dt", (0,), "open_loop_dt"),
-                              ("ablation_planner", "dream", "ablation_planner"), ("timeout", 0, "timeout")):
+                              ("ablation_planner", "dream", "ablation_planner"), ("timeout", 0, "timeout"),
+                              ("reach_query", "pixels", "reach_query")):
         bad = eval_config("cpu").control
         bad[key] = value
         with pytest.raises(ValueError, match=match):

@@ -9,9 +9,9 @@
 Sections:
   top level  scene, chains, chain_seed, budget (steps per subtask, CALVIN 360), batch, methods
              (comma-separated names from clover_jax.control.methods.METHODS), checkpoints
-  control    K, stride (oracle planner), D_S, D_R, the release's sub-goal timeout, open-loop
-             intervals, which planner the ablations (open_loop, no_replan, timeout) use, gripper
-             threshold override, planner cost cap
+  control    K, stride (oracle planner), D_S, D_R, the reach test's switches, the release's
+             sub-goal timeout, open-loop intervals, which planner the ablations (open_loop,
+             no_replan, timeout) use, gripper threshold override, planner cost cap
   planner    diffusion sampler settings (DDIM steps, guidance)
   sweep      the D_S x D_R grid of sweep_thresholds (D_R = inf means "no replanning")
 Override any key from the command line: `--config.control.d_s=0.03`.
@@ -45,6 +45,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.stride = 5
     c.control.d_s = 0.02
     c.control.d_r = 1.0
+    # the reach test (beyond the paper, off by default): "goal" compares the current frame's goal-query
+    # embedding with the sub-goal's (the paper: its cur-query embedding); d_s_relative: D_S is a fraction of
+    # each sub-goal's own step D(g(O_k-1), g(O_k)) (clover_jax.control.closed_loop)
+    c.control.reach_query = "cur"
+    c.control.d_s_relative = False
     c.control.timeout = 10  # the "timeout" method: the official release's sub-goal timeout (steps)
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion

@@ -8,6 +8,12 @@ Every control step, for a batch of B episodes at once:
      a replan is requested for the next step (this step still acts on it, as the release does).
   2. If D(g_cur(O_now), g_goal(O_sub)) < D_S the sub-goal index advances (optionally also after
      `subgoal_timeout` steps on one sub-goal, the release's rule the paper does not mention).
+     Two switches beyond the paper change this reach test (both off by default, per episode):
+     reach_query "goal" compares the current frame's *goal*-query embedding with the sub-goal's
+     (0 when the frame equals the sub-goal; the paper's pair of queries has a floor above 0), and
+     d_s_relative makes D_S a fraction of the sub-goal's own step, D(g(O_k-1), g(O_k)) with the
+     goal query (O_-1: the frame the plan was made from), so a sub-goal that changes little
+     needs a proportionally closer match.
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
 D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
@@ -41,7 +47,10 @@ class LoopState:
     plan_rgb uint8 [B,K,H,W,3], plan_depth float32 [B,K,H,W]: the current sub-goals (metres);
     plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
-    thresholds; timeout int32: advance after this many steps on one sub-goal (0: never); distance float32: D(now, sub-goal) at the last step; plan_consistency float32: max
+    thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
+    reach_goal_query bool, d_s_relative bool: the reach-test switches (module docstring);
+    step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
+    distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
     (plans rejected by D_R), num_transitions; subgoal_steps int32 [B, SUBGOAL_HIST_BINS]: how many
     sub-goals were left after 1, 2, ... steps on them (last bin: that many or more; the paper's
@@ -59,6 +68,9 @@ class LoopState:
     d_s: jax.Array
     d_r: jax.Array
     timeout: jax.Array
+    reach_goal_query: jax.Array
+    d_s_relative: jax.Array
+    step_dist: jax.Array
     distance: jax.Array
     plan_consistency: jax.Array
     num_plans: jax.Array
@@ -88,6 +100,8 @@ class FeedbackController:
     gripper_open_threshold: gripper hysteresis (None: off): a gripper whose last command was
     "close" (the env's robot_obs, the controller's own last action) opens only when the policy's
     P(close) falls below this value, instead of below gripper_close_threshold.
+    reach_query ("cur": the paper's pair, "goal": the goal query on both sides) and d_s_relative:
+    the default reach test of `init` (module docstring).
     """
 
     batched = True
@@ -95,7 +109,8 @@ class FeedbackController:
     def __init__(self, policy: Policy, params: Any, depth_norm: dict, planner: Any, num_subgoals: int, *,
                  d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
-                 gripper_open_threshold: float | None = None):
+                 gripper_open_threshold: float | None = None, reach_query: str = "cur",
+                 d_s_relative: bool = False):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -119,6 +134,8 @@ class FeedbackController:
                              f"{gripper_close_threshold}] (None: no hysteresis), got {gripper_open_threshold}")
         self.gripper_open_threshold = None if gripper_open_threshold is None else float(gripper_open_threshold)
         self.max_plans_per_step = int(max_plans_per_step)
+        self.reach_goal_query = reach_query_flag(reach_query)
+        self.d_s_relative = bool(d_s_relative)
 
     # ------------------------------------------------------------------ pieces
     def embed(self, policy_params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -137,15 +154,18 @@ class FeedbackController:
         return obs["rgb"], obs["depth"]
 
     # ------------------------------------------------------------------ protocol
-    def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None) -> LoopState:
-        """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout: scalars or
-        [B] arrays (default: the controller's), so one batch can hold several settings. rng: one
-        key (split into B episode keys) or per-episode keys [B, 2]."""
+    def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
+             reach_goal_query=None, d_s_relative=None) -> LoopState:
+        """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
+        reach_goal_query (bool: goal query on both sides) / d_s_relative (bool): scalars or [B]
+        arrays (default: the controller's), so one batch can hold several settings. rng: one key
+        (split into B episode keys) or per-episode keys [B, 2]."""
         rgb, _ = self._check_obs(states)
         b, s = rgb.shape[0], self.policy.image_size
         e = jax.eval_shape(lambda: self.embed(params["policy"], rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
         full = lambda v, default: jnp.broadcast_to(jnp.asarray(default if v is None else v, jnp.float32), (b,))
         zi = jnp.zeros((b,), jnp.int32)
+        flag = lambda v, default: jnp.broadcast_to(jnp.asarray(default if v is None else v, bool), (b,))
         return LoopState(
             task_id=jnp.broadcast_to(jnp.asarray(task_ids, jnp.int32), (b,)),
             plan_rgb=jnp.zeros((b, self.K, s, s, 3), jnp.uint8),
@@ -154,18 +174,22 @@ class FeedbackController:
             index=zi, steps_on_subgoal=zi, replan=jnp.ones((b,), bool),
             d_s=full(d_s, self.d_s), d_r=full(d_r, self.d_r),
             timeout=jnp.broadcast_to(jnp.asarray(self.subgoal_timeout if timeout is None else timeout, jnp.int32), (b,)),
+            reach_goal_query=flag(reach_goal_query, self.reach_goal_query),
+            d_s_relative=flag(d_s_relative, self.d_s_relative),
+            step_dist=jnp.zeros((b, self.K), jnp.float32),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
             num_plans=zi, num_unreachable=zi, num_transitions=zi,
             subgoal_steps=jnp.zeros((b, SUBGOAL_HIST_BINS), jnp.int32),
             rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b))
 
-    def _replan(self, params, ls: LoopState, states, need: jax.Array) -> LoopState:
+    def _replan(self, params, ls: LoopState, states, e_now_goal: jax.Array, need: jax.Array) -> LoopState:
         """New plans for the rows in `need`. With max_plans_per_step = M < B, only the first M
         rows that need one are planned (the planner runs on a sub-batch of M); the others keep
         their flags and are planned at a later step, acting on their current plan meanwhile. That
         caps the planner's cost per step (the lever for an expensive planner) at the price of
         batch-independence: when a row is planned then depends on its batch-mates. A row waiting
-        for its first plan of the subtask holds still (no motion, gripper as last commanded)."""
+        for its first plan of the subtask holds still (no motion, gripper as last commanded).
+        e_now_goal [B,E]: the current frames' goal-query embeddings (the plans' O_-1)."""
         keys = jax.vmap(jax.random.split)(ls.rng)  # [B, 2, 2]
         b = need.shape[0]
         m = self.max_plans_per_step
@@ -185,15 +209,14 @@ class FeedbackController:
             raise ValueError(f"the planner returned {k} sub-goals, the controller was built for {self.K}")
         emb = self.embed(params["policy"], plan["rgb"].reshape((n * k,) + plan["rgb"].shape[2:]),
                          plan["depth"].reshape((n * k,) + plan["depth"].shape[2:]), "goal").reshape(n, k, -1)
-        if k > 1:
-            consistency = jnp.max(cosine_distance(emb[:, :-1], emb[:, 1:]), axis=-1)
-        else:
-            consistency = jnp.zeros((n,), jnp.float32)
+        # D(g(O_k-1), g(O_k)) for k = 0..K-1, O_-1 the frame planned from; D_R reads k >= 1
+        steps = cosine_distance(jnp.concatenate([e_now_goal[rows][:, None], emb[:, :-1]], axis=1), emb)
+        consistency = jnp.max(steps[:, 1:], axis=-1) if k > 1 else jnp.zeros((n,), jnp.float32)
         put = lambda full, part: full.at[rows].set(part)
         consistency = put(ls.plan_consistency, consistency)
         unreachable = consistency > ls.d_r
         new = ls.replace(plan_rgb=put(ls.plan_rgb, plan["rgb"]), plan_depth=put(ls.plan_depth, plan["depth"]),
-                         plan_emb=put(ls.plan_emb, emb),
+                         plan_emb=put(ls.plan_emb, emb), step_dist=put(ls.step_dist, steps),
                          index=jnp.zeros_like(ls.index), steps_on_subgoal=jnp.zeros_like(ls.index),
                          replan=unreachable, plan_consistency=consistency, num_plans=ls.num_plans + 1,
                          num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32), rng=keys[:, 0])
@@ -201,19 +224,22 @@ class FeedbackController:
 
     def act(self, params, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
         rgb, depth = self._check_obs(states)
+        r, dn = normalize_policy_frames(rgb, depth, self.norm)
+        e_cur, e_now_goal = self.policy.embed_both(params["policy"], r, dn)
         need = ls.replan | (ls.index >= self.K)
         if active is not None:
             need &= jnp.asarray(active)
-        ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(params, l, states, need), lambda l: l, ls)
+        ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(params, l, states, e_now_goal, need),
+                          lambda l: l, ls)
 
         b = rgb.shape[0]
         rows = jnp.arange(b)
-        e_cur = self.embed(params["policy"], rgb, depth, "cur")
         idx = jnp.minimum(ls.index, self.K - 1)
-        d = cosine_distance(e_cur, ls.plan_emb[rows, idx])
+        d = cosine_distance(jnp.where(ls.reach_goal_query[:, None], e_now_goal, e_cur), ls.plan_emb[rows, idx])
+        threshold = jnp.where(ls.d_s_relative, ls.d_s * ls.step_dist[rows, idx], ls.d_s)
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
         has_plan = ls.num_plans > 0
-        advance = has_plan & ((d < ls.d_s) | ((ls.timeout > 0) & (ls.steps_on_subgoal + 1 >= ls.timeout)))
+        advance = has_plan & ((d < threshold) | ((ls.timeout > 0) & (ls.steps_on_subgoal + 1 >= ls.timeout)))
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
         # the plan's goal embeddings are already at hand: act from them (equal to the full forward
@@ -235,6 +261,16 @@ class FeedbackController:
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32),
                         subgoal_steps=ls.subgoal_steps.at[rows, spent].add(advance.astype(jnp.int32)))
         return action, ls
+
+
+REACH_QUERIES = ("cur", "goal")
+
+
+def reach_query_flag(reach_query: str) -> bool:
+    """"cur" (the paper's reach test) -> False, "goal" (goal query on both sides) -> True."""
+    if reach_query not in REACH_QUERIES:
+        raise ValueError(f"reach_query must be one of {REACH_QUERIES}, got {reach_query!r}")
+    return reach_query == "goal"
 
 
 def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, **kwargs) -> FeedbackController:

@@ -12,7 +12,9 @@
 Every method but `bc` is a FeedbackController whose D_S / D_R / timeout are per-episode arrays
 of its loop state, so all rows that share a planner run as one batch of (chain, method) pairs
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
-The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`.
+The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
+switches control.reach_query / control.d_s_relative (clover_jax.control.closed_loop; off by
+default, beyond the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ import dataclasses
 import math
 
 import numpy as np
+
+from clover_jax.control.closed_loop import reach_query_flag
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -36,6 +40,8 @@ class MethodRow:
     d_s: float = 0.0
     d_r: float = math.inf
     timeout: int = 0
+    reach_query: str = "cur"
+    d_s_relative: bool = False
 
 
 def check_threshold(name: str, v) -> float:
@@ -72,18 +78,20 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
     dts = [int(x) for x in np.atleast_1d(control.open_loop_dt)]
     if not dts or min(dts) < 1:
         raise ValueError(f"control.open_loop_dt must hold intervals >= 1, got {tuple(control.open_loop_dt)}")
+    reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative))
+    reach_query_flag(reach["reach_query"])
     rows = []
     for m in parse_methods(",".join(names)):
         if m == "clover":
-            rows.append(MethodRow(m, m, "diffusion", d_s, d_r, 0))
+            rows.append(MethodRow(m, m, "diffusion", d_s, d_r, 0, **reach))
         elif m == "clover_oracle":
-            rows.append(MethodRow(m, m, "oracle", d_s, d_r, 0))
+            rows.append(MethodRow(m, m, "oracle", d_s, d_r, 0, **reach))
         elif m == "open_loop":
             rows += [MethodRow(f"open_loop_dt{dt}", m, ablation, 0.0, math.inf, dt) for dt in dts]
         elif m == "no_replan":
-            rows.append(MethodRow(m, m, ablation, d_s, math.inf, 0))
+            rows.append(MethodRow(m, m, ablation, d_s, math.inf, 0, **reach))
         elif m == "timeout":
-            rows.append(MethodRow(m, m, ablation, d_s, d_r, timeout))
+            rows.append(MethodRow(m, m, ablation, d_s, d_r, timeout, **reach))
         else:
             rows.append(MethodRow(m, m, None))
     return rows
@@ -91,7 +99,10 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
 
 def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray]:
     """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
-    episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N]}."""
+    episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N],
+    "reach_goal_query", "d_s_relative": bool [R*N]} (FeedbackController.init's arguments)."""
     rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
     return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
-            "timeout": rep([r.timeout for r in rows], np.int32)}
+            "timeout": rep([r.timeout for r in rows], np.int32),
+            "reach_goal_query": rep([reach_query_flag(r.reach_query) for r in rows], bool),
+            "d_s_relative": rep([r.d_s_relative for r in rows], bool)}

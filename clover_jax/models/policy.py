@@ -167,6 +167,7 @@ class FeedbackPolicy(BackboneFields):
       regressed onto the recorded gripper opening (training-only auxiliary target: it makes the
       embeddings carry the finger state, which the action heads never read directly)
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
+    embed_both(rgb, depth) -> (cur [B,E], goal [B,E]) from one backbone pass
     """
 
     head_hidden: tuple
@@ -188,6 +189,12 @@ class FeedbackPolicy(BackboneFields):
             raise ValueError(f"which must be one of {QUERIES}, got {which!r}")
         self._check(rgb, depth)
         return self.encoder(rgb, depth, which)
+
+    def embed_both(self, rgb, depth):
+        """(cur-query, goal-query) embeddings [B,E] each, from one backbone pass."""
+        self._check(rgb, depth)
+        tokens = self.encoder.tokens(rgb, depth)
+        return self.encoder.aggregate(tokens, "cur"), self.encoder.aggregate(tokens, "goal")
 
     def __call__(self, rgb_cur, depth_cur, rgb_goal, depth_goal):
         self._check(rgb_cur, depth_cur, "_cur")
@@ -278,6 +285,12 @@ class Policy:
         Jit it with `which` static: jax.jit(policy.embed, static_argnums=3).
         """
         return self.module.apply(params, rgb, depth, which, method="embed")
+
+    def embed_both(self, params, rgb: jax.Array, depth: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The IDM's "cur" and "goal" embeddings [B,E] of the same frames, one backbone pass."""
+        if self.kind != "idm":
+            raise ValueError(f"embed_both needs the IDM (two queries), this policy is {self.kind!r}")
+        return self.module.apply(params, rgb, depth, method="embed_both")
 
     def predict_action(self, params, batch: dict, gripper_close_threshold: float = 0.4) -> jax.Array:
         """7-D action [B,7]: 6-D relative action, then gripper +1 (open) / -1 (close).
