@@ -43,6 +43,7 @@ def _time(fn, *args, repeats: int = 3) -> tuple[float, float]:
 def measure(batch: int, steps: int, a) -> dict:
     from clover_jax.control.closed_loop import controller_from_checkpoint
     from clover_jax.control.oracle_planner import OraclePlanner
+    from clover_jax.data.loaders import normalize_policy_frames
     from clover_jax.envs import tasks
     from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
     from clover_jax.envs.rollout import rollout_subtask
@@ -73,10 +74,9 @@ def measure(batch: int, steps: int, a) -> dict:
     _, out["render_s"] = _time(render, states.data, states.info)
     rgb, depth = states.obs["rgb"], states.obs["depth"]
 
-    def policy(rgb, depth):
+    def policy(rgb, depth):  # the controller's per-step policy work: both queries of the frame, the heads
         p = ctrl.params["policy"]
-        e_cur = ctrl.embed(p, rgb, depth, "cur")
-        e_goal = ctrl.embed(p, rgb, depth, "goal")
+        e_cur, e_goal = ctrl.policy.embed_both(p, *normalize_policy_frames(rgb, depth, ctrl.norm))
         return ctrl.policy.predict_action_from_embeddings(p, e_cur, e_goal)
 
     _, out["policy_s"] = _time(jax.jit(policy), rgb, depth)
