@@ -114,6 +114,7 @@ def row_report(row, result: dict, chains: list, *, seed: int, checkpoint: str) -
     sub = max(result["subtasks"], 1)
     extra = {"method": row.method, "d_s": row.d_s, "d_r": row.d_r if np.isfinite(row.d_r) else "off",
              "subgoal_timeout": row.timeout, "reach_query": row.reach_query, "d_s_relative": row.d_s_relative,
+             "min_dwell": row.min_dwell,
              "subtasks_run": result["subtasks"],
              "chain_successes": [int(x) for x in result["num_successes"]]}
     if row.planner is not None:
@@ -135,9 +136,10 @@ def markdown(report: dict) -> str:
     lines = [f"# Evaluation on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
              f"{report['config']['chain_seed']}\n", stats.format_metrics_table(rows), ""]
     c = report["config"]["control"]
-    if c.get("reach_query", "cur") != "cur" or c.get("d_s_relative"):
+    if c.get("reach_query", "cur") != "cur" or c.get("d_s_relative") or c.get("min_dwell", 1) > 1:
         lines += [f"Reach test (beyond the paper): reach query `{c.get('reach_query', 'cur')}`"
-                  + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else "") + "\n"]
+                  + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else "")
+                  + (f", minimum dwell {c['min_dwell']} steps" if c.get("min_dwell", 1) > 1 else "") + "\n"]
     ref = report.get("reference")
     if ref and len(rows) > 1:
         lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",

@@ -39,8 +39,11 @@ def sweep_rows(cfg) -> list[MethodRow]:
     for name, vals in (("sweep.d_s", d_s), ("sweep.d_r", d_r)):
         for v in vals:
             check_threshold(f"{name} values", v)
-    reach = dict(reach_query=str(cfg.control.reach_query), d_s_relative=bool(cfg.control.d_s_relative))
+    reach = dict(reach_query=str(cfg.control.reach_query), d_s_relative=bool(cfg.control.d_s_relative),
+                 min_dwell=int(cfg.control.min_dwell))
     reach_query_flag(reach["reach_query"])
+    if reach["min_dwell"] < 1:
+        raise ValueError(f"control.min_dwell must be >= 1 (1: off), got {cfg.control.min_dwell}")
     return [MethodRow(f"d_s={s:g},d_r={r:g}", method, planner, s, r, 0, **reach) for r in d_r for s in d_s]
 
 
@@ -79,7 +82,8 @@ def markdown(report: dict) -> str:
 
     c = report["config"]["control"]
     reach = (f"reach query {c.get('reach_query', 'cur')}"
-             + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else ""))
+             + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else "")
+             + (f", minimum dwell {c['min_dwell']} steps" if c.get("min_dwell", 1) > 1 else ""))
     return (f"# Threshold sweep on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
             f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}, {reach}\n\n"
             + stats.format_metrics_table(report["points"]))

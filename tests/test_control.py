@@ -186,6 +186,20 @@ def test_relative_d_s_scales_with_each_subgoals_own_step(idm):
     np.testing.assert_array_equal(ls1.index, [1, 0, int(want_abs)])
 
 
+def test_min_dwell_holds_each_subgoal_for_that_many_steps(ctrl):
+    st = fake_states(1)
+    # D < 3 always: row 0 advances every step, row 1 every 3rd, row 2 every 2nd
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3), d_s=3.0, d_r=10.0,
+                   min_dwell=jnp.asarray([1, 3, 2]))
+    idx = []
+    for _ in range(6):
+        _, ls = ctrl.jit_act(ls, st)
+        idx.append(np.asarray(ls.index))
+    np.testing.assert_array_equal(np.stack(idx)[:, 1], [0, 0, 1, 1, 1, 2])
+    np.testing.assert_array_equal(np.stack(idx)[:, 2], [0, 1, 1, 2, 2, 3])
+    np.testing.assert_array_equal(np.stack(idx)[:4, 0], [1, 2, 3, 4])
+
+
 def test_bad_inputs_are_clear_errors(idm):
     policy, params = idm
     with pytest.raises(ValueError, match="num_subgoals"):
@@ -205,6 +219,8 @@ def test_bad_inputs_are_clear_errors(idm):
         FeedbackController(bc, None, NORM, FakePlanner(), K)
     with pytest.raises(ValueError, match="reach_query must be one of"):
         FeedbackController(policy, params, NORM, FakePlanner(), K, reach_query="now")
+    with pytest.raises(ValueError, match="min_dwell must be >= 1"):
+        FeedbackController(policy, params, NORM, FakePlanner(), K, min_dwell=0)
 
 
 # ---------------------------------------------------------------------------------------------- with the env

@@ -129,6 +129,7 @@ def test_methods_are_controller_settings():
     s = methods_lib.row_settings(list(by.values()), 1)
     np.testing.assert_array_equal(s["reach_goal_query"], [True, False, False, True])
     np.testing.assert_array_equal(s["d_s_relative"], [True, False, False, True])
+    np.testing.assert_array_equal(s["min_dwell"], [1, 1, 1, 1])
 
 
 def test_bad_method_settings_are_clear_errors():
@@ -139,7 +140,7 @@ def test_bad_method_settings_are_clear_errors():
         methods_lib.parse_methods("bc,bc")
     for key, value, match in (("d_s", float("nan"), "d_s"), ("d_r", -1.0, "d_r"), ("open_loop_dt", (0,), "open_loop_dt"),
                               ("ablation_planner", "dream", "ablation_planner"), ("timeout", 0, "timeout"),
-                              ("reach_query", "pixels", "reach_query")):
+                              ("reach_query", "pixels", "reach_query"), ("min_dwell", 0, "min_dwell")):
         bad = eval_config("cpu").control
         bad[key] = value
         with pytest.raises(ValueError, match=match):

@@ -13,7 +13,8 @@ Every control step, for a batch of B episodes at once:
      (0 when the frame equals the sub-goal; the paper's pair of queries has a floor above 0), and
      d_s_relative makes D_S a fraction of the sub-goal's own step, D(g(O_k-1), g(O_k)) with the
      goal query (O_-1: the frame the plan was made from), so a sub-goal that changes little
-     needs a proportionally closer match.
+     needs a proportionally closer match. min_dwell m (1: off) lets D_S advance only once m steps
+     were spent on the sub-goal.
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
 D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
@@ -48,7 +49,7 @@ class LoopState:
     plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
     thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
-    reach_goal_query bool, d_s_relative bool: the reach-test switches (module docstring);
+    reach_goal_query bool, d_s_relative bool, min_dwell int32: the reach-test switches (module docstring);
     step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
     distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
@@ -70,6 +71,7 @@ class LoopState:
     timeout: jax.Array
     reach_goal_query: jax.Array
     d_s_relative: jax.Array
+    min_dwell: jax.Array
     step_dist: jax.Array
     distance: jax.Array
     plan_consistency: jax.Array
@@ -110,7 +112,7 @@ class FeedbackController:
                  d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
-                 d_s_relative: bool = False):
+                 d_s_relative: bool = False, min_dwell: int = 1):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -136,6 +138,9 @@ class FeedbackController:
         self.max_plans_per_step = int(max_plans_per_step)
         self.reach_goal_query = reach_query_flag(reach_query)
         self.d_s_relative = bool(d_s_relative)
+        if int(min_dwell) < 1:
+            raise ValueError(f"min_dwell must be >= 1 (1: D_S may fire at the first step), got {min_dwell}")
+        self.min_dwell = int(min_dwell)
 
     # ------------------------------------------------------------------ pieces
     def embed(self, policy_params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -155,9 +160,9 @@ class FeedbackController:
 
     # ------------------------------------------------------------------ protocol
     def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
-             reach_goal_query=None, d_s_relative=None) -> LoopState:
+             reach_goal_query=None, d_s_relative=None, min_dwell=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
-        reach_goal_query (bool: goal query on both sides) / d_s_relative (bool): scalars or [B]
+        reach_goal_query (bool: goal query on both sides) / d_s_relative (bool) / min_dwell: scalars or [B]
         arrays (default: the controller's), so one batch can hold several settings. rng: one key
         (split into B episode keys) or per-episode keys [B, 2]."""
         rgb, _ = self._check_obs(states)
@@ -176,6 +181,7 @@ class FeedbackController:
             timeout=jnp.broadcast_to(jnp.asarray(self.subgoal_timeout if timeout is None else timeout, jnp.int32), (b,)),
             reach_goal_query=flag(reach_goal_query, self.reach_goal_query),
             d_s_relative=flag(d_s_relative, self.d_s_relative),
+            min_dwell=jnp.broadcast_to(jnp.asarray(self.min_dwell if min_dwell is None else min_dwell, jnp.int32), (b,)),
             step_dist=jnp.zeros((b, self.K), jnp.float32),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
             num_plans=zi, num_unreachable=zi, num_transitions=zi,
@@ -239,7 +245,9 @@ class FeedbackController:
         threshold = jnp.where(ls.d_s_relative, ls.d_s * ls.step_dist[rows, idx], ls.d_s)
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
         has_plan = ls.num_plans > 0
-        advance = has_plan & ((d < threshold) | ((ls.timeout > 0) & (ls.steps_on_subgoal + 1 >= ls.timeout)))
+        spent_now = ls.steps_on_subgoal + 1
+        reached = (d < threshold) & (spent_now >= ls.min_dwell)
+        advance = has_plan & (reached | ((ls.timeout > 0) & (spent_now >= ls.timeout)))
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
         # the plan's goal embeddings are already at hand: act from them (equal to the full forward

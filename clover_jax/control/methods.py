@@ -13,7 +13,7 @@ Every method but `bc` is a FeedbackController whose D_S / D_R / timeout are per-
 of its loop state, so all rows that share a planner run as one batch of (chain, method) pairs
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
-switches control.reach_query / control.d_s_relative (clover_jax.control.closed_loop; off by
+switches control.reach_query / control.d_s_relative / control.min_dwell (clover_jax.control.closed_loop; off by
 default, beyond the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
@@ -42,6 +42,7 @@ class MethodRow:
     timeout: int = 0
     reach_query: str = "cur"
     d_s_relative: bool = False
+    min_dwell: int = 1
 
 
 def check_threshold(name: str, v) -> float:
@@ -78,8 +79,11 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
     dts = [int(x) for x in np.atleast_1d(control.open_loop_dt)]
     if not dts or min(dts) < 1:
         raise ValueError(f"control.open_loop_dt must hold intervals >= 1, got {tuple(control.open_loop_dt)}")
-    reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative))
+    reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
+                 min_dwell=int(control.min_dwell))
     reach_query_flag(reach["reach_query"])
+    if reach["min_dwell"] < 1:
+        raise ValueError(f"control.min_dwell must be >= 1 (1: off), got {control.min_dwell}")
     rows = []
     for m in parse_methods(",".join(names)):
         if m == "clover":
@@ -100,9 +104,11 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
 def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray]:
     """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
     episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N],
-    "reach_goal_query", "d_s_relative": bool [R*N]} (FeedbackController.init's arguments)."""
+    "reach_goal_query", "d_s_relative": bool [R*N], "min_dwell": int32 [R*N]} (FeedbackController.init's
+    arguments)."""
     rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
     return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
             "timeout": rep([r.timeout for r in rows], np.int32),
             "reach_goal_query": rep([reach_query_flag(r.reach_query) for r in rows], bool),
-            "d_s_relative": rep([r.d_s_relative for r in rows], bool)}
+            "d_s_relative": rep([r.d_s_relative for r in rows], bool),
+            "min_dwell": rep([r.min_dwell for r in rows], np.int32)}
