@@ -135,11 +135,9 @@ def markdown(report: dict) -> str:
     rows = report["methods"]
     lines = [f"# Evaluation on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
              f"{report['config']['chain_seed']}\n", stats.format_metrics_table(rows), ""]
-    c = report["config"]["control"]
-    if c.get("reach_query", "cur") != "cur" or c.get("d_s_relative") or c.get("min_dwell", 1) > 1:
-        lines += [f"Reach test (beyond the paper): reach query `{c.get('reach_query', 'cur')}`"
-                  + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else "")
-                  + (f", minimum dwell {c['min_dwell']} steps" if c.get("min_dwell", 1) > 1 else "") + "\n"]
+    reach = methods_lib.describe_reach(report["config"]["control"])
+    if reach:
+        lines += [reach + "\n"]
     ref = report.get("reference")
     if ref and len(rows) > 1:
         lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",

@@ -8,8 +8,8 @@ Every (chain, D_S, D_R) triple is one episode of a single batch through one comp
 (D_S and D_R are per-episode arrays of the controller's loop state), so a sweep costs one compile
 and the grid's episodes share their chains and reset states. `sweep.method` names the planner:
 clover_oracle (oracle sub-goals, the default) or clover (the diffusion planner); D_R = inf is
-"no replanning". The reach test (control.reach_query, control.d_s_relative) is the same for the
-whole grid. Writes `<out>/sweep.json` (every grid point's report: SR_i, average length with
+"no replanning". The reach test (control.reach_query, control.d_s_relative, control.min_dwell)
+is the same for the whole grid. Writes `<out>/sweep.json` (every grid point's report: SR_i, average length with
 95% bootstrap interval, per-task success, failure modes, controller figures), `<out>/sweep.md`
 and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% intervals).
 """
@@ -22,8 +22,7 @@ import time
 
 import numpy as np
 
-from clover_jax.control.closed_loop import reach_query_flag
-from clover_jax.control.methods import MethodRow, check_threshold
+from clover_jax.control.methods import MethodRow, check_threshold, describe_reach, reach_settings
 
 
 def sweep_rows(cfg) -> list[MethodRow]:
@@ -39,11 +38,7 @@ def sweep_rows(cfg) -> list[MethodRow]:
     for name, vals in (("sweep.d_s", d_s), ("sweep.d_r", d_r)):
         for v in vals:
             check_threshold(f"{name} values", v)
-    reach = dict(reach_query=str(cfg.control.reach_query), d_s_relative=bool(cfg.control.d_s_relative),
-                 min_dwell=int(cfg.control.min_dwell))
-    reach_query_flag(reach["reach_query"])
-    if reach["min_dwell"] < 1:
-        raise ValueError(f"control.min_dwell must be >= 1 (1: off), got {cfg.control.min_dwell}")
+    reach = reach_settings(cfg.control)
     return [MethodRow(f"d_s={s:g},d_r={r:g}", method, planner, s, r, 0, **reach) for r in d_r for s in d_s]
 
 
@@ -80,12 +75,10 @@ def run_sweep(cfg, progress: bool = True) -> dict:
 def markdown(report: dict) -> str:
     from clover_jax.evaluation import stats
 
-    c = report["config"]["control"]
-    reach = (f"reach query {c.get('reach_query', 'cur')}"
-             + (", D_S relative to each sub-goal's step" if c.get("d_s_relative") else "")
-             + (f", minimum dwell {c['min_dwell']} steps" if c.get("min_dwell", 1) > 1 else ""))
+    reach = describe_reach(report["config"]["control"])
     return (f"# Threshold sweep on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
-            f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}, {reach}\n\n"
+            f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}\n\n"
+            + (reach + "\n\n" if reach else "")
             + stats.format_metrics_table(report["points"]))
 
 

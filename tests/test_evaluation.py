@@ -130,6 +130,10 @@ def test_methods_are_controller_settings():
     np.testing.assert_array_equal(s["reach_goal_query"], [True, False, False, True])
     np.testing.assert_array_equal(s["d_s_relative"], [True, False, False, True])
     np.testing.assert_array_equal(s["min_dwell"], [1, 1, 1, 1])
+    assert methods_lib.describe_reach(eval_config("cpu").control.to_dict()) == ""  # the paper's test
+    c.min_dwell = 3
+    assert methods_lib.describe_reach(c.to_dict()) == ("Reach test (beyond the paper): reach query `goal`, D_S relative "
+                                                       "to each sub-goal's step, minimum dwell 3 steps")
 
 
 def test_bad_method_settings_are_clear_errors():

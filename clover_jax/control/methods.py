@@ -13,8 +13,8 @@ Every method but `bc` is a FeedbackController whose D_S / D_R / timeout are per-
 of its loop state, so all rows that share a planner run as one batch of (chain, method) pairs
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
-switches control.reach_query / control.d_s_relative / control.min_dwell (clover_jax.control.closed_loop; off by
-default, beyond the paper) apply to every row that uses D_S.
+switches control.reach_query / control.d_s_relative / control.min_dwell (`reach_settings`;
+clover_jax.control.closed_loop; off by default, beyond the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
 
@@ -65,6 +65,29 @@ def parse_methods(text: str) -> list[str]:
     return names
 
 
+def reach_settings(control) -> dict:
+    """The reach-test switches of the `control` config section as MethodRow fields
+    (reach_query, d_s_relative, min_dwell); bad values are a ValueError."""
+    reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
+                 min_dwell=int(control.min_dwell))
+    reach_query_flag(reach["reach_query"])
+    if reach["min_dwell"] < 1:
+        raise ValueError(f"control.min_dwell must be >= 1 (1: off), got {control.min_dwell}")
+    return reach
+
+
+def describe_reach(control: dict) -> str:
+    """One line naming a non-default reach test of a report's `control` config ("" for the paper's)."""
+    parts = []
+    if control.get("reach_query", "cur") != "cur":
+        parts.append(f"reach query `{control['reach_query']}`")
+    if control.get("d_s_relative"):
+        parts.append("D_S relative to each sub-goal's step")
+    if control.get("min_dwell", 1) > 1:
+        parts.append(f"minimum dwell {control['min_dwell']} steps")
+    return "Reach test (beyond the paper): " + ", ".join(parts) if parts else ""
+
+
 def expand_methods(names: list[str], control) -> list[MethodRow]:
     """The rows for method `names` under the `control` config section (see
     clover_jax.configs.evaluation); bad thresholds / intervals are a ValueError."""
@@ -79,11 +102,7 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
     dts = [int(x) for x in np.atleast_1d(control.open_loop_dt)]
     if not dts or min(dts) < 1:
         raise ValueError(f"control.open_loop_dt must hold intervals >= 1, got {tuple(control.open_loop_dt)}")
-    reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
-                 min_dwell=int(control.min_dwell))
-    reach_query_flag(reach["reach_query"])
-    if reach["min_dwell"] < 1:
-        raise ValueError(f"control.min_dwell must be >= 1 (1: off), got {control.min_dwell}")
+    reach = reach_settings(control)
     rows = []
     for m in parse_methods(",".join(names)):
         if m == "clover":
