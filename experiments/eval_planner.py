@@ -9,7 +9,11 @@ normalised with each planner checkpoint's own depth range. Methods: every planne
 (`flow` = --ckpt, `no_flow` = --ckpt_noflow: the paper's Table 4 ablation) and `copy_frame`
 (every sub-goal = the conditioning frame; most of the scene is static, so it scores high).
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
-true frame k: whether a plan carries the motion the policy needs. LPIPS / FID / FVD need
+true frame k: whether a plan carries the motion the policy needs. Change metrics: the mean RGB change
+against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
+and the IoU of their changed-pixel masks (change_iou; copy-frame scores 0 wherever the truth moves).
+Action agreement: the IDM's action from the conditioning frame towards sub-goal 1 of the plan
+against its action towards the true frame 1 (mean cosine of the 6-D actions, gripper agreement). LPIPS / FID / FVD need
 pretrained networks that cannot be had offline and are left out.
 """
 from __future__ import annotations
@@ -43,15 +47,48 @@ def goal_distance(policy, params, norm, pred_rgb, pred_depth, true_rgb, true_dep
     return np.concatenate(out).reshape(n, k).mean(axis=0)
 
 
-def score(pred_rgb, pred_depth, true_rgb, true_depth, policy=None) -> dict:
-    """All metrics per sub-goal for one method (lists of K floats)."""
-    from clover_jax.evaluation.video_metrics import depth_rmse, rgb_metrics
+def action_agreement(policy, params, norm, cond_rgb, cond_depth, goal_rgb, goal_depth, true_rgb, true_depth,
+                     batch: int = 256) -> dict:
+    """Does the first sub-goal steer the IDM as the true one does? For each clip, the IDM's action
+    from (conditioning frame, goal_1) against its action from (conditioning frame, true frame 1):
+    mean cosine of the 6-D relative actions and the fraction of equal gripper commands."""
+    n = cond_rgb.shape[0]
+    act = jax.jit(lambda cr, cd, gr, gd: _idm_action(policy, params, norm, cr, cd, gr, gd))
+    cos, grip = [], []
+    for lo in range(0, n, batch):
+        sl = slice(lo, lo + batch)
+        a = np.asarray(act(cond_rgb[sl], cond_depth[sl], goal_rgb[sl], goal_depth[sl]))
+        b = np.asarray(act(cond_rgb[sl], cond_depth[sl], true_rgb[sl], true_depth[sl]))
+        num = (a[:, :6] * b[:, :6]).sum(-1)
+        cos.append(num / np.maximum(np.linalg.norm(a[:, :6], axis=-1) * np.linalg.norm(b[:, :6], axis=-1), 1e-8))
+        grip.append(a[:, 6] == b[:, 6])
+    return {"action_cosine_k1": float(np.concatenate(cos).mean()), "gripper_agree_k1": float(np.concatenate(grip).mean())}
+
+
+def _idm_action(policy, params, norm, cur_rgb, cur_depth, goal_rgb, goal_depth):
+    from clover_jax.data.loaders import normalize_policy_frames
+
+    rc, dc = normalize_policy_frames(cur_rgb, cur_depth, norm)
+    rg, dg = normalize_policy_frames(goal_rgb, goal_depth, norm)
+    return policy.predict_action(params, {"rgb_cur": rc, "depth_cur": dc, "rgb_goal": rg, "depth_goal": dg})
+
+
+def score(pred_rgb, pred_depth, true_rgb, true_depth, policy=None, cond_rgb=None, cond_depth=None) -> dict:
+    """All metrics per sub-goal for one method (lists of K floats); with the conditioning frame
+    cond_rgb [N, H, W, 3] also the change metrics (motion_pred, motion_true, change_iou)."""
+    from clover_jax.evaluation.video_metrics import change_metrics, depth_rmse, rgb_metrics
 
     m = rgb_metrics(pred_rgb, true_rgb)
     out = {"ssim": m["ssim"], "psnr": m["psnr"], "depth_rmse_m": depth_rmse(pred_depth, true_depth)}
+    if cond_rgb is not None:
+        out.update(change_metrics(pred_rgb, true_rgb, cond_rgb))
     if policy is not None:
         out["goal_embedding_distance"] = goal_distance(*policy, pred_rgb, pred_depth, true_rgb, true_depth)
-    return {k: [round(float(x), 5) for x in v] for k, v in out.items()}
+    res = {k: [round(float(x), 5) for x in v] for k, v in out.items()}
+    if policy is not None and cond_rgb is not None and cond_depth is not None:
+        res.update({k: round(v, 5) for k, v in action_agreement(*policy, cond_rgb, cond_depth, pred_rgb[:, 0],
+                                                                pred_depth[:, 0], true_rgb[:, 0], true_depth[:, 0]).items()})
+    return res
 
 
 def main(argv=None):
@@ -109,7 +146,7 @@ def main(argv=None):
             truth = (t_rgb, t_d)
             k = planner.num_frames
             report["methods"]["copy_frame"] = score(np.repeat(c_rgb[:, None], k, 1), np.repeat(c_d[:, None], k, 1),
-                                                    t_rgb, t_d, policy)
+                                                    t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
         guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
         gen = []
@@ -121,7 +158,7 @@ def main(argv=None):
                                                  jnp.asarray(clips["lang_tokens"][sl]), jnp.asarray(clips["lang_mask"][sl]),
                                                  num_steps=steps, guidance=guidance, loop="python")))
         g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
-        report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy)
+        report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
                                     "guidance": guidance, "flow_weight": meta["config"]["flow"]["weight"],
                                     "sampling_s": round(time.time() - t0, 1)}
@@ -140,7 +177,8 @@ def main(argv=None):
     for name in loaded:
         m = report["methods"][name]
         better = {}
-        for key, sign in (("ssim", 1), ("psnr", 1), ("depth_rmse_m", -1), ("goal_embedding_distance", -1)):
+        for key, sign in (("ssim", 1), ("psnr", 1), ("depth_rmse_m", -1), ("goal_embedding_distance", -1),
+                          ("change_iou", 1)):
             if key in m:
                 better[key] = bool(all(sign * (x - y) > 0 for x, y in zip(m[key][1:], base[key][1:])))
         report["planners"][name]["beats_copy_frame_at_k_ge_2"] = better

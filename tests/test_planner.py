@@ -177,3 +177,30 @@ def test_tiny_planner_overfits_one_clip(tiny):
     last = float(m["diffusion_loss"])
     assert np.isfinite(float(m["flow_loss"])) and float(m["flow_loss"]) > 0
     assert last < first / 10, (first, last)
+
+
+def test_motion_weight_scales_the_error_on_changed_pixels_only(tiny):
+    """motion_weight a: loss = mean((1 + a * changed) * err^2) * snr weight; with no changed pixel
+    it equals the unweighted loss, and with every pixel changed it is (1 + a) times it."""
+    config, planner, params = tiny
+    batch = {k: jnp.asarray(v) for k, v in _batch(config, b=2, seed=5).items()}
+    still = dict(batch, frames_rgbd=jnp.repeat(batch["cond_rgbd"][:, None], config.model.num_frames, 1))
+    f = still["frames_rgbd"]
+    moved = dict(batch, frames_rgbd=jnp.where(f > 0, f - 0.5, f + 0.5))  # every value changes by 0.5
+    base_cfg = config.copy_and_resolve_references()
+    base_cfg.flow.weight = 0.0
+    weighted = base_cfg.copy_and_resolve_references()
+    weighted.diffusion.motion_weight = 4.0
+    rng = jax.random.PRNGKey(2)
+    plain_fn, weighted_fn = make_planner_loss(planner, base_cfg), make_planner_loss(planner, weighted)
+    for b, factor in ((still, 1.0), (moved, 5.0)):
+        _, m0 = plain_fn(params, b, rng)
+        _, m1 = weighted_fn(params, b, rng)
+        frac = float(m1["changed_fraction"])
+        assert frac == (0.0 if factor == 1.0 else 1.0), frac
+        np.testing.assert_allclose(float(m1["diffusion_loss"]), factor * float(m0["diffusion_loss"]), rtol=1e-5)
+        np.testing.assert_allclose(float(m1["x0_mse"]), float(m0["x0_mse"]), rtol=1e-6)
+    bad = base_cfg.copy_and_resolve_references()
+    bad.diffusion.motion_weight = -1.0
+    with pytest.raises(ValueError, match="motion_weight"):
+        make_planner_loss(planner, bad)

@@ -65,3 +65,46 @@ def test_score_prefers_the_true_frames_over_a_copy():
     assert perfect["depth_rmse_m"] == [0.0, 0.0, 0.0] and copy["depth_rmse_m"][0] == 0.0
     assert all(p > c for p, c in zip(perfect["ssim"][1:], copy["ssim"][1:]))
     assert all(c > 0 for c in copy["depth_rmse_m"][1:])
+
+
+def test_change_metrics_hand_example():
+    from clover_jax.evaluation.video_metrics import change_metrics
+
+    cond = np.zeros((1, 4, 4, 3), np.uint8)
+    true = np.zeros((1, 2, 4, 4, 3), np.uint8)
+    true[0, :, 0, :2] = 255  # truth: two pixels change at both k
+    pred = np.zeros_like(true)
+    pred[0, 0, 0, :2] = 255  # k=0 exact
+    pred[0, 1, 0, 1:3] = 255  # k=1 one of three pixels shared -> IoU 1/3
+    m = change_metrics(pred, true, cond)
+    np.testing.assert_allclose(m["change_iou"], [1.0, 1 / 3], atol=1e-6)
+    np.testing.assert_allclose(m["motion_true"], [2 / 16, 2 / 16], atol=1e-6)
+    copy = change_metrics(np.repeat(cond[:, None], 2, 1), true, cond)
+    np.testing.assert_allclose(copy["change_iou"], [0.0, 0.0])
+    np.testing.assert_allclose(copy["motion_pred"], [0.0, 0.0])
+    still = change_metrics(np.repeat(cond[:, None], 2, 1), np.repeat(cond[:, None], 2, 1), cond)
+    np.testing.assert_allclose(still["change_iou"], [1.0, 1.0])  # nothing moves, nothing predicted
+    with pytest.raises(ValueError, match="cond_rgb"):
+        change_metrics(pred, true, cond[:, :2])
+
+
+def test_action_agreement_is_one_for_the_true_goal_and_lower_for_another():
+    import jax
+
+    from clover_jax.configs.policy import get_config
+    from clover_jax.models.policy import build_policy
+    from experiments.eval_planner import action_agreement
+
+    cfg = get_config("tiny")
+    policy = build_policy(cfg)
+    params = policy.init(jax.random.PRNGKey(0))
+    s = cfg.model.image_size
+    r = np.random.default_rng(0)
+    rgb = lambda n: r.integers(0, 256, (n, s, s, 3)).astype(np.uint8)
+    dep = lambda n: r.uniform(0.5, 1.5, (n, s, s)).astype(np.float32)
+    norm = {"depth_mean": 1.0, "depth_std": 0.3}
+    cr, cd, tr, td = rgb(6), dep(6), rgb(6), dep(6)
+    same = action_agreement(policy, params, norm, cr, cd, tr, td, tr, td)
+    assert same == {"action_cosine_k1": pytest.approx(1.0, abs=1e-5), "gripper_agree_k1": 1.0}
+    other = action_agreement(policy, params, norm, cr, cd, rgb(6), dep(6), tr, td)
+    assert other["action_cosine_k1"] < 0.999

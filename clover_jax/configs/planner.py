@@ -13,7 +13,7 @@
 
 Sections:
   model      UNet architecture (must match to resume or load a checkpoint) and image size
-  diffusion  schedule length T, min-SNR gamma, condition dropout, residual target
+  diffusion  schedule length T, min-SNR gamma, condition dropout, residual target, motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
   sample     DDIM steps, guidance weight, sampler loop
   optim, ema, train  as for the policy (clover_jax.training)
@@ -55,6 +55,8 @@ def _base() -> ml_collections.ConfigDict:
     c.diffusion.min_snr_gamma = 5.0
     c.diffusion.cond_drop = 0.1
     c.diffusion.residual = True
+    c.diffusion.motion_weight = 0.0  # beyond the paper: extra loss weight on pixels that change (0 = off)
+    c.diffusion.motion_threshold = 0.1  # |future - cond| (normalised [-1, 1] units) above which a pixel "changes"
 
     c.flow = ml_collections.ConfigDict()
     c.flow.weight = 0.1  # lambda of the warping loss; 0 trains without the regulariser

@@ -45,3 +45,29 @@ def depth_rmse(pred_depth: np.ndarray, target_depth: np.ndarray) -> np.ndarray:
     _check(pred_depth, target_depth, "depth", 4)
     err = (np.asarray(pred_depth, np.float64) - np.asarray(target_depth, np.float64)) ** 2
     return np.sqrt(err.mean(axis=(2, 3))).mean(axis=0)
+
+
+def change_metrics(pred_rgb: np.ndarray, target_rgb: np.ndarray, cond_rgb: np.ndarray,
+                   threshold: float = 0.1) -> dict:
+    """Whether a plan moves the right pixels: RGB [N, K, H, W, 3] uint8 pairs and the conditioning
+    frame [N, H, W, 3] -> per sub-goal [K]:
+      motion_pred, motion_true  mean |frame_k - cond| over pixels and channels (RGB in [0, 1]);
+                                a planner that copies its conditioning frame has motion_pred 0
+      change_iou                IoU of the changed-pixel masks (max over channels of |frame_k - cond|
+                                > threshold) of prediction and truth; clips where neither changes
+                                count as 1. Copy-frame scores 0 wherever the truth changes.
+    """
+    _check(pred_rgb, target_rgb, "rgb", 5)
+    if cond_rgb.shape != pred_rgb.shape[:1] + pred_rgb.shape[2:]:
+        raise ValueError(f"cond_rgb {tuple(cond_rgb.shape)} must be [N, H, W, 3] matching {tuple(pred_rgb.shape)}")
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+    f = lambda x: np.asarray(x, np.float32) / 255.0
+    p, t, c = f(pred_rgb), f(target_rgb), f(cond_rgb)[:, None]
+    dp, dt = np.abs(p - c), np.abs(t - c)
+    mp, mt = dp.max(axis=-1) > threshold, dt.max(axis=-1) > threshold
+    inter = (mp & mt).sum(axis=(2, 3))
+    union = (mp | mt).sum(axis=(2, 3))
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    return {"motion_pred": dp.mean(axis=(2, 3, 4)).mean(axis=0), "motion_true": dt.mean(axis=(2, 3, 4)).mean(axis=0),
+            "change_iou": iou.mean(axis=0)}

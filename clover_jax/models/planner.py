@@ -126,11 +126,23 @@ def build_planner(config) -> VisualPlanner:
 def make_planner_loss(planner: VisualPlanner, config) -> Callable[[Any, dict, jax.Array], tuple]:
     """loss_fn(params, batch, rng) -> (loss, metrics): min-SNR-weighted v-MSE + flow.weight * warp loss.
 
+    With diffusion.motion_weight = a > 0 (beyond the paper; 0 is its recipe) each pixel's squared
+    error is weighted 1 + a on "changed" pixels, those whose true future frame differs from the
+    conditioning frame by more than diffusion.motion_threshold (normalised units, any channel):
+    the arm and the moved objects are a few percent of the image, so an unweighted loss is
+    dominated by the static scene and a planner that copies its conditioning frame scores well.
+
     Metrics: loss, diffusion_loss, v_mse (unweighted), x0_mse (implied clean-sample error),
-    flow_loss (0 when the regulariser is off).
+    x0_mse_changed (the same on changed pixels only), changed_fraction, flow_loss (0 when the
+    regulariser is off).
     """
     diff = planner.diffusion
     w_flow = float(config.flow.weight)
+    motion_w = float(config.diffusion.get("motion_weight", 0.0))
+    motion_tau = float(config.diffusion.get("motion_threshold", 0.1))
+    if motion_w < 0 or not 0.0 < motion_tau < 2.0:
+        raise ValueError(f"diffusion.motion_weight must be >= 0 and motion_threshold in (0, 2), got "
+                         f"{motion_w} and {motion_tau}")
     pairs = int(config.flow.pairs_per_clip)
     k = planner.num_frames
 
@@ -143,11 +155,16 @@ def make_planner_loss(planner: VisualPlanner, config) -> Callable[[Any, dict, ja
                                 return_features=use_flow)
         x0_out, feats = out if use_flow else (out, None)
         v_pred = planner.v_from_x0(terms["x_t"], terms["t"], x0_out)
-        per = jnp.mean((v_pred - terms["v"]) ** 2, axis=(1, 2, 3, 4))
+        sq = (v_pred - terms["v"]) ** 2
+        # pixels whose RGB-D changes against the conditioning frame (the arm, moved objects) [B,K,H,W,1]
+        changed = (jnp.max(jnp.abs(frames - cond[:, None]), axis=-1, keepdims=True) > motion_tau).astype(sq.dtype)
+        per = jnp.mean(sq * (1.0 + motion_w * changed), axis=(1, 2, 3, 4))
         diffusion_loss = jnp.mean(per * terms["weight"])
         x0_pred = diff.predict_x0(terms["x_t"], terms["t_idx"], v_pred)
-        metrics = {"diffusion_loss": diffusion_loss, "v_mse": jnp.mean(per),
-                   "x0_mse": jnp.mean((x0_pred - terms["x0"]) ** 2)}
+        x0_err = (x0_pred - terms["x0"]) ** 2
+        metrics = {"diffusion_loss": diffusion_loss, "v_mse": jnp.mean(sq), "x0_mse": jnp.mean(x0_err),
+                   "x0_mse_changed": jnp.sum(x0_err * changed) / jnp.maximum(jnp.sum(changed) * x0_err.shape[-1], 1.0),
+                   "changed_fraction": jnp.mean(changed)}
         loss = diffusion_loss
         if use_flow:
             from clover_jax.models.flow import flow_warp_loss
