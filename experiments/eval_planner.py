@@ -7,7 +7,9 @@ goal-embedding distance, per sub-goal k, against the "repeat the conditioning fr
 Clips come from the validation split (scene D, held-out sentences), drawn with a fixed seed,
 normalised with each planner checkpoint's own depth range. Methods: every planner given
 (`flow` = --ckpt, `no_flow` = --ckpt_noflow: the paper's Table 4 ablation) and `copy_frame`
-(every sub-goal = the conditioning frame; most of the scene is static, so it scores high).
+(every sub-goal = the conditioning frame; most of the scene is static, so it scores high) and
+`true_one_ahead` (sub-goal k = the true frame k + 1: a plan that runs one stride ahead; its action
+agreement says how much of the IDM's steering survives a goal that is right but too far).
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
 true frame k: whether a plan carries the motion the policy needs. Change metrics: the mean RGB change
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
@@ -147,6 +149,10 @@ def main(argv=None):
             k = planner.num_frames
             report["methods"]["copy_frame"] = score(np.repeat(c_rgb[:, None], k, 1), np.repeat(c_d[:, None], k, 1),
                                                     t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
+            if k > 1:  # the truth one sub-goal early: how much a plan that runs ahead costs the policy
+                ahead = lambda x: np.concatenate([x[:, 1:], x[:, -1:]], axis=1)
+                report["methods"]["true_one_ahead"] = score(ahead(t_rgb), ahead(t_d), t_rgb, t_d, policy,
+                                                            cond_rgb=c_rgb, cond_depth=c_d)
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
         guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
         gen = []

@@ -131,8 +131,10 @@ def test_warm_start_takes_the_source_ema_params_and_refuses_another_architecture
         warm_start_params(workdir, other, train_planner.BUILDER, build_planner(other).init(jax.random.PRNGKey(0)))
     with pytest.raises(FileNotFoundError):
         warm_start_params(str(tmp_path / "nothing"), config, train_planner.BUILDER, template)
-    # a fine-tuning run starts at step 0 from those parameters and trains on
+    # a fine-tuning run starts at step 0 from those parameters and trains on; the schedule (num_steps)
+    # stays the fixture's, so its compiled train step comes from the persistent cache
     ft = config.copy_and_resolve_references()
-    ft.train.update(dict(num_steps=1, ckpt_every=1, eval_every=1, sample_every=0, init_from=workdir))
-    st, ev = train_planner.run(ft, str(tmp_path / "ft"), progress=False, tensorboard=False, encoder=HashEncoder())
+    ft.train.update(dict(ckpt_every=1, eval_every=1, sample_every=0, init_from=workdir))
+    st, ev = train_planner.run(ft, str(tmp_path / "ft"), stop_at_step=1, progress=False, tensorboard=False,
+                               encoder=HashEncoder())
     assert int(st.step) == 1 and np.isfinite(ev["loss"])
