@@ -103,6 +103,8 @@ def main(argv=None):
     p.add_argument("--clips", type=int, default=64)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the checkpoint's)")
+    p.add_argument("--ckpt_step", type=int, default=None,
+                   help="training step of the checkpoints to score, the same for every planner (default: latest)")
     p.add_argument("--guidance", type=float, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="outputs/eval_planner.json")
@@ -120,7 +122,7 @@ def main(argv=None):
     loaded = {}
     for name, path in planners.items():
         d = resolve_checkpoint_dir(path, f"--ckpt ({name})")
-        loaded[name] = (d,) + load_model_from_checkpoint(d)
+        loaded[name] = (d,) + load_model_from_checkpoint(d, a.ckpt_step)
     sizes = {n: v[1].image_size for n, v in loaded.items()}
     if len(set(sizes.values())) != 1:
         raise ValueError(f"planners have different image sizes {sizes}")

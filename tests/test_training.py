@@ -151,6 +151,10 @@ def test_load_model_from_checkpoint(runs):
     d = jnp.zeros((2, 16, 16, 1))
     e = jax.jit(policy.embed, static_argnums=3)(params, x, d, "goal")
     np.testing.assert_allclose(cosine_distance(e, e), 0.0, atol=1e-6)
+    _, _, meta8 = load_model_from_checkpoint(os.path.join(runs["b"], "checkpoints"), step=8)
+    assert meta8["step"] == 8
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint of step 5 .* holds steps \[8, 16\]"):
+        load_model_from_checkpoint(os.path.join(runs["b"], "checkpoints"), step=5)
 
 
 def test_exported_model_is_self_describing_and_smaller(runs, tmp_path):

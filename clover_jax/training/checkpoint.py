@@ -111,6 +111,9 @@ def read_meta(directory: str, step: int | None = None) -> dict:
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint steps in {os.path.abspath(directory)}")
+    if step not in mngr.all_steps():
+        raise FileNotFoundError(f"no checkpoint of step {step} in {os.path.abspath(directory)}; it holds steps "
+                                f"{sorted(mngr.all_steps())}")
     return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
 
 
