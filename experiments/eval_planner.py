@@ -15,8 +15,8 @@ true frame k: whether a plan carries the motion the policy needs. Change metrics
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
 and the IoU of their changed-pixel masks (change_iou; copy-frame scores 0 wherever the truth moves).
 Action agreement: the IDM's action from the conditioning frame towards sub-goal 1 of the plan
-against its action towards the true frame 1 (mean cosine of the 6-D actions, gripper agreement). LPIPS / FID / FVD need
-pretrained networks that cannot be had offline and are left out.
+against its action towards the true frame 1 (mean cosine of the 6-D actions, gripper agreement).
+LPIPS / FID / FVD need pretrained networks that cannot be had offline and are left out.
 """
 from __future__ import annotations
 
@@ -54,6 +54,8 @@ def action_agreement(policy, params, norm, cond_rgb, cond_depth, goal_rgb, goal_
     """Does the first sub-goal steer the IDM as the true one does? For each clip, the IDM's action
     from (conditioning frame, goal_1) against its action from (conditioning frame, true frame 1):
     mean cosine of the 6-D relative actions and the fraction of equal gripper commands."""
+    from clover_jax.models.policy import cosine_distance
+
     n = cond_rgb.shape[0]
     act = jax.jit(lambda cr, cd, gr, gd: _idm_action(policy, params, norm, cr, cd, gr, gd))
     cos, grip = [], []
@@ -61,8 +63,7 @@ def action_agreement(policy, params, norm, cond_rgb, cond_depth, goal_rgb, goal_
         sl = slice(lo, lo + batch)
         a = np.asarray(act(cond_rgb[sl], cond_depth[sl], goal_rgb[sl], goal_depth[sl]))
         b = np.asarray(act(cond_rgb[sl], cond_depth[sl], true_rgb[sl], true_depth[sl]))
-        num = (a[:, :6] * b[:, :6]).sum(-1)
-        cos.append(num / np.maximum(np.linalg.norm(a[:, :6], axis=-1) * np.linalg.norm(b[:, :6], axis=-1), 1e-8))
+        cos.append(1.0 - np.asarray(cosine_distance(a[:, :6], b[:, :6])))
         grip.append(a[:, 6] == b[:, 6])
     return {"action_cosine_k1": float(np.concatenate(cos).mean()), "gripper_agree_k1": float(np.concatenate(grip).mean())}
 

@@ -138,9 +138,7 @@ class FeedbackController:
         self.max_plans_per_step = int(max_plans_per_step)
         self.reach_goal_query = reach_query_flag(reach_query)
         self.d_s_relative = bool(d_s_relative)
-        if int(min_dwell) < 1:
-            raise ValueError(f"min_dwell must be >= 1 (1: D_S may fire at the first step), got {min_dwell}")
-        self.min_dwell = int(min_dwell)
+        self.min_dwell = check_min_dwell(min_dwell)
 
     # ------------------------------------------------------------------ pieces
     def embed(self, policy_params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -279,6 +277,13 @@ def reach_query_flag(reach_query: str) -> bool:
     if reach_query not in REACH_QUERIES:
         raise ValueError(f"reach_query must be one of {REACH_QUERIES}, got {reach_query!r}")
     return reach_query == "goal"
+
+
+def check_min_dwell(min_dwell) -> int:
+    """The minimum dwell as an int >= 1 (1: off, D_S may fire at a sub-goal's first step)."""
+    if int(min_dwell) < 1:
+        raise ValueError(f"min_dwell must be >= 1 (1: off, D_S may fire at the first step), got {min_dwell}")
+    return int(min_dwell)
 
 
 def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, **kwargs) -> FeedbackController:

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from clover_jax.control.closed_loop import reach_query_flag
+from clover_jax.control.closed_loop import check_min_dwell, reach_query_flag
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -69,10 +69,8 @@ def reach_settings(control) -> dict:
     """The reach-test switches of the `control` config section as MethodRow fields
     (reach_query, d_s_relative, min_dwell); bad values are a ValueError."""
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
-                 min_dwell=int(control.min_dwell))
+                 min_dwell=check_min_dwell(control.min_dwell))
     reach_query_flag(reach["reach_query"])
-    if reach["min_dwell"] < 1:
-        raise ValueError(f"control.min_dwell must be >= 1 (1: off), got {control.min_dwell}")
     return reach
 
 

@@ -111,9 +111,10 @@ def read_meta(directory: str, step: int | None = None) -> dict:
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint steps in {os.path.abspath(directory)}")
-    if step not in mngr.all_steps():
+    held = mngr.all_steps()
+    if step not in held:
         raise FileNotFoundError(f"no checkpoint of step {step} in {os.path.abspath(directory)}; it holds steps "
-                                f"{sorted(mngr.all_steps())}")
+                                f"{sorted(held)}")
     return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
 
 
