@@ -96,6 +96,13 @@ def test_ddim_loops_agree_and_per_episode_keys(tiny):
     outs = [np.asarray(planner.sample(*args, num_steps=3, guidance=2.0, loop=loop)) for loop in ("unroll", "scan", "python")]
     np.testing.assert_allclose(outs[1], outs[0], atol=1e-4)
     np.testing.assert_allclose(outs[2], outs[0], atol=1e-4)
+    # the python loop's step takes the parameters as an argument: new params, no new compile
+    step = planner._python_step(2.0)
+    n = step._cache_size()
+    other = jax.tree.map(lambda x: x * 0.5, params)
+    planner.sample(other, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"], num_steps=3, guidance=2.0,
+                   loop="python")
+    assert planner._python_step(2.0) is step and step._cache_size() == n
     assert outs[0].shape == b["frames_rgbd"].shape and np.abs(outs[0]).max() <= 1.0
     # an episode's sample depends only on its own key
     solo = planner.sample(params, keys[:1], b["cond_rgbd"][:1], b["lang_tokens"][:1], b["lang_mask"][:1],

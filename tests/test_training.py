@@ -123,6 +123,27 @@ def test_restore_gives_identical_state(runs):
     _assert_trees_equal(restored, runs["state_a8"])  # params, opt state, EMA, step, rng
 
 
+def test_restored_state_reuses_the_fresh_state_executable(runs):
+    """A resumed run must not compile its steps again: restored leaves are placed like a fresh
+    single-device state's (uncommitted), which jit keys its executables on."""
+    config = _config()
+    policy = build_policy(config)
+    tx, _ = make_optimizer(config.optim, config.train.num_steps)
+    fresh = create_train_state(policy.init(jax.random.PRNGKey(0)), tx, jax.random.PRNGKey(0))
+    ckpt = Checkpointer(os.path.join(runs["a"], "checkpoints"), config, builder=BUILDER)
+    restored = ckpt.restore(fresh, 8)
+    ckpt.close()
+    _, loaded, _ = load_model_from_checkpoint(os.path.join(runs["a"], "checkpoints"), step=8)
+    touch = jax.jit(lambda t: jax.tree.map(lambda x: x + 1 if jnp.issubdtype(x.dtype, jnp.floating) else x, t))
+    touch(fresh)
+    touch(restored)
+    touch(touch(fresh))
+    assert touch._cache_size() == 1
+    touch(loaded)
+    touch(fresh.ema_params)
+    assert touch._cache_size() == 2  # one for the state, one for a params tree
+
+
 def test_resumed_in_new_process_matches_uninterrupted(runs):
     assert "resumed from step 8" in runs["resumed_stderr"]
     a16 = _restore(runs["a"], 16)

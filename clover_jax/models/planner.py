@@ -17,6 +17,7 @@ the diffusion loss, so the UNet's features must carry the motion between frames.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -58,6 +59,13 @@ class VisualPlanner:
                  channels: int = 4):
         self.net, self.diffusion = net, diffusion
         self.image_size, self.num_frames, self.lang_dim, self.channels = image_size, num_frames, lang_dim, channels
+        self._python_steps: dict = {}
+
+    def _python_step(self, guidance: float):
+        """The jitted DDIM step of loop="python" for this guidance weight, built once per planner."""
+        if guidance not in self._python_steps:
+            self._python_steps[guidance] = self.diffusion.make_python_step(self.denoise, guidance)
+        return self._python_steps[guidance]
 
     def _dummy(self, b: int = 1, length: int = 4):
         s, k, c = self.image_size, self.num_frames, self.channels
@@ -100,7 +108,7 @@ class VisualPlanner:
         """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual)."""
         self.check_inputs(cond, text, mask)
         den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m)
-        step_fn = self.diffusion.make_python_step(den, guidance) if loop == "python" else None
+        step_fn = functools.partial(self._python_step(float(guidance)), params) if loop == "python" else None
         x0 = self.diffusion.sample(den, rng, cond, text, mask, self.num_frames, num_steps=num_steps,
                                    guidance=guidance, loop=loop, step_fn=step_fn)
         return self.diffusion.to_frames(x0, cond)

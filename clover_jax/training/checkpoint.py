@@ -23,6 +23,7 @@ from typing import Any
 
 import jax
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 
 from clover_jax.training.train_state import TrainState
@@ -83,6 +84,19 @@ def _architecture_problems(meta: dict, config: dict, builder: str, params) -> li
 
 def _abstract(tree):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), tree)
+
+
+def _single_device_uncommitted(tree):
+    """Leaves restored onto one device, re-placed *uncommitted* (as a fresh state and every jit output
+    of a single-device run are). jit keys its executables, in memory and in the persistent compile
+    cache, on whether each argument is committed, so committed restored params made every resumed
+    or warm-started run, and every sampler loop fed fresh noise beside them, compile again.
+    Mesh-sharded leaves are returned as they are."""
+    def place(x):
+        if isinstance(getattr(x, "sharding", None), jax.sharding.SingleDeviceSharding):
+            return jax.device_put(np.asarray(x))
+        return x
+    return jax.tree.map(place, tree)
 
 
 def _manager(directory: str, create: bool, max_to_keep: int | None = None) -> ocp.CheckpointManager:
@@ -170,9 +184,9 @@ class Checkpointer:
             params=ocp.args.StandardRestore(_abstract(template.params)),
             ema_params=ocp.args.StandardRestore(_abstract(template.ema_params)),
             train=ocp.args.StandardRestore(_abstract(train_t))))
-        t = out["train"]
-        return TrainState(step=t["step"], params=out["params"], opt_state=t["opt_state"],
-                          ema_params=out["ema_params"], rng=t["rng"])
+        t = _single_device_uncommitted(out["train"])
+        return TrainState(step=t["step"], params=_single_device_uncommitted(out["params"]), opt_state=t["opt_state"],
+                          ema_params=_single_device_uncommitted(out["ema_params"]), rng=t["rng"])
 
     def close(self) -> None:
         self._mngr.wait_until_finished()
@@ -210,7 +224,7 @@ def load_model_from_checkpoint(directory: str, step: int | None = None, use_ema:
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
     params = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))[item]
     mngr.close()
-    return model, params, meta
+    return model, _single_device_uncommitted(params), meta
 
 
 def warm_start_params(directory: str, config, builder: str, params_template):
@@ -229,7 +243,7 @@ def warm_start_params(directory: str, config, builder: str, params_template):
     out = mngr.restore(meta["step"], args=ocp.args.Composite(
         ema_params=ocp.args.StandardRestore(_abstract(params_template))))
     mngr.close()
-    return out["ema_params"]
+    return _single_device_uncommitted(out["ema_params"])
 
 
 def export_model(src: str, dst: str, step: int | None = None) -> str:
