@@ -64,6 +64,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.episodes_per_shard = 2
         c.subtask_budget = 200
         c.train_scenes = "A"
+        c.val_scenes = "A"  # one scene, so the test compiles the recorder once (presets cpu / paper keep D)
     elif preset == "paper":
         c.image_size = 128
         c.episodes_per_scene = 3000

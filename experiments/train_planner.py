@@ -87,10 +87,10 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
         state = ckpt.restore(state)
         print(f"resumed from step {int(state.step)} in {ckpt.directory}", file=sys.stderr)
 
-    loss_fn = make_planner_loss(planner, config)
+    loss_fn = make_planner_loss(planner, config, config.get("augment"))
     train_fn = make_train_fn(loss_fn, tx, ema_decay=config.ema.decay, ema_every=config.ema.every,
                              ema_warmup=config.ema.warmup, schedule=schedule, mesh=mesh)
-    eval_fn = make_eval_fn(loss_fn, mesh)
+    eval_fn = make_eval_fn(make_planner_loss(planner, config), mesh)  # no augmentation
     eval_batches = [eval_data.batch_at(i) for i in range(config.train.eval_batches)]
     sample_batch = {k: v[:4] for k, v in eval_batches[0].items()}
     sample_dir = os.path.join(workdir, "samples")

@@ -211,3 +211,22 @@ def test_motion_weight_scales_the_error_on_changed_pixels_only(tiny):
     bad.diffusion.motion_weight = -1.0
     with pytest.raises(ValueError, match="motion_weight"):
         make_planner_loss(planner, bad)
+
+
+def test_clip_augmentation_switch_in_the_loss(tiny):
+    """augment off (None or zeros) leaves the loss exactly as the paper recipe's; on, the loss sees
+    the augmented clip (a different, finite value); negative values are a clear error."""
+    import ml_collections
+
+    config, planner, params = tiny
+    config = config.copy_and_resolve_references()
+    config.flow.weight = 0.0  # the diffusion term is enough here and compiles faster
+    batch = {k: jnp.asarray(v) for k, v in _batch(config, b=2, seed=6).items()}
+    off = ml_collections.ConfigDict(dict(shift=0, color_jitter=0.0))
+    on = ml_collections.ConfigDict(dict(shift=2, color_jitter=0.3))
+    fns = [make_planner_loss(planner, config, a) for a in (None, off, on)]
+    l_none, l_off, l_on = jax.jit(lambda p, b, r: [f(p, b, r)[0] for f in fns])(params, batch, jax.random.PRNGKey(3))
+    assert float(l_off) == float(l_none)
+    assert np.isfinite(float(l_on)) and float(l_on) != float(l_none)
+    with pytest.raises(ValueError, match="augment"):
+        make_planner_loss(planner, config, ml_collections.ConfigDict(dict(shift=-1, color_jitter=0.0)))

@@ -15,6 +15,7 @@ Sections:
   model      UNet architecture (must match to resume or load a checkpoint) and image size
   diffusion  schedule length T, min-SNR gamma, condition dropout, residual target, motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
+  augment    beyond the paper, off: per-clip random shift (pixels) and colour jitter in training
   sample     DDIM steps, guidance weight, sampler loop
   optim, ema, train  as for the policy (clover_jax.training)
   data       dataset path, frames K, frame stride
@@ -61,6 +62,12 @@ def _base() -> ml_collections.ConfigDict:
     c.flow = ml_collections.ConfigDict()
     c.flow.weight = 0.1  # lambda of the warping loss; 0 trains without the regulariser
     c.flow.pairs_per_clip = 1  # consecutive-frame pairs per clip the flow head runs on (0: all K - 1)
+
+    # beyond the paper, off by default: one random shift / contrast-brightness change per clip, the
+    # same for its conditioning and future frames (training only)
+    c.augment = ml_collections.ConfigDict()
+    c.augment.shift = 0
+    c.augment.color_jitter = 0.0
 
     c.sample = ml_collections.ConfigDict()
     c.sample.num_steps = 10

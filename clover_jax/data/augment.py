@@ -1,13 +1,18 @@
-"""Image augmentation for (current, goal) policy pairs, inside the jitted train step.
+"""Image augmentation inside the jitted train steps: one random shift and one colour change per
+training example, applied identically to every frame of that example.
 
-Both frames of a pair get the SAME random shift and the SAME colour change, so the motion between
-them, which the inverse-dynamics label describes, is untouched; the camera in the env is fixed,
-so a shift of a few pixels stands in for calibration / viewpoint jitter (the random-shift
-augmentation of DrQ, Kostrikov et al. 2020), and the colour change for scene D's unseen colours.
+The camera in the env is fixed, so a shift of a few pixels stands in for calibration / viewpoint
+jitter (the random-shift augmentation of DrQ, Kostrikov et al. 2020), and a contrast / brightness
+change for scene D's unseen colours. Giving every frame of an example the same transform keeps
+what the label describes intact: the motion between a (current, goal) pair for the policy, the
+motion from the conditioning frame through the K future frames for the planner.
 
     augment_policy_batch(batch, rng, shift=4, color_jitter=0.1) -> batch
       batch: rgb_cur, rgb_goal float32 [B, H, W, 3] in [-1, 1]; depth_cur, depth_goal [B, H, W, 1]
       (a BC batch without the goal frames is augmented the same way)
+    augment_clip_batch(batch, rng, shift=4, color_jitter=0.1) -> batch
+      batch: cond_rgbd [B, H, W, 4] and frames_rgbd [B, K, H, W, 4], normalised RGB-D in [-1, 1]
+      (channels 0-2 RGB, 3 depth: depth is shifted, never colour-changed)
 """
 from __future__ import annotations
 
@@ -15,13 +20,40 @@ import jax
 import jax.numpy as jnp
 
 PAIR_KEYS = ("rgb_cur", "depth_cur", "rgb_goal", "depth_goal")
+CLIP_KEYS = ("cond_rgbd", "frames_rgbd")
 
 
-def _shift(x: jax.Array, dy: jax.Array, dx: jax.Array, pad: int) -> jax.Array:
-    """x [H, W, C] shifted by (dy, dx) in [-pad, pad], edge pixels repeated."""
-    h, w, c = x.shape
-    xp = jnp.pad(x, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
-    return jax.lax.dynamic_slice(xp, (pad + dy, pad + dx, 0), (h, w, c))
+def _check(shift: int, color_jitter: float) -> None:
+    if shift < 0 or color_jitter < 0:
+        raise ValueError(f"shift and color_jitter must be >= 0, got {shift}, {color_jitter}")
+
+
+def _draw(rng: jax.Array, b: int, shift: int, color_jitter: float):
+    """Per-example (offsets [B, 2] in [-shift, shift], contrast [B], brightness [B])."""
+    k_shift, k_con, k_bri = jax.random.split(rng, 3)
+    d = jax.random.randint(k_shift, (b, 2), -shift, shift + 1)
+    con = jax.random.uniform(k_con, (b,), minval=1 - color_jitter, maxval=1 + color_jitter)
+    bri = jax.random.uniform(k_bri, (b,), minval=-color_jitter, maxval=color_jitter)
+    return d, con, bri
+
+
+def _shift(x: jax.Array, d: jax.Array, pad: int) -> jax.Array:
+    """x [B, ..., H, W, C], each example shifted by its (dy, dx) = d[b] in [-pad, pad] on the
+    H, W axes, edge pixels repeated."""
+    def one(xi, di):
+        widths = [(0, 0)] * (xi.ndim - 3) + [(pad, pad), (pad, pad), (0, 0)]
+        xp = jnp.pad(xi, widths, mode="edge")
+        start = (0,) * (xi.ndim - 3) + (pad + di[0], pad + di[1], 0)
+        return jax.lax.dynamic_slice(xp, start, xi.shape)
+    return jax.vmap(one)(x, d)
+
+
+def _recolour(rgbs: list, con: jax.Array, bri: jax.Array) -> list:
+    """RGB arrays [B, ..., C] of one set of examples scaled around their joint per-example mean by
+    con [B] and offset by bri [B], clipped to [-1, 1]."""
+    per = lambda v, x: v.reshape((-1,) + (1,) * (x.ndim - 1))
+    mean = sum(jnp.mean(x, axis=tuple(range(1, x.ndim)), keepdims=True) for x in rgbs) / len(rgbs)
+    return [jnp.clip((x - mean) * per(con, x) + mean + per(bri, x), -1.0, 1.0) for x in rgbs]
 
 
 def augment_policy_batch(batch: dict, rng: jax.Array, *, shift: int = 4, color_jitter: float = 0.0) -> dict:
@@ -29,24 +61,43 @@ def augment_policy_batch(batch: dict, rng: jax.Array, *, shift: int = 4, color_j
     color_jitter > 0, its RGB scaled around the pair's mean by a contrast in [1 - j, 1 + j] and
     offset by a brightness in [-j, j] (same for both frames; clipped to [-1, 1]). Other keys pass
     through. shift = 0 and color_jitter = 0 return the batch unchanged."""
-    if shift < 0 or color_jitter < 0:
-        raise ValueError(f"shift and color_jitter must be >= 0, got {shift}, {color_jitter}")
+    _check(shift, color_jitter)
     missing = [k for k in PAIR_KEYS[:2] if k not in batch]
     if missing:
         raise ValueError(f"augment_policy_batch needs at least rgb_cur and depth_cur, missing {missing}")
     keys = [k for k in PAIR_KEYS if k in batch]  # a BC batch has no goal frames
     rgb_keys = [k for k in ("rgb_cur", "rgb_goal") if k in batch]
     out = dict(batch)
-    b = batch["rgb_cur"].shape[0]
-    k_shift, k_con, k_bri = jax.random.split(rng, 3)
+    d, con, bri = _draw(rng, batch["rgb_cur"].shape[0], shift, color_jitter)
     if shift:
-        d = jax.random.randint(k_shift, (b, 2), -shift, shift + 1)
         for key in keys:
-            out[key] = jax.vmap(lambda x, o: _shift(x, o[0], o[1], shift))(out[key], d)
+            out[key] = _shift(out[key], d, shift)
     if color_jitter:
-        con = jax.random.uniform(k_con, (b, 1, 1, 1), minval=1 - color_jitter, maxval=1 + color_jitter)
-        bri = jax.random.uniform(k_bri, (b, 1, 1, 1), minval=-color_jitter, maxval=color_jitter)
-        mean = sum(jnp.mean(out[k], axis=(1, 2, 3), keepdims=True) for k in rgb_keys) / len(rgb_keys)
-        for key in rgb_keys:
-            out[key] = jnp.clip((out[key] - mean) * con + mean + bri, -1.0, 1.0)
+        out.update(zip(rgb_keys, _recolour([out[k] for k in rgb_keys], con, bri)))
     return out
+
+
+def augment_clip_batch(batch: dict, rng: jax.Array, *, shift: int = 4, color_jitter: float = 0.0) -> dict:
+    """The planner batch with each clip (conditioning frame and its K future frames together)
+    shifted by one random (dy, dx) in [-shift, shift] and, when color_jitter > 0, the clip's RGB
+    channels scaled around the clip's mean by a contrast in [1 - j, 1 + j] and offset by a
+    brightness in [-j, j] (clipped to [-1, 1]); depth is only shifted. Other keys (text) pass
+    through. shift = 0 and color_jitter = 0 return the batch unchanged."""
+    _check(shift, color_jitter)
+    missing = [k for k in CLIP_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"augment_clip_batch needs cond_rgbd [B, H, W, 4] and frames_rgbd [B, K, H, W, 4], "
+                         f"missing {missing}")
+    cond, frames = batch["cond_rgbd"], batch["frames_rgbd"]
+    if cond.ndim != 4 or frames.ndim != 5 or frames.shape[:1] + frames.shape[2:] != cond.shape or cond.shape[-1] != 4:
+        raise ValueError(f"augment_clip_batch: cond_rgbd must be [B, H, W, 4] and frames_rgbd [B, K, H, W, 4] of the "
+                         f"same B, H, W; got {tuple(cond.shape)} and {tuple(frames.shape)}")
+    d, con, bri = _draw(rng, cond.shape[0], shift, color_jitter)
+    if shift:
+        cond, frames = _shift(cond, d, shift), _shift(frames, d, shift)
+    if color_jitter:
+        clip = jnp.concatenate([cond[:, None], frames], axis=1)  # [B, 1 + K, H, W, 4]
+        (rgb,) = _recolour([clip[..., :3]], con, bri)
+        clip = jnp.concatenate([rgb, clip[..., 3:]], axis=-1)
+        cond, frames = clip[:, 0], clip[:, 1:]
+    return dict(batch, cond_rgbd=cond, frames_rgbd=frames)

@@ -131,8 +131,12 @@ def build_planner(config) -> VisualPlanner:
                          num_frames=int(m.num_frames), lang_dim=int(m.lang_dim))
 
 
-def make_planner_loss(planner: VisualPlanner, config) -> Callable[[Any, dict, jax.Array], tuple]:
+def make_planner_loss(planner: VisualPlanner, config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
     """loss_fn(params, batch, rng) -> (loss, metrics): min-SNR-weighted v-MSE + flow.weight * warp loss.
+
+    augment_config (training only; None for evaluation; beyond the paper, off in every preset):
+    `shift` pixels and `color_jitter`, applied with `rng` to each clip as a whole, the same
+    transform for its conditioning and future frames (clover_jax.data.augment.augment_clip_batch).
 
     With diffusion.motion_weight = a > 0 (beyond the paper; 0 is its recipe) each pixel's squared
     error is weighted 1 + a on "changed" pixels, those whose true future frame differs from the
@@ -153,8 +157,17 @@ def make_planner_loss(planner: VisualPlanner, config) -> Callable[[Any, dict, ja
                          f"{motion_w} and {motion_tau}")
     pairs = int(config.flow.pairs_per_clip)
     k = planner.num_frames
+    shift = int(augment_config.shift) if augment_config is not None else 0
+    jitter = float(augment_config.color_jitter) if augment_config is not None else 0.0
+    if shift < 0 or jitter < 0:
+        raise ValueError(f"augment.shift and augment.color_jitter must be >= 0, got {shift} and {jitter}")
 
     def loss_fn(params, batch, rng):
+        if shift or jitter:  # the paper recipe's random streams stay as they were when this is off
+            from clover_jax.data.augment import augment_clip_batch
+
+            rng, k_aug = jax.random.split(rng)
+            batch = augment_clip_batch(batch, k_aug, shift=shift, color_jitter=jitter)
         k_terms, k_pairs = jax.random.split(rng)
         cond, frames = batch["cond_rgbd"], batch["frames_rgbd"]
         terms = diff.training_terms(k_terms, frames, cond, batch["lang_tokens"], batch["lang_mask"])
