@@ -9,7 +9,8 @@ normalised with each planner checkpoint's own depth range. Methods: every planne
 (`flow` = --ckpt, `no_flow` = --ckpt_noflow: the paper's Table 4 ablation) and `copy_frame`
 (every sub-goal = the conditioning frame; most of the scene is static, so it scores high) and
 `true_one_ahead` (sub-goal k = the true frame k + 1: a plan that runs one stride ahead; its action
-agreement says how much of the IDM's steering survives a goal that is right but too far).
+agreement says how much of the IDM's steering survives a goal that is right but too far; there is
+no frame K + 1, so its sub-goal K is the truth itself and scores perfectly: read it for k < K).
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
 true frame k: whether a plan carries the motion the policy needs. Change metrics: the mean RGB change
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
