@@ -93,7 +93,8 @@ def _single_device_uncommitted(tree):
     or warm-started run, and every sampler loop fed fresh noise beside them, compile again.
     Mesh-sharded leaves are returned as they are."""
     def place(x):
-        if isinstance(getattr(x, "sharding", None), jax.sharding.SingleDeviceSharding):
+        typed_key = jax.dtypes.issubdtype(getattr(x, "dtype", np.float32), jax.dtypes.prng_key)
+        if isinstance(getattr(x, "sharding", None), jax.sharding.SingleDeviceSharding) and not typed_key:
             return jax.device_put(np.asarray(x))
         return x
     return jax.tree.map(place, tree)
