@@ -23,9 +23,10 @@ PAIR_KEYS = ("rgb_cur", "depth_cur", "rgb_goal", "depth_goal")
 CLIP_KEYS = ("cond_rgbd", "frames_rgbd")
 
 
-def _check(shift: int, color_jitter: float) -> None:
+def check_augment(shift: int, color_jitter: float) -> None:
+    """A clear error for a negative shift or colour jitter (callers check before anything compiles)."""
     if shift < 0 or color_jitter < 0:
-        raise ValueError(f"shift and color_jitter must be >= 0, got {shift}, {color_jitter}")
+        raise ValueError(f"augment shift and color_jitter must be >= 0, got {shift}, {color_jitter}")
 
 
 def _draw(rng: jax.Array, b: int, shift: int, color_jitter: float):
@@ -61,7 +62,7 @@ def augment_policy_batch(batch: dict, rng: jax.Array, *, shift: int = 4, color_j
     color_jitter > 0, its RGB scaled around the pair's mean by a contrast in [1 - j, 1 + j] and
     offset by a brightness in [-j, j] (same for both frames; clipped to [-1, 1]). Other keys pass
     through. shift = 0 and color_jitter = 0 return the batch unchanged."""
-    _check(shift, color_jitter)
+    check_augment(shift, color_jitter)
     missing = [k for k in PAIR_KEYS[:2] if k not in batch]
     if missing:
         raise ValueError(f"augment_policy_batch needs at least rgb_cur and depth_cur, missing {missing}")
@@ -83,7 +84,7 @@ def augment_clip_batch(batch: dict, rng: jax.Array, *, shift: int = 4, color_jit
     channels scaled around the clip's mean by a contrast in [1 - j, 1 + j] and offset by a
     brightness in [-j, j] (clipped to [-1, 1]); depth is only shifted. Other keys (text) pass
     through. shift = 0 and color_jitter = 0 return the batch unchanged."""
-    _check(shift, color_jitter)
+    check_augment(shift, color_jitter)
     missing = [k for k in CLIP_KEYS if k not in batch]
     if missing:
         raise ValueError(f"augment_clip_batch needs cond_rgbd [B, H, W, 4] and frames_rgbd [B, K, H, W, 4], "

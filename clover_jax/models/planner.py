@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from clover_jax.data.augment import augment_clip_batch, check_augment
 from clover_jax.models.diffusion import Diffusion
 from clover_jax.models.unet import VideoUNet
 
@@ -159,13 +160,10 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None) -> Ca
     k = planner.num_frames
     shift = int(augment_config.shift) if augment_config is not None else 0
     jitter = float(augment_config.color_jitter) if augment_config is not None else 0.0
-    if shift < 0 or jitter < 0:
-        raise ValueError(f"augment.shift and augment.color_jitter must be >= 0, got {shift} and {jitter}")
+    check_augment(shift, jitter)
 
     def loss_fn(params, batch, rng):
         if shift or jitter:  # the paper recipe's random streams stay as they were when this is off
-            from clover_jax.data.augment import augment_clip_batch
-
             rng, k_aug = jax.random.split(rng)
             batch = augment_clip_batch(batch, k_aug, shift=shift, color_jitter=jitter)
         k_terms, k_pairs = jax.random.split(rng)

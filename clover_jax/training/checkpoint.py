@@ -185,9 +185,10 @@ class Checkpointer:
             params=ocp.args.StandardRestore(_abstract(template.params)),
             ema_params=ocp.args.StandardRestore(_abstract(template.ema_params)),
             train=ocp.args.StandardRestore(_abstract(train_t))))
-        t = _single_device_uncommitted(out["train"])
-        return TrainState(step=t["step"], params=_single_device_uncommitted(out["params"]), opt_state=t["opt_state"],
-                          ema_params=_single_device_uncommitted(out["ema_params"]), rng=t["rng"])
+        out = _single_device_uncommitted({k: out[k] for k in ("params", "ema_params", "train")})
+        t = out["train"]
+        return TrainState(step=t["step"], params=out["params"], opt_state=t["opt_state"],
+                          ema_params=out["ema_params"], rng=t["rng"])
 
     def close(self) -> None:
         self._mngr.wait_until_finished()
