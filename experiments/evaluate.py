@@ -32,6 +32,7 @@ import numpy as np
 from clover_jax.configs import evaluation as eval_configs
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.control import methods as methods_lib
+from clover_jax.control.expert_assist import check_source, loop_state
 from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
 
 
@@ -82,7 +83,7 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
             env_fail[k][ep] = np.asarray(metrics[k])[first]
         per_ep["subtasks"][ep[live]] += 1
         if feedback:
-            cs = jax.device_get(res.controller)
+            cs = loop_state(jax.device_get(res.controller))
             for key, field in (("plans", "num_plans"), ("unreachable", "num_unreachable"),
                                ("transitions", "num_transitions")):
                 per_ep[key][ep[live]] += np.asarray(getattr(cs, field))[first][live]
@@ -138,6 +139,10 @@ def markdown(report: dict) -> str:
     reach = methods_lib.describe_reach(report["config"]["control"])
     if reach:
         lines += [reach + "\n"]
+    assist = report["config"]["control"].get("expert_assist")
+    if assist:
+        lines += [f"Diagnostic (`control.expert_assist={assist}`): every row's "
+                  f"{'gripper command' if assist == 'gripper' else '6-D arm action'} comes from the scripted expert.\n"]
     ref = report.get("reference")
     if ref and len(rows) > 1:
         lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",
@@ -192,6 +197,7 @@ def record_videos(env, controller, rows: list, chains: list, *, seed: int, budge
     n, r = len(chains), len(rows)
 
     def frames(before, action, after, run, cs):
+        cs = loop_state(cs)
         b = cs.index.shape[0]
         goal = cs.plan_rgb[jnp.arange(b), jnp.minimum(cs.index, cs.plan_rgb.shape[1] - 1)]
         return after.obs["rgb"], goal, run
@@ -213,7 +219,18 @@ def record_videos(env, controller, rows: list, chains: list, *, seed: int, budge
 
 
 def build_controller(planner_kind: str, cfg, env, *, size: int):
-    """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None)."""
+    """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None),
+    wrapped in `ExpertAssist` when control.expert_assist names a source (a diagnostic, off by default)."""
+    ctrl = _build_controller(planner_kind, cfg, env, size=size)
+    if cfg.control.expert_assist:
+        from clover_jax.control.expert_assist import ExpertAssist
+        from clover_jax.envs.experts import ScriptedExpert
+
+        ctrl = ExpertAssist(ctrl, ScriptedExpert(env), str(cfg.control.expert_assist))
+    return ctrl
+
+
+def _build_controller(planner_kind: str, cfg, env, *, size: int):
     c = cfg.control
     grip = {} if c.gripper_close_threshold < 0 else {"gripper_close_threshold": float(c.gripper_close_threshold)}
     if planner_kind is not None and c.gripper_open_threshold >= 0:
@@ -275,6 +292,8 @@ def check_config(cfg) -> list:
         raise ValueError("control.num_subgoals and control.stride must be >= 1")
     if cfg.control.max_plans_per_step < 0:
         raise ValueError("control.max_plans_per_step must be >= 0")
+    if cfg.control.expert_assist:
+        check_source(str(cfg.control.expert_assist))
     chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
     sizes = {}
     needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),

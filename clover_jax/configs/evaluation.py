@@ -11,7 +11,8 @@ Sections:
              (comma-separated names from clover_jax.control.methods.METHODS), checkpoints
   control    K, stride (oracle planner), D_S, D_R, the reach test's switches, the release's
              sub-goal timeout, open-loop intervals, which planner the ablations (open_loop,
-             no_replan, timeout) use, gripper threshold override, planner cost cap
+             no_replan, timeout) use, gripper threshold override, planner cost cap, the
+             expert-assist diagnostic
   planner    diffusion sampler settings (DDIM steps, guidance)
   sweep      the D_S x D_R grid of sweep_thresholds (D_R = inf means "no replanning")
 Override any key from the command line: `--config.control.d_s=0.03`.
@@ -60,6 +61,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # oracle plan for 16 episodes costs ~25 control steps (benchmarks/closed_loop_speed.py), so the
     # default caps it; an episode then may wait a step or two for a plan (holding still meanwhile)
     c.control.max_plans_per_step = 4
+    # a diagnostic beyond the paper (clover_jax.control.expert_assist): "gripper" takes every feedback /
+    # bc row's gripper command from the scripted expert, "arm" its 6-D arm action ("": off)
+    c.control.expert_assist = ""
 
     c.planner = ml_collections.ConfigDict()
     c.planner.ddim_steps = 5

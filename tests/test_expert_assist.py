@@ -1,0 +1,82 @@
+"""The expert-assist diagnostic: which action channels come from the expert, state bookkeeping."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from clover_jax.control.expert_assist import AssistState, ExpertAssist, loop_state
+
+
+@struct.dataclass
+class _Count:
+    n: jnp.ndarray
+
+
+class _Policy:
+    """Batched controller: arm action 0.1 * step count, gripper +1 (open)."""
+
+    batched = True
+    params = {"w": jnp.float32(1.0)}
+
+    def init(self, params, task_ids, states, rng, scale=None):
+        return _Count(n=jnp.zeros(task_ids.shape, jnp.int32))
+
+    def act(self, params, cs, states, running=None):
+        b = cs.n.shape[0]
+        arm = jnp.full((b, 6), 0.1, jnp.float32) * (cs.n[:, None] + 1)
+        return jnp.concatenate([arm, jnp.ones((b, 1))], -1), _Count(n=cs.n + 1)
+
+
+class _Expert:
+    """Per-episode expert: arm -0.5, gripper -1 (close), counts its calls per episode."""
+
+    def init(self, task_id, state):
+        return _Count(n=jnp.int32(0))
+
+    def act(self, es, state):
+        return jnp.concatenate([jnp.full((6,), -0.5), jnp.array([-1.0])]), _Count(n=es.n + 1)
+
+
+def _run(source, steps=3):
+    ctrl = ExpertAssist(_Policy(), _Expert(), source)
+    states = {"x": jnp.zeros((4, 2))}
+    cs = ctrl.init(ctrl.params, jnp.arange(4), states, None)
+    for _ in range(steps):
+        action, cs = ctrl.act(ctrl.params, cs, states, jnp.ones(4, bool))
+    return np.asarray(action), cs
+
+
+def test_gripper_from_the_expert_arm_from_the_policy():
+    action, cs = _run("gripper")
+    np.testing.assert_allclose(action[:, :6], 0.3, rtol=1e-6)  # the policy's third step
+    np.testing.assert_array_equal(action[:, 6], -1.0)
+    assert isinstance(cs, AssistState)
+    np.testing.assert_array_equal(np.asarray(loop_state(cs).n), 3)
+    np.testing.assert_array_equal(np.asarray(cs.expert.n), 3)  # the expert stepped on every state
+
+
+def test_arm_from_the_expert_gripper_from_the_policy():
+    action, _ = _run("arm")
+    np.testing.assert_array_equal(action[:, :6], -0.5)
+    np.testing.assert_array_equal(action[:, 6], 1.0)
+
+
+def test_loop_state_passes_other_states_through_and_bad_sources_are_refused():
+    plain = _Count(n=jnp.zeros(2))
+    assert loop_state(plain) is plain
+    with pytest.raises(ValueError, match="expert_assist must be one of"):
+        ExpertAssist(_Policy(), _Expert(), "wrist")
+    with pytest.raises(ValueError, match="batched controller"):
+        ExpertAssist(_Expert(), _Expert(), "arm")
+
+
+def test_evaluate_refuses_an_unknown_source_before_compiling():
+    from clover_jax.configs.evaluation import get_config
+    from experiments.evaluate import check_config
+
+    cfg = get_config("tiny")
+    cfg.control.expert_assist = "wrist"
+    with pytest.raises(ValueError, match="expert_assist must be one of"):
+        check_config(cfg)
