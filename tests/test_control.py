@@ -325,3 +325,24 @@ def test_max_plans_per_step_plans_a_sub_batch_round_robin(idm):
         _controller(idm, max_plans_per_step=-1)
     with pytest.raises(ValueError, match="d_s"):
         _controller(idm, d_s=float("nan"))
+
+
+@pytest.mark.slow
+def test_reach_precision_measures_the_tool_distance_per_gain(env16, idm):
+    """experiments.reach_precision end to end on the 16 px env with the tiny random IDM: one row per
+    gain, distances finite and non-negative, the expert's lag recorded; bad settings refused."""
+    from clover_jax.envs.chains import generate_chains
+    from experiments.reach_precision import measure
+
+    policy, params = idm
+    ctrl = FeedbackController(policy, params, NORM, None, 1)
+    out = measure(env16, ctrl, generate_chains(2, seed=0), lead=3, ahead=2, steps=3, gains=(1.0, 2.0))
+    assert set(out["gains"]) == {"1", "2"}
+    for row in out["gains"].values():
+        assert len(row["per_step_mean_m"]) == 3
+        assert all(np.isfinite(row["per_step_mean_m"])) and row["min_m"] >= 0
+    assert out["gains"]["1"]["start_m"] == out["gains"]["2"]["start_m"]  # the same starts for every gain
+    assert np.isfinite(out["expert_tracking_lag_m"]["median"])
+    assert out["embedding_distance"]["states"] == 2 * 2 * 3
+    with pytest.raises(ValueError, match="gains must be positive"):
+        measure(env16, ctrl, generate_chains(2, seed=0), gains=(0.0,))
