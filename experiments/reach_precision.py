@@ -15,6 +15,8 @@ the same rollouts (distance between its commanded target and the tool), and how 
 controller's reach-test distance D(e_cur(now), e_goal(O_g)) follows the tool's true distance to
 p_g over the visited states (Spearman; median D within 1 cm, 1-2 cm, beyond 3 cm; how often
 D < D_S = 0.02 there). The tool distance is positional only; rotation is not scored.
+`--action_frame tool` steps the IDM's part in an env whose relative actions add to the tool's
+current pose (clover_jax.envs.env, EnvConfig.action_frame) instead of the hidden target.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ import numpy as np
 
 
 def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, steps: int = 20,
-        gains=(1.0,), idm_ckpt: str = "checkpoints/policy_idm_cpu", scene_name: str = "D") -> dict:
+        gains=(1.0,), idm_ckpt: str = "checkpoints/policy_idm_cpu", scene_name: str = "D",
+        action_frame: str = "target") -> dict:
     """Load the IDM checkpoint, build the scene's env at its image size, and `measure`."""
     from clover_jax.control.closed_loop import controller_from_checkpoint
     from clover_jax.envs import chains as chains_lib
@@ -39,10 +42,12 @@ def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, s
     check_settings(chains, lead, ahead, steps, gains)
     size = int(read_meta(resolve_checkpoint_dir(idm_ckpt, "idm_ckpt"))["config"]["model"]["image_size"])
     env = PlayTableEnv(scene_name, EnvConfig(image_size=size))
+    idm_env = None if action_frame == "target" else PlayTableEnv(scene_name, EnvConfig(image_size=size,
+                                                                                       action_frame=action_frame))
     ctrl = controller_from_checkpoint(idm_ckpt, planner=None, num_subgoals=1)
     out = measure(env, ctrl, chains_lib.generate_chains(int(chains), seed=int(chain_seed)), chain_seed=chain_seed,
-                  lead=lead, ahead=ahead, steps=steps, gains=gains)
-    return {**out, "scene": scene_name, "idm_ckpt": os.path.abspath(idm_ckpt)}
+                  lead=lead, ahead=ahead, steps=steps, gains=gains, idm_env=idm_env)
+    return {**out, "scene": scene_name, "idm_ckpt": os.path.abspath(idm_ckpt), "idm_action_frame": action_frame}
 
 
 def check_settings(chains, lead, ahead, steps, gains) -> None:
@@ -55,9 +60,11 @@ def check_settings(chains, lead, ahead, steps, gains) -> None:
 
 
 def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20, ahead: int = 5, steps: int = 20,
-            gains=(1.0,)) -> dict:
+            gains=(1.0,), idm_env=None) -> dict:
     """The measurement of the module docstring for `env` (with a camera at the IDM's image size) and
-    `ctrl` (a FeedbackController: its policy, parameters and depth normalisation; no planner used)."""
+    `ctrl` (a FeedbackController: its policy, parameters and depth normalisation; no planner used).
+    idm_env: the env (same scene and camera, e.g. another EnvConfig.action_frame) that steps the
+    IDM's part; default `env` (the expert's part always runs in `env`, as the demonstrations did)."""
     from clover_jax.envs import chains as chains_lib
     from clover_jax.envs import layout
     from clover_jax.envs.env import InitialCondition
@@ -94,7 +101,7 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     def idm_part(start_b, goal_b, gain_b):
         e_goal = ctrl.embed(params, goal_b.obs["rgb"], goal_b.obs["depth"], "goal")
         p_goal = tcp_of(goal_b)
-        step = jax.vmap(env.step)
+        step = jax.vmap((idm_env or env).step)
 
         def body(st, _):
             e_cur = ctrl.embed(params, st.obs["rgb"], st.obs["depth"], "cur")
@@ -146,13 +153,15 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--gains", default="1")
     p.add_argument("--idm_ckpt", default="checkpoints/policy_idm_cpu")
+    p.add_argument("--action_frame", default="target", choices=("target", "tool"),
+                   help="the env's action frame for the IDM's part (the expert's part: target, as in the data)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     try:
         gains = [float(x) for x in a.gains.split(",") if x.strip()]
     except ValueError:
         p.error(f"--gains must be comma-separated numbers, got {a.gains!r}")
-    out = run(a.chains, a.chain_seed, a.lead, a.ahead, a.steps, gains, a.idm_ckpt)
+    out = run(a.chains, a.chain_seed, a.lead, a.ahead, a.steps, gains, a.idm_ckpt, action_frame=a.action_frame)
     print(f"expert tracking lag (target - tool): median {100 * out['expert_tracking_lag_m']['median']:.1f} cm, "
           f"p90 {100 * out['expert_tracking_lag_m']['p90']:.1f} cm", file=sys.stderr)
     print("| gain | start (cm) | after 5 | after 10 | final | min | final < 1 cm | < 2 cm |", file=sys.stderr)

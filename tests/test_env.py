@@ -208,3 +208,38 @@ def test_check_appearance_refuses_other_scenes_and_warns_when_unknown():
         scene.check_appearance({"dataset": {"scene_signature": "0000"}}, "IDM ckpt")
     with pytest.warns(UserWarning, match="no scene appearance signature"):
         scene.check_appearance({}, "old ckpt")
+
+
+def test_unknown_action_frame_is_refused():
+    from clover_jax.envs.env import EnvConfig
+
+    with pytest.raises(ValueError, match="action_frame must be one of"):
+        PlayTableEnv("A", EnvConfig(action_frame="world"))
+
+
+@pytest.mark.slow
+def test_tool_frame_actions_stop_where_the_tool_is(env, batched):
+    """After 8 steps of full +x actions then zero actions, the default (target) frame runs on to its
+    leading target; the tool frame stops near where the tool was when the commands stopped. Both
+    move +x while commanded."""
+    from clover_jax.envs.env import EnvConfig
+
+    tool_env = PlayTableEnv("A", EnvConfig(action_frame="tool"))
+    reset, step = batched
+    tool_step = jax.jit(jax.vmap(tool_env.step))
+    st0 = reset(jax.random.split(jax.random.PRNGKey(1), 1), _stack([_cond()]))
+    push = jnp.array([[1.0, 0, 0, 0, 0, 0, 1]])
+    rest = jnp.array([[0.0, 0, 0, 0, 0, 0, 1]])
+    coast = {}
+    for name, stepper in (("target", step), ("tool", tool_step)):
+        st = st0
+        for _ in range(8):
+            st = stepper(st, push)
+        x_stop = float(st.obs["robot_obs"][0, 0])
+        assert x_stop - float(st0.obs["robot_obs"][0, 0]) > 0.03
+        for _ in range(20):
+            st = stepper(st, rest)
+        coast[name] = float(st.obs["robot_obs"][0, 0]) - x_stop
+        assert np.all(np.isfinite(np.asarray(st.obs["robot_obs"])))
+    assert coast["tool"] < 0.01, coast
+    assert coast["target"] > coast["tool"] + 0.01, coast

@@ -5,7 +5,10 @@
     state = env.step(state, action)                # action [7] in [-1, 1]
 
 Actions follow CALVIN's `rel_actions`: world-frame position delta x 0.02 m and euler delta
-x 0.05 rad added to the previous *target* pose; gripper >= 0 opens, < 0 closes. The target pose
+x 0.05 rad added to the previous *target* pose (CALVIN's `use_target_pose=True`; with
+EnvConfig(action_frame="tool") they are added to the tool's current pose instead, CALVIN's
+`use_target_pose=False`: a zero action then stops the arm where it is, instead of letting it run
+on to a target that may lead it by centimetres); gripper >= 0 opens, < 0 closes. The target pose
 is turned into joint targets by damped-least-squares differential IK on the MJX Jacobian, and
 the joint position servos run for `n_substeps` physics steps (240 Hz physics, 30 Hz control).
 
@@ -27,7 +30,7 @@ from flax import struct
 from mujoco import mjx
 
 from clover_jax.envs import layout, scene
-from clover_jax.envs.rotations import euler_to_mat, mat_to_euler, quat_to_euler
+from clover_jax.envs.rotations import euler_to_mat, mat_to_euler, quat_to_euler, wrap_angle
 
 POS_SCALE = 0.02
 ROT_SCALE = 0.05
@@ -35,6 +38,7 @@ ACTION_DIM = 7
 # target positions are kept inside this box (world, m) and within MAX_TARGET_LEAD of the tcp
 WORKSPACE = np.array([[-0.55, 0.58], [-0.62, 0.30], [-0.13, 0.50]])
 MAX_TARGET_LEAD = 0.08
+ACTION_FRAMES = ("target", "tool")
 HOME_TCP = np.array([0.0, -0.10, 0.28])
 HOME_EULER = np.array([np.pi, 0.0, 0.0])
 
@@ -109,6 +113,7 @@ class EnvConfig:
     min_block_gap: float = 0.015  # m, minimum clearance between table blocks at reset
     contact_dist: float = 0.002  # m, a contact slot with dist below this counts as touching
     image_size: int = 0  # RGB-D camera resolution (square); 0 = no images in the observations
+    action_frame: str = "target"  # relative actions add to the previous target pose, or to the "tool"'s current pose
     camera_name: str = "static"
     camera: Any = None  # a prebuilt camera (render(mjx_model, mjx_data, geom_rgba) -> (rgb, depth)); overrides image_size
 
@@ -118,6 +123,8 @@ class PlayTableEnv:
 
     def __init__(self, scene_name: str = "A", config: EnvConfig | None = None):
         self.config = config or EnvConfig()
+        if self.config.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"EnvConfig.action_frame must be one of {ACTION_FRAMES}, got {self.config.action_frame!r}")
         self.variant = scene.get_scene(scene_name)
         self.scene_name = scene_name
         self.mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(
@@ -275,10 +282,15 @@ class PlayTableEnv:
 
         data = state.data
         tcp = data.site_xpos[self._tcp_site]
-        target_pos = state.info["target_pos"] + POS_SCALE * action[:3]
+        base_pos, base_euler = state.info["target_pos"], state.info["target_euler"]
+        if self.config.action_frame == "tool":  # a static choice of the env, not a traced branch
+            tool_euler = mat_to_euler(data.site_xmat[self._tcp_site].reshape(3, 3))
+            # the tool's angles unwrapped next to the previous target's (roll sits at +-pi)
+            base_pos, base_euler = tcp, base_euler + wrap_angle(tool_euler - base_euler)
+        target_pos = base_pos + POS_SCALE * action[:3]
         target_pos = tcp + jnp.clip(target_pos - tcp, -MAX_TARGET_LEAD, MAX_TARGET_LEAD)
         target_pos = jnp.clip(target_pos, WORKSPACE[:, 0], WORKSPACE[:, 1])
-        target_euler = state.info["target_euler"] + ROT_SCALE * action[3:6]
+        target_euler = base_euler + ROT_SCALE * action[3:6]
         grip = jnp.where(action[6] >= 0, 1.0, -1.0).astype(jnp.float32)
 
         q_cmd = self._ik(data, target_pos, target_euler)
