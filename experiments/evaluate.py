@@ -20,6 +20,7 @@ against the reference method), `<out>/evaluation.md` (the tables) and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -139,6 +140,9 @@ def markdown(report: dict) -> str:
     reach = methods_lib.describe_reach(report["config"]["control"])
     if reach:
         lines += [reach + "\n"]
+    if report["config"].get("action_frame", "target") != "target":
+        lines += [f"The env's relative actions add to the **{report['config']['action_frame']}** pose "
+                  "(the demonstrations and the oracle planner's expert: the target pose).\n"]
     assist = report["config"]["control"].get("expert_assist")
     if assist:
         lines += [f"Diagnostic (`control.expert_assist={assist}`): every row's "
@@ -243,8 +247,12 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
 
     if planner_kind == "oracle":
         from clover_jax.control.oracle_planner import OraclePlanner
+        from clover_jax.envs.env import PlayTableEnv
 
-        planner = OraclePlanner(env, num_frames=c.num_subgoals, stride=c.stride)
+        # the expert's future as the demonstrations recorded it: in the target frame
+        expert_env = env if env.config.action_frame == "target" else PlayTableEnv(
+            cfg.scene, dataclasses.replace(env.config, action_frame="target"))
+        planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride)
     else:
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
 
@@ -294,6 +302,10 @@ def check_config(cfg) -> list:
         raise ValueError("control.max_plans_per_step must be >= 0")
     if cfg.control.expert_assist:
         check_source(str(cfg.control.expert_assist))
+    from clover_jax.envs.env import ACTION_FRAMES
+
+    if cfg.action_frame not in ACTION_FRAMES:
+        raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {cfg.action_frame!r}")
     chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
     sizes = {}
     needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),
@@ -335,7 +347,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
     ckpt_key = "idm_ckpt" if any(r.planner for r in rows) else "bc_ckpt"
     size = int(read_meta(resolve_checkpoint_dir(cfg[ckpt_key], ckpt_key))["config"]["model"]["image_size"])
-    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size))
+    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size, action_frame=str(cfg.action_frame)))
     t0 = time.time()
     reports, walls, videos = {}, {}, []
     groups = {}

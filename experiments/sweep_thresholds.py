@@ -55,7 +55,7 @@ def run_sweep(cfg, progress: bool = True) -> dict:
     check_run_settings(cfg)
     chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
     size = int(read_meta(resolve_checkpoint_dir(cfg.idm_ckpt, "idm_ckpt"))["config"]["model"]["image_size"])
-    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size))
+    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size, action_frame=str(cfg.action_frame)))
     t0 = time.time()
     ctrl = build_controller(rows[0].planner, cfg, env, size=size)
     res = evaluate_rows(env, ctrl, rows, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),

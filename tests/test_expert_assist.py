@@ -1,4 +1,5 @@
-"""The expert-assist diagnostic: which action channels come from the expert, state bookkeeping."""
+"""The expert-assist diagnostic (which action channels come from the expert, state bookkeeping) and the
+evaluation settings it shares a check with (the env action frame)."""
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -79,4 +80,14 @@ def test_evaluate_refuses_an_unknown_source_before_compiling():
     cfg = get_config("tiny")
     cfg.control.expert_assist = "wrist"
     with pytest.raises(ValueError, match="expert_assist must be one of"):
+        check_config(cfg)
+
+
+def test_evaluate_refuses_an_unknown_action_frame_before_compiling():
+    from clover_jax.configs.evaluation import get_config
+    from experiments.evaluate import check_config
+
+    cfg = get_config("tiny")
+    cfg.action_frame = "world"
+    with pytest.raises(ValueError, match="action_frame must be one of"):
         check_config(cfg)

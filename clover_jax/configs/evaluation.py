@@ -8,7 +8,8 @@
 
 Sections:
   top level  scene, chains, chain_seed, budget (steps per subtask, CALVIN 360), batch, methods
-             (comma-separated names from clover_jax.control.methods.METHODS), checkpoints
+             (comma-separated names from clover_jax.control.methods.METHODS), checkpoints, the
+             env's action frame
   control    K, stride (oracle planner), D_S, D_R, the reach test's switches, the release's
              sub-goal timeout, open-loop intervals, which planner the ablations (open_loop,
              no_replan, timeout) use, gripper threshold override, planner cost cap, the
@@ -38,6 +39,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.idm_ckpt = "checkpoints/policy_idm_cpu"
     c.bc_ckpt = "checkpoints/policy_bc_cpu"
     c.planner_ckpt = "checkpoints/planner_cpu"
+    # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame): "target" (CALVIN's
+    # use_target_pose=True, what the demonstrations used) or "tool"; the oracle planner always
+    # rolls its expert in the target frame, so its sub-goals look like the demonstrations
+    c.action_frame = "target"
     c.failures = True  # classify failed subtasks (clover_jax.evaluation.failures)
     c.videos = 1  # GIFs of this many chains per feedback method (observation | current sub-goal)
 
