@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from clover_jax.envs import chains, layout, tasks
-from clover_jax.envs.env import InitialCondition, PlayTableEnv
+from clover_jax.envs.env import ACTION_FRAMES, EnvConfig, InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.rollout import evaluate_chains, rollout_subtask
 
@@ -28,11 +28,12 @@ def task_start_conditions(name: str, n: int, rng: np.random.Generator):
     return [InitialCondition.from_numeric(chains.numeric_state(ok[i])) for i in rng.integers(0, len(ok), n)]
 
 
-def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0) -> dict[str, np.ndarray]:
+def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0,
+                     action_frame: str = "target") -> dict[str, np.ndarray]:
     """{task: bool[seeds]} for every task whose precondition a start state can satisfy directly.
     Tasks that need a grasped or stacked block first (place_*, stack, unstack) are run after the
     expert of the task that creates that precondition (lift / stack) from the same episode."""
-    env = PlayTableEnv(scene)
+    env = PlayTableEnv(scene, EnvConfig(action_frame=action_frame))
     expert = ScriptedExpert(env)
     rng = np.random.default_rng(seed)
     names, conds, pre = [], [], []
@@ -105,12 +106,14 @@ def main(argv=None):
     p.add_argument("--budget", type=int, default=360)
     p.add_argument("--chains", type=int, default=100)
     p.add_argument("--chain-scene", default="D")
+    p.add_argument("--action_frame", default="target", choices=ACTION_FRAMES,
+                   help="the env's relative-action frame (clover_jax.envs.env.EnvConfig.action_frame)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     report = {"per_task": {}, "chains": None}
     scenes = [s for s in args.scenes.split(",") if s]
     for scene in scenes:
-        report["per_task"][scene] = per_task_success(scene, args.seeds, args.budget)
+        report["per_task"][scene] = per_task_success(scene, args.seeds, args.budget, action_frame=args.action_frame)
     if scenes:
         print(f"\n{'task':28s} " + " ".join(f"{s:>9s}" for s in scenes) + "   (successes / episodes; setup failures excluded)")
         for name in tasks.TASK_NAMES:
@@ -124,18 +127,19 @@ def main(argv=None):
             worst = min(report["per_task"][s].items(), key=lambda kv: kv[1]["success"].mean() if len(kv[1]["success"]) else 1)
             print(f"scene {s}: overall {allok.mean():.3f}; worst task {worst[0]} {worst[1]['success'].mean():.2f}")
     if args.chains > 0:
-        env = PlayTableEnv(args.chain_scene)
+        env = PlayTableEnv(args.chain_scene, EnvConfig(action_frame=args.action_frame))
         cs = chains.generate_chains(args.chains, seed=0)
         t0 = time.time()
         res = evaluate_chains(env, ScriptedExpert(env), list(cs), jax.random.PRNGKey(0), budget=args.budget)
-        print(f"\nexpert chains on scene {args.chain_scene}: {args.chains} chains in {time.time() - t0:.0f} s")
+        print(f"\nexpert chains on scene {args.chain_scene} ({args.action_frame} action frame): {args.chains} chains "
+              f"in {time.time() - t0:.0f} s")
         print("SR_1..SR_5:", " ".join(f"{x:.3f}" for x in res["sr"]), f" average length {res['avg_len']:.3f}")
         fails = {}
         for c, n in zip(cs, res["num_successes"]):
             if n < len(c.tasks):
                 fails[c.tasks[n]] = fails.get(c.tasks[n], 0) + 1
         print("first failed subtask counts:", dict(sorted(fails.items(), key=lambda kv: -kv[1])))
-        report["chains"] = {"scene": args.chain_scene, "n": args.chains, "sr": res["sr"].tolist(), "avg_len": res["avg_len"], "first_failures": fails}
+        report["chains"] = {"scene": args.chain_scene, "action_frame": args.action_frame, "n": args.chains, "sr": res["sr"].tolist(), "avg_len": res["avg_len"], "first_failures": fails}
     if args.json:
         ser = {"per_task": {s: {k: {"success_rate": float(v["success"].mean()) if len(v["success"]) else None, "n": int(len(v["success"])), "setup_failures": v["setup_failures"]} for k, v in d.items()} for s, d in report["per_task"].items()}, "chains": report["chains"]}
         with open(args.json, "w") as f:
