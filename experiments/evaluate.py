@@ -302,10 +302,9 @@ def check_config(cfg) -> list:
         raise ValueError("control.max_plans_per_step must be >= 0")
     if cfg.control.expert_assist:
         check_source(str(cfg.control.expert_assist))
-    from clover_jax.envs.env import ACTION_FRAMES
+    from clover_jax.envs.env import check_action_frame
 
-    if cfg.action_frame not in ACTION_FRAMES:
-        raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {cfg.action_frame!r}")
+    check_action_frame(str(cfg.action_frame))
     chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
     sizes = {}
     needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),

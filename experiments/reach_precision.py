@@ -1,6 +1,6 @@
 """How close the IDM brings the arm to one fixed sub-goal: the precision the closed loop can reach.
 
-    python -m experiments.reach_precision --chains 32 --gains 1,1.5,2 --out docs/results/reach_precision.json
+    python -m experiments.reach_precision --chains 32 --gains 1,1.5,2 --out docs/results/reach_precision_D32.json
 
 For each of N scene-D chain starts (the chain's first subtask) the scripted expert acts for `lead`
 steps (state S, mid-task), then `ahead` steps more; the frame it ends on is the goal O_g and its
@@ -71,6 +71,7 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     from clover_jax.envs.experts import ScriptedExpert
     from clover_jax.envs.rollout import rollout_subtask
     from clover_jax.models.policy import cosine_distance
+    from experiments.embedding_distance import spearman
 
     check_settings(len(chain_list), lead, ahead, steps, gains)
     gains = [float(g) for g in gains]
@@ -122,9 +123,8 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     # does the reach test's distance D(e_cur(now), e_goal(goal)) say where the tool is? (every visited
     # state of every gain, before its action)
     tb, eb = tool_before.ravel(), emb_before.ravel()
-    rank = lambda x: np.argsort(np.argsort(x))
     out["embedding_distance"] = {
-        "spearman_vs_tool_distance": float(np.corrcoef(rank(tb), rank(eb))[0, 1]),
+        "spearman_vs_tool_distance": spearman(tb, eb),
         "median_D_tool_within_1cm": float(np.median(eb[tb < 0.01])) if np.any(tb < 0.01) else None,
         "median_D_tool_1_to_2cm": float(np.median(eb[(tb >= 0.01) & (tb < 0.02)])) if np.any((tb >= 0.01) & (tb < 0.02)) else None,
         "median_D_tool_beyond_3cm": float(np.median(eb[tb >= 0.03])) if np.any(tb >= 0.03) else None,
@@ -145,6 +145,8 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
 
 
 def main(argv=None):
+    from clover_jax.envs.env import ACTION_FRAMES
+
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--chains", type=int, default=32)
     p.add_argument("--chain_seed", type=int, default=0)
@@ -153,7 +155,7 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--gains", default="1")
     p.add_argument("--idm_ckpt", default="checkpoints/policy_idm_cpu")
-    p.add_argument("--action_frame", default="target", choices=("target", "tool"),
+    p.add_argument("--action_frame", default="target", choices=ACTION_FRAMES,
                    help="the env's action frame for the IDM's part (the expert's part: target, as in the data)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)

@@ -118,13 +118,19 @@ class EnvConfig:
     camera: Any = None  # a prebuilt camera (render(mjx_model, mjx_data, geom_rgba) -> (rgb, depth)); overrides image_size
 
 
+def check_action_frame(frame: str) -> str:
+    """`frame` if it is one of ACTION_FRAMES, else a ValueError naming the valid ones."""
+    if frame not in ACTION_FRAMES:
+        raise ValueError(f"EnvConfig.action_frame must be one of {ACTION_FRAMES}, got {frame!r}")
+    return frame
+
+
 class PlayTableEnv:
     """Batched-friendly env: pure `reset`/`step` functions of (rng, condition) / (state, action)."""
 
     def __init__(self, scene_name: str = "A", config: EnvConfig | None = None):
         self.config = config or EnvConfig()
-        if self.config.action_frame not in ACTION_FRAMES:
-            raise ValueError(f"EnvConfig.action_frame must be one of {ACTION_FRAMES}, got {self.config.action_frame!r}")
+        check_action_frame(self.config.action_frame)
         self.variant = scene.get_scene(scene_name)
         self.scene_name = scene_name
         self.mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(
