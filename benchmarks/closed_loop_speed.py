@@ -18,6 +18,7 @@ as a table and JSON; compare ratios from one run (this machine is noisy).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -45,13 +46,14 @@ def measure(batch: int, steps: int, a) -> dict:
     from clover_jax.control.oracle_planner import OraclePlanner
     from clover_jax.data.loaders import normalize_policy_frames
     from clover_jax.envs import tasks
-    from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
+    from clover_jax.envs.env import InitialCondition, PlayTableEnv, env_config_for
     from clover_jax.envs.rollout import rollout_subtask
     from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
     ckpt = resolve_checkpoint_dir(a.ckpt, "--ckpt")
-    size = int(read_meta(ckpt)["config"]["model"]["image_size"])
-    env = PlayTableEnv("D", EnvConfig(image_size=size))
+    meta = read_meta(ckpt)
+    size = int(meta["config"]["model"]["image_size"])
+    env = PlayTableEnv("D", env_config_for(meta.get("dataset_stats"), image_size=size))
     if a.planner == "oracle":
         planner = OraclePlanner(env, num_frames=8, stride=5)
     else:
@@ -67,7 +69,7 @@ def measure(batch: int, steps: int, a) -> dict:
     tid = jnp.full((batch,), tasks.task_index("open_drawer"), jnp.int32)
     out = {"batch": batch}
 
-    blind = PlayTableEnv("D", EnvConfig(image_size=0))
+    blind = PlayTableEnv("D", dataclasses.replace(env.config, image_size=0))
     blind_states = jax.jit(jax.vmap(blind.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), batch), cond)
     _, out["physics_s"] = _time(jax.jit(jax.vmap(blind.step)), blind_states, actions)
     render = jax.jit(jax.vmap(lambda d, info: env.camera.render(env.mjx_model, d, env.geom_rgba(info))))

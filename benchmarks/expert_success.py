@@ -29,11 +29,11 @@ def task_start_conditions(name: str, n: int, rng: np.random.Generator):
 
 
 def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0,
-                     action_frame: str = "target") -> dict[str, np.ndarray]:
+                     env_config: EnvConfig | None = None) -> dict[str, np.ndarray]:
     """{task: bool[seeds]} for every task whose precondition a start state can satisfy directly.
     Tasks that need a grasped or stacked block first (place_*, stack, unstack) are run after the
     expert of the task that creates that precondition (lift / stack) from the same episode."""
-    env = PlayTableEnv(scene, EnvConfig(action_frame=action_frame))
+    env = PlayTableEnv(scene, env_config)
     expert = ScriptedExpert(env)
     rng = np.random.default_rng(seed)
     names, conds, pre = [], [], []
@@ -108,12 +108,15 @@ def main(argv=None):
     p.add_argument("--chain-scene", default="D")
     p.add_argument("--action_frame", default="target", choices=ACTION_FRAMES,
                    help="the env's relative-action frame (clover_jax.envs.env.EnvConfig.action_frame)")
+    p.add_argument("--pos_scale", type=float, default=EnvConfig.pos_scale, help="m per unit position action")
+    p.add_argument("--rot_scale", type=float, default=EnvConfig.rot_scale, help="rad per unit rotation action")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
+    env_config = EnvConfig(action_frame=args.action_frame, pos_scale=args.pos_scale, rot_scale=args.rot_scale)
     report = {"per_task": {}, "chains": None}
     scenes = [s for s in args.scenes.split(",") if s]
     for scene in scenes:
-        report["per_task"][scene] = per_task_success(scene, args.seeds, args.budget, action_frame=args.action_frame)
+        report["per_task"][scene] = per_task_success(scene, args.seeds, args.budget, env_config=env_config)
     if scenes:
         print(f"\n{'task':28s} " + " ".join(f"{s:>9s}" for s in scenes) + "   (successes / episodes; setup failures excluded)")
         for name in tasks.TASK_NAMES:
@@ -127,11 +130,12 @@ def main(argv=None):
             worst = min(report["per_task"][s].items(), key=lambda kv: kv[1]["success"].mean() if len(kv[1]["success"]) else 1)
             print(f"scene {s}: overall {allok.mean():.3f}; worst task {worst[0]} {worst[1]['success'].mean():.2f}")
     if args.chains > 0:
-        env = PlayTableEnv(args.chain_scene, EnvConfig(action_frame=args.action_frame))
+        env = PlayTableEnv(args.chain_scene, env_config)
         cs = chains.generate_chains(args.chains, seed=0)
         t0 = time.time()
         res = evaluate_chains(env, ScriptedExpert(env), list(cs), jax.random.PRNGKey(0), budget=args.budget)
-        print(f"\nexpert chains on scene {args.chain_scene} ({args.action_frame} action frame): {args.chains} chains "
+        print(f"\nexpert chains on scene {args.chain_scene} ({args.action_frame} action frame, "
+              f"pos_scale {args.pos_scale}, rot_scale {args.rot_scale}): {args.chains} chains "
               f"in {time.time() - t0:.0f} s")
         print("SR_1..SR_5:", " ".join(f"{x:.3f}" for x in res["sr"]), f" average length {res['avg_len']:.3f}")
         fails = {}
@@ -139,7 +143,7 @@ def main(argv=None):
             if n < len(c.tasks):
                 fails[c.tasks[n]] = fails.get(c.tasks[n], 0) + 1
         print("first failed subtask counts:", dict(sorted(fails.items(), key=lambda kv: -kv[1])))
-        report["chains"] = {"scene": args.chain_scene, "action_frame": args.action_frame, "n": args.chains, "sr": res["sr"].tolist(), "avg_len": res["avg_len"], "first_failures": fails}
+        report["chains"] = {"scene": args.chain_scene, "action_frame": args.action_frame, "pos_scale": args.pos_scale, "rot_scale": args.rot_scale, "n": args.chains, "sr": res["sr"].tolist(), "avg_len": res["avg_len"], "first_failures": fails}
     if args.json:
         ser = {"per_task": {s: {k: {"success_rate": float(v["success"].mean()) if len(v["success"]) else None, "n": int(len(v["success"])), "setup_failures": v["setup_failures"]} for k, v in d.items()} for s, d in report["per_task"].items()}, "chains": report["chains"]}
         with open(args.json, "w") as f:

@@ -36,7 +36,7 @@ import numpy as np
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.envs import scene as scene_lib
 from clover_jax.envs import tasks
-from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
+from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv, action_space
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.rollout import rollout_subtask
 from data_pipelines import generate
@@ -70,13 +70,24 @@ def _episodes_from_expert(obs: dict, action: np.ndarray, run: np.ndarray, rows) 
     return out
 
 
+def idm_env_config(config) -> EnvConfig:
+    """The env config the DAgger data is collected in: the camera of the config, the action space
+    of the IDM's demonstrations (its checkpoint's dataset statistics), so the relabelled actions
+    mean what the demonstrations' do."""
+    from clover_jax.envs.env import env_config_for
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    meta = read_meta(resolve_checkpoint_dir(config.idm_ckpt, "idm_ckpt"))
+    return env_config_for(meta.get("dataset_stats"), image_size=int(config.image_size))
+
+
 def scene_episodes(config, scene: str, scene_index: int, n: int, start: int, stats: dict):
     """Yields the writer's episode dicts for the first `n` chains of `scene`, from chain `start`
     (rounded down to a batch)."""
     from clover_jax.control.closed_loop import controller_from_checkpoint
     from clover_jax.control.oracle_planner import OraclePlanner
 
-    env = PlayTableEnv(scene, EnvConfig(image_size=config.image_size))
+    env = PlayTableEnv(scene, idm_env_config(config))
     ctrl = controller_from_checkpoint(config.idm_ckpt, OraclePlanner(env, 8, 5), 8,
                                       max_plans_per_step=int(config.max_plans_per_step))
     if ctrl.policy.image_size != config.image_size:
@@ -147,7 +158,8 @@ def collect(config, out: str, progress: bool = True) -> dict:
         raise FileNotFoundError(f"no IDM checkpoint at {config.idm_ckpt!r} (config.idm_ckpt / --idm_ckpt)")
     writer = RLDSWriter(out, "train", height=config.image_size, width=config.image_size,
                         episodes_per_shard=config.episodes_per_shard, progress=progress,
-                        scene_signature=scene_lib.appearance_signature())
+                        scene_signature=scene_lib.appearance_signature(),
+                        action_space=action_space(idm_env_config(config)))
     if writer.complete:
         print(f"split 'train' already complete in {out}")
         return {}

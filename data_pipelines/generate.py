@@ -32,6 +32,7 @@ import numpy as np
 from clover_jax.envs import chains as chains_lib
 from clover_jax.envs import scene as scene_lib
 from clover_jax.envs import tasks
+from clover_jax.envs import env as env_lib
 from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.sequences import SequenceRecorder
@@ -56,6 +57,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.length_probs = (0.3, 0.25, 0.2, 0.15, 0.1)  # P(sequence of 1..5 subtasks)
     c.noise_fraction = 0.25  # episodes with action noise
     c.noise_scale = 0.3
+    # the env's action space (clover_jax.envs.env.EnvConfig), recorded in the dataset's metadata
+    c.action_frame = "target"
+    c.pos_scale = env_lib.POS_SCALE
+    c.rot_scale = env_lib.ROT_SCALE
     if preset == "tiny":
         c.image_size = 16
         c.episodes_per_scene = 4
@@ -102,9 +107,15 @@ def _stack(xs):
     return jax.tree.map(lambda *x: jnp.stack(x), *xs)
 
 
+def env_config(config) -> EnvConfig:
+    """The EnvConfig the demonstrations are recorded in (camera resolution and action space)."""
+    return EnvConfig(image_size=config.image_size, action_frame=config.action_frame,
+                     pos_scale=float(config.pos_scale), rot_scale=float(config.rot_scale))
+
+
 def scene_episodes(config, scene: str, scene_index: int, split: str, n: int, start: int, stats: dict):
     """Yields episode dicts for the writer, starting at episode `start` (rounded down to a batch)."""
-    env = PlayTableEnv(scene, EnvConfig(image_size=config.image_size))
+    env = PlayTableEnv(scene, env_config(config))
     rec = SequenceRecorder(env, ScriptedExpert(env), budget=config.subtask_budget)
     specs = episode_plan(config, scene_index, split, n)
     bs = config.batch_size
@@ -149,7 +160,8 @@ def generate(config, out: str, progress: bool = True) -> dict:
         scenes = [s for s in scenes.split(",") if s]
         writer = RLDSWriter(out, split, height=config.image_size, width=config.image_size,
                             episodes_per_shard=config.episodes_per_shard, progress=progress,
-                            scene_signature=scene_lib.appearance_signature())
+                            scene_signature=scene_lib.appearance_signature(),
+                            action_space=env_lib.action_space(env_config(config)))
         if writer.complete:
             print(f"split {split!r} already complete in {out}")
             continue

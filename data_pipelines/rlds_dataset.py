@@ -219,11 +219,14 @@ def _locked(path: str):
 
 
 def write_tfds_metadata(path: str, height: int, width: int, lang_dim: int = LANG_DIM,
-                        description: str = "", scene_signature: str | None = None) -> None:
+                        description: str = "", scene_signature: str | None = None,
+                        action_space: dict | None = None) -> None:
     """(Re)write dataset_info.json, features.json, metadata.json for every split's completed shards.
 
     scene_signature: `clover_jax.envs.scene.appearance_signature()` of the scenes the frames were
     rendered from (None: not rendered from them, e.g. synthetic test data; the key is left out).
+    action_space: `clover_jax.envs.env.action_space(config)` of the env the actions were taken in
+    (None: left out; readers then assume the legacy target frame).
 
     Call under the directory lock. Files are produced in a staging folder and renamed into place
     (dataset_info.json last), so a reader sees either the old or the new metadata.
@@ -251,7 +254,8 @@ def write_tfds_metadata(path: str, height: int, width: int, lang_dim: int = LANG
         features=make_features(height, width, lang_dim),
         metadata=tfds.core.MetadataDict(height=int(height), width=int(width), lang_dim=int(lang_dim),
                                         format_version=FORMAT_VERSION,
-                                        **({"scene_signature": scene_signature} if scene_signature else {})),
+                                        **({"scene_signature": scene_signature} if scene_signature else {}),
+                                        **({"action_space": dict(action_space)} if action_space else {})),
         split_dict=splits_lib.SplitDict(split_infos), disable_shuffling=True)
     info.set_file_format("array_record")
     stage = os.path.join(path, f".meta-tmp-{os.getpid()}")
@@ -278,11 +282,13 @@ class RLDSWriter:
         scene_signature: the appearance signature of the scenes the frames come from
             (`clover_jax.envs.scene.appearance_signature()`), recorded in metadata.json; a split
             of another signature cannot join the directory or resume it.
+        action_space: the env's action space (`clover_jax.envs.env.action_space`), recorded the
+            same way and guarded the same way.
     """
 
     def __init__(self, path: str, split: str, *, height: int, width: int, episodes_per_shard: int = 64,
                  encoder: Any = None, progress: bool = True, description: str = "",
-                 scene_signature: str | None = None):
+                 scene_signature: str | None = None, action_space: dict | None = None):
         if not split or not split.replace("_", "").isalnum():
             raise ValueError(f"split name must be alphanumeric/underscore, got {split!r}")
         if episodes_per_shard < 1:
@@ -302,6 +308,9 @@ class RLDSWriter:
         self.scene_signature = scene_signature or None
         if self.scene_signature:
             self.config["scene_signature"] = self.scene_signature
+        self.action_space = dict(action_space) if action_space else None
+        if self.action_space:
+            self.config["action_space"] = self.action_space
         with _locked(self.path):
             self._check_other_splits()
             prog = read_json(progress_path(self.path, split))
@@ -325,6 +334,9 @@ class RLDSWriter:
         if meta and meta.get("scene_signature") != self.scene_signature:
             raise DatasetFormatError(f"{self.path!r} holds frames of scene appearance {meta.get('scene_signature')}; "
                                      f"cannot add split {self.split!r} rendered with {self.scene_signature}")
+        if meta and meta.get("action_space") != self.action_space:
+            raise DatasetFormatError(f"{self.path!r} holds actions in the action space {meta.get('action_space')}; "
+                                     f"cannot add split {self.split!r} with actions in {self.action_space}")
 
     def _verify_shards(self):
         for s in self._prog["shards"]:
@@ -378,7 +390,7 @@ class RLDSWriter:
             self._prog["shards"].append(entry)
             write_json_atomic(progress_path(self.path, self.split), self._prog)
             write_tfds_metadata(self.path, self.height, self.width, description=self.description,
-                                scene_signature=self.scene_signature)
+                                scene_signature=self.scene_signature, action_space=self.action_space)
 
     def write(self, episodes: Iterable[dict], total: int | None = None) -> dict:
         """Write all `episodes` (fixed order) and mark the split complete; returns a summary dict.
@@ -437,7 +449,7 @@ class RLDSWriter:
                 self._prog["complete"] = True
                 write_json_atomic(progress_path(self.path, self.split), self._prog)
                 write_tfds_metadata(self.path, self.height, self.width, description=self.description,
-                                    scene_signature=self.scene_signature)
+                                    scene_signature=self.scene_signature, action_space=self.action_space)
         finally:
             if bar is not None:
                 bar.close()
@@ -450,8 +462,9 @@ class RLDSWriter:
 
 def write_split(path: str, split: str, episodes: Iterable[dict], *, height: int, width: int,
                 episodes_per_shard: int = 64, encoder: Any = None, progress: bool = True,
-                total: int | None = None, scene_signature: str | None = None) -> dict:
+                total: int | None = None, scene_signature: str | None = None,
+                action_space: dict | None = None) -> dict:
     """Convenience: RLDSWriter(...).write(episodes); resumes when `path` holds a partial split."""
     w = RLDSWriter(path, split, height=height, width=width, episodes_per_shard=episodes_per_shard,
-                   encoder=encoder, progress=progress, scene_signature=scene_signature)
+                   encoder=encoder, progress=progress, scene_signature=scene_signature, action_space=action_space)
     return w.write(episodes, total=total)

@@ -140,9 +140,12 @@ def markdown(report: dict) -> str:
     reach = methods_lib.describe_reach(report["config"]["control"])
     if reach:
         lines += [reach + "\n"]
-    if report["config"].get("action_frame", "target") != "target":
-        lines += [f"The env's relative actions add to the **{report['config']['action_frame']}** pose "
-                  "(the demonstrations and the oracle planner's expert: the target pose).\n"]
+    space, data_space = report.get("action_space"), report.get("data_action_space")
+    if space and space != data_space:
+        lines += [f"Diagnostic: the env's action space is **{space}**, the policy's demonstrations (and the oracle "
+                  f"planner's expert) used {data_space}.\n"]
+    elif space:
+        lines += [f"Actions in the demonstrations' action space: {space}.\n"]
     assist = report["config"]["control"].get("expert_assist")
     if assist:
         lines += [f"Diagnostic (`control.expert_assist={assist}`): every row's "
@@ -249,9 +252,9 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.control.oracle_planner import OraclePlanner
         from clover_jax.envs.env import PlayTableEnv
 
-        # the expert's future as the demonstrations recorded it: in the target frame
-        expert_env = env if env.config.action_frame == "target" else PlayTableEnv(
-            cfg.scene, dataclasses.replace(env.config, action_frame="target"))
+        # the expert's future as the demonstrations recorded it: in their action space
+        data_cfg = demonstration_env_config(cfg, "idm_ckpt")
+        expert_env = env if env.config == data_cfg else PlayTableEnv(cfg.scene, data_cfg)
         planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride)
     else:
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
@@ -304,7 +307,8 @@ def check_config(cfg) -> list:
         check_source(str(cfg.control.expert_assist))
     from clover_jax.envs.env import check_action_frame
 
-    check_action_frame(str(cfg.action_frame))
+    if cfg.action_frame:
+        check_action_frame(str(cfg.action_frame))
     chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
     sizes = {}
     needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),
@@ -335,18 +339,37 @@ def main(argv=None):
     print(markdown(report), file=sys.stderr)
 
 
+def demonstration_env_config(cfg, ckpt_key: str):
+    """The EnvConfig of the policy checkpoint `cfg[ckpt_key]`'s demonstrations: its camera size
+    and the action space its training data recorded (clover_jax.envs.env.env_config_for)."""
+    from clover_jax.envs.env import env_config_for
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    meta = read_meta(resolve_checkpoint_dir(cfg[ckpt_key], ckpt_key))
+    return env_config_for(meta.get("dataset_stats"), image_size=int(meta["config"]["model"]["image_size"]))
+
+
+def evaluation_env(cfg, ckpt_key: str):
+    """The scene-`cfg.scene` env a policy checkpoint is rolled out in: the demonstrations' camera
+    and action space, the frame overridden by `cfg.action_frame` when that is set."""
+    from clover_jax.envs.env import PlayTableEnv
+
+    data_cfg = demonstration_env_config(cfg, ckpt_key)
+    env_cfg = dataclasses.replace(data_cfg, action_frame=str(cfg.action_frame)) if cfg.action_frame else data_cfg
+    return PlayTableEnv(cfg.scene, env_cfg), data_cfg
+
+
 def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     """The whole evaluation of `cfg` (clover_jax.configs.evaluation) -> the report dict."""
     from clover_jax.envs import chains as chains_lib
-    from clover_jax.envs.env import EnvConfig, PlayTableEnv
+    from clover_jax.envs.env import action_space
     from clover_jax.evaluation import stats
-    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
     rows = check_config(cfg)
     chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
     ckpt_key = "idm_ckpt" if any(r.planner for r in rows) else "bc_ckpt"
-    size = int(read_meta(resolve_checkpoint_dir(cfg[ckpt_key], ckpt_key))["config"]["model"]["image_size"])
-    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size, action_frame=str(cfg.action_frame)))
+    env, data_cfg = evaluation_env(cfg, ckpt_key)
+    size = env.config.image_size
     t0 = time.time()
     reports, walls, videos = {}, {}, []
     groups = {}
@@ -374,6 +397,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
         ("planner_ckpt", any(r.planner == "diffusion" for r in rows))) if used}
     return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents, "num_chains": len(chains),
             "methods": reports, "reference": ref, "paired_vs_reference": paired,
+            "action_space": action_space(env.config), "data_action_space": action_space(data_cfg),
             "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls, "videos": videos,
             "device": str(jax.devices()[0].platform)}
 

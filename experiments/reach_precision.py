@@ -15,12 +15,14 @@ the same rollouts (distance between its commanded target and the tool), and how 
 controller's reach-test distance D(e_cur(now), e_goal(O_g)) follows the tool's true distance to
 p_g over the visited states (Spearman; median D within 1 cm, 1-2 cm, beyond 3 cm; how often
 D < D_S = 0.02 there). The tool distance is positional only; rotation is not scored.
-`--action_frame tool` steps the IDM's part in an env whose relative actions add to the tool's
-current pose (clover_jax.envs.env, EnvConfig.action_frame) instead of the hidden target.
+Both parts act in the action space the IDM's demonstrations recorded; `--action_frame target|tool`
+steps the IDM's part in an env of the other frame instead (a diagnostic; clover_jax.envs.env,
+EnvConfig.action_frame).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -32,18 +34,20 @@ import numpy as np
 
 def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, steps: int = 20,
         gains=(1.0,), idm_ckpt: str = "checkpoints/policy_idm_cpu", scene_name: str = "D",
-        action_frame: str = "target") -> dict:
+        action_frame: str = "") -> dict:
     """Load the IDM checkpoint, build the scene's env at its image size, and `measure`."""
     from clover_jax.control.closed_loop import controller_from_checkpoint
     from clover_jax.envs import chains as chains_lib
-    from clover_jax.envs.env import EnvConfig, PlayTableEnv
+    from clover_jax.envs.env import PlayTableEnv, env_config_for
     from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
     check_settings(chains, lead, ahead, steps, gains)
-    size = int(read_meta(resolve_checkpoint_dir(idm_ckpt, "idm_ckpt"))["config"]["model"]["image_size"])
-    env = PlayTableEnv(scene_name, EnvConfig(image_size=size))
-    idm_env = None if action_frame == "target" else PlayTableEnv(scene_name, EnvConfig(image_size=size,
-                                                                                       action_frame=action_frame))
+    meta = read_meta(resolve_checkpoint_dir(idm_ckpt, "idm_ckpt"))
+    data_cfg = env_config_for(meta.get("dataset_stats"), image_size=int(meta["config"]["model"]["image_size"]))
+    env = PlayTableEnv(scene_name, data_cfg)
+    action_frame = action_frame or data_cfg.action_frame
+    idm_env = None if action_frame == data_cfg.action_frame else PlayTableEnv(
+        scene_name, dataclasses.replace(data_cfg, action_frame=action_frame))
     ctrl = controller_from_checkpoint(idm_ckpt, planner=None, num_subgoals=1)
     out = measure(env, ctrl, chains_lib.generate_chains(int(chains), seed=int(chain_seed)), chain_seed=chain_seed,
                   lead=lead, ahead=ahead, steps=steps, gains=gains, idm_env=idm_env)
@@ -155,8 +159,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--gains", default="1")
     p.add_argument("--idm_ckpt", default="checkpoints/policy_idm_cpu")
-    p.add_argument("--action_frame", default="target", choices=ACTION_FRAMES,
-                   help="the env's action frame for the IDM's part (the expert's part: target, as in the data)")
+    p.add_argument("--action_frame", default="", choices=("",) + ACTION_FRAMES,
+                   help="the env's action frame for the IDM's part (default: the demonstrations'; the expert's "
+                        "part always acts in the demonstrations' action space)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     try:

@@ -44,18 +44,17 @@ def sweep_rows(cfg) -> list[MethodRow]:
 
 def run_sweep(cfg, progress: bool = True) -> dict:
     from clover_jax.envs import chains as chains_lib
-    from clover_jax.envs.env import EnvConfig, PlayTableEnv
-    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+    from clover_jax.envs.env import action_space
     from experiments.evaluate import (_finite_json, build_controller, check_run_settings, checkpoint_identity,
-                                      evaluate_rows, row_report)
+                                      evaluation_env, evaluate_rows, row_report)
 
     import json
 
     rows = sweep_rows(cfg)
     check_run_settings(cfg)
     chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
-    size = int(read_meta(resolve_checkpoint_dir(cfg.idm_ckpt, "idm_ckpt"))["config"]["model"]["image_size"])
-    env = PlayTableEnv(cfg.scene, EnvConfig(image_size=size, action_frame=str(cfg.action_frame)))
+    env, data_cfg = evaluation_env(cfg, "idm_ckpt")
+    size = env.config.image_size
     t0 = time.time()
     ctrl = build_controller(rows[0].planner, cfg, env, size=size)
     res = evaluate_rows(env, ctrl, rows, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
@@ -69,7 +68,8 @@ def run_sweep(cfg, progress: bool = True) -> dict:
     return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents,
             "num_chains": len(chains), "grid": [{"label": r.label, "d_s": r.d_s,
                                                  "d_r": r.d_r if math.isfinite(r.d_r) else "off"} for r in rows],
-            "points": points, "wall_s": round(time.time() - t0, 1)}
+            "points": points, "action_space": action_space(env.config),
+            "data_action_space": action_space(data_cfg), "wall_s": round(time.time() - t0, 1)}
 
 
 def markdown(report: dict) -> str:

@@ -317,6 +317,27 @@ def test_scene_signature_is_recorded_and_guards_the_directory(tmp_path):
     assert FrameTable.load(unsigned, "train", height=H, width=W).scene_signature is None
 
 
+def test_action_space_is_recorded_and_guards_the_directory(tmp_path):
+    from clover_jax.data.loaders import compute_statistics
+
+    space = {"frame": "tool", "pos_scale": 0.07, "rot_scale": 0.2}
+    path = str(tmp_path / "tool")
+    _write(path, "train", n=2, action_space=space)
+    with open(os.path.join(path, "metadata.json")) as f:
+        assert json.load(f)["action_space"] == space
+    t = FrameTable.load(path, "train", height=H, width=W)
+    assert t.action_space == space and compute_statistics(t)["action_space"] == space
+    with pytest.raises(DatasetFormatError, match="holds actions in the action space.*cannot add split 'validation'"):
+        RLDSWriter(path, "validation", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(),
+                   action_space={"frame": "target", "pos_scale": 0.02, "rot_scale": 0.05})
+    legacy = str(tmp_path / "legacy")
+    _write(legacy, "train", n=2)
+    old = FrameTable.load(legacy, "train", height=H, width=W)
+    assert old.action_space is None
+    with pytest.raises(ValueError, match="action space"):
+        FrameTable.concatenate([t, old])
+
+
 def test_concatenated_tables_and_the_mixture_loader(dataset, table, tmp_path):
     from clover_jax.configs.policy import get_config
     from clover_jax.data.loaders import policy_data_source

@@ -39,10 +39,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.idm_ckpt = "checkpoints/policy_idm_cpu"
     c.bc_ckpt = "checkpoints/policy_bc_cpu"
     c.planner_ckpt = "checkpoints/planner_cpu"
-    # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame): "target" (CALVIN's
-    # use_target_pose=True, what the demonstrations used) or "tool"; the oracle planner always
-    # rolls its expert in the target frame, so its sub-goals look like the demonstrations
-    c.action_frame = "target"
+    # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
+    # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
+    # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The
+    # oracle planner's expert always acts in the demonstrations' action space.
+    c.action_frame = ""
     c.failures = True  # classify failed subtasks (clover_jax.evaluation.failures)
     c.videos = 1  # GIFs of this many chains per feedback method (observation | current sub-goal)
 

@@ -81,6 +81,8 @@ class FrameTable:
     fingerprint: sha256 over the split's shard hashes (identifies the data for caches)
     scene_signature: the appearance signature the frames were rendered with (metadata.json;
         None for data that predates it or was not rendered from the scenes)
+    action_space: the env action space the actions were taken in (metadata.json; None for data
+        that predates it: the legacy target frame, clover_jax.envs.env.LEGACY_ACTION_SPACE)
     """
 
     path: str
@@ -102,6 +104,7 @@ class FrameTable:
     episode_scene: list
     fingerprint: str
     scene_signature: str | None = None
+    action_space: dict | None = None
 
     @property
     def num_frames(self) -> int:
@@ -165,7 +168,7 @@ class FrameTable:
                    robot_obs=robot_obs, frame_seg=frame_seg, seg_start=np.asarray(seg_start, np.int64), seg_end=np.asarray(seg_end, np.int64),
                    seg_sentence=np.asarray(seg_sentence, np.int32), seg_task=seg_task, sentences=list(sentences),
                    sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp,
-                   scene_signature=meta.get("scene_signature"))
+                   scene_signature=meta.get("scene_signature"), action_space=meta.get("action_space"))
 
     @classmethod
     def concatenate(cls, tables: list["FrameTable"]) -> "FrameTable":
@@ -185,6 +188,9 @@ class FrameTable:
             if tb.scene_signature != first.scene_signature:
                 raise ValueError(f"cannot mix {tb.path!r} (scene signature {tb.scene_signature}) with {first.path!r} "
                                  f"({first.scene_signature}): the frames were rendered from different scenes")
+            if tb.action_space != first.action_space:
+                raise ValueError(f"cannot mix {tb.path!r} (action space {tb.action_space}) with {first.path!r} "
+                                 f"({first.action_space}): the actions mean different motions")
         sentences: dict[str, int] = {}
         emb, seg_sentence, offsets = [], [], np.cumsum([0] + [tb.num_frames for tb in tables])
         seg_counts = np.cumsum([0] + [len(tb.seg_start) for tb in tables])
@@ -207,7 +213,7 @@ class FrameTable:
                    sentences=list(sentences), sentence_emb=np.stack(emb),
                    episode_ids=sum((list(tb.episode_ids) for tb in tables), []),
                    episode_scene=sum((list(tb.episode_scene) for tb in tables), []), fingerprint=fp,
-                   scene_signature=first.scene_signature)
+                   scene_signature=first.scene_signature, action_space=first.action_space)
 
 
 def compute_statistics(table: FrameTable) -> dict:
@@ -244,6 +250,7 @@ def compute_statistics(table: FrameTable) -> dict:
     return {
         "version": STATS_VERSION, "split": table.split, "fingerprint": table.fingerprint,
         "scene_signature": table.scene_signature,
+        "action_space": table.action_space,
         "height": table.height, "width": table.width,
         "num_episodes": len(table.episode_ids), "num_steps": table.num_frames, "num_segments": int(len(seg_len)),
         "segment_length": {"min": int(seg_len.min()), "max": int(seg_len.max()), "mean": float(seg_len.mean())},

@@ -4,8 +4,8 @@
     state = env.reset(rng, initial_condition)      # jit/vmap-able
     state = env.step(state, action)                # action [7] in [-1, 1]
 
-Actions follow CALVIN's `rel_actions`: world-frame position delta x 0.02 m and euler delta
-x 0.05 rad added to the previous *target* pose (CALVIN's `use_target_pose=True`; with
+Actions follow CALVIN's `rel_actions`: world-frame position delta x `pos_scale` (0.02 m by
+default) and euler delta x `rot_scale` (0.05 rad) added to the previous *target* pose (CALVIN's `use_target_pose=True`; with
 EnvConfig(action_frame="tool") they are added to the tool's current pose instead, CALVIN's
 `use_target_pose=False`: a zero action then stops the arm where it is, instead of letting it run
 on to a target that may lead it by centimetres); gripper >= 0 opens, < 0 closes. The target pose
@@ -114,8 +114,44 @@ class EnvConfig:
     contact_dist: float = 0.002  # m, a contact slot with dist below this counts as touching
     image_size: int = 0  # RGB-D camera resolution (square); 0 = no images in the observations
     action_frame: str = "target"  # relative actions add to the previous target pose, or to the "tool"'s current pose
+    pos_scale: float = POS_SCALE  # m of target motion per unit of action[:3]
+    rot_scale: float = ROT_SCALE  # rad of target rotation per unit of action[3:6]
     camera_name: str = "static"
     camera: Any = None  # a prebuilt camera (render(mjx_model, mjx_data, geom_rgba) -> (rgb, depth)); overrides image_size
+
+
+def action_space(config: EnvConfig) -> dict:
+    """The meaning of an action in an env built with `config` (JSON-able): its frame and scales.
+    Recorded with the demonstrations, so a policy is rolled out in the action space it learned."""
+    return {"frame": check_action_frame(config.action_frame), "pos_scale": float(config.pos_scale),
+            "rot_scale": float(config.rot_scale)}
+
+
+# data written before action spaces were recorded used these
+LEGACY_ACTION_SPACE = {"frame": "target", "pos_scale": POS_SCALE, "rot_scale": ROT_SCALE}
+
+
+def recorded_action_space(stats: dict | None) -> dict:
+    """The action space in dataset metadata or a checkpoint's dataset statistics (policy loaders
+    nest the dataset's figures under "dataset"); LEGACY_ACTION_SPACE when none is recorded."""
+    s = stats or {}
+    return dict(s.get("action_space") or (s.get("dataset") or {}).get("action_space") or LEGACY_ACTION_SPACE)
+
+
+def check_action_space(stats: dict | None, config: EnvConfig, what: str) -> None:
+    """Refuse to roll out a model (`what`, for the message) whose demonstrations used another
+    action space than an env built with `config`."""
+    have, want = recorded_action_space(stats), action_space(config)
+    if have["frame"] != want["frame"] or any(abs(have[k] - want[k]) > 1e-9 for k in ("pos_scale", "rot_scale")):
+        raise ValueError(f"{what} learned actions in the action space {have}, but the env uses {want}: build the env "
+                         f"with EnvConfig(action_frame={have['frame']!r}, pos_scale={have['pos_scale']}, "
+                         f"rot_scale={have['rot_scale']}) (see env_config_for)")
+
+
+def env_config_for(stats: dict | None, **kwargs) -> EnvConfig:
+    """An EnvConfig (other fields from kwargs) in the action space recorded in `stats`."""
+    a = recorded_action_space(stats)
+    return EnvConfig(action_frame=a["frame"], pos_scale=a["pos_scale"], rot_scale=a["rot_scale"], **kwargs)
 
 
 def check_action_frame(frame: str) -> str:
@@ -274,6 +310,16 @@ class PlayTableEnv:
         return jnp.concatenate([xy, z[:, None]], -1), yaw
 
     # ------------------------------------------------------------------ step
+    def action_base(self, state: State) -> tuple[jax.Array, jax.Array]:
+        """The pose ([3] position, [3] euler) that a relative action is added to in this env's
+        action frame: the previous target pose, or the tool's current pose (its angles unwrapped
+        next to the previous target's, since roll sits at +-pi)."""
+        base_pos, base_euler = state.info["target_pos"], state.info["target_euler"]
+        if self.config.action_frame == "tool":  # a static choice of the env, not a traced branch
+            tool_euler = mat_to_euler(state.data.site_xmat[self._tcp_site].reshape(3, 3))
+            base_pos, base_euler = state.data.site_xpos[self._tcp_site], base_euler + wrap_angle(tool_euler - base_euler)
+        return base_pos, base_euler
+
     def step(self, state: State, action: jax.Array) -> State:
         """Advance one 30 Hz control step. action: [7] float in [-1, 1]."""
         action = jnp.asarray(action)
@@ -288,15 +334,11 @@ class PlayTableEnv:
 
         data = state.data
         tcp = data.site_xpos[self._tcp_site]
-        base_pos, base_euler = state.info["target_pos"], state.info["target_euler"]
-        if self.config.action_frame == "tool":  # a static choice of the env, not a traced branch
-            tool_euler = mat_to_euler(data.site_xmat[self._tcp_site].reshape(3, 3))
-            # the tool's angles unwrapped next to the previous target's (roll sits at +-pi)
-            base_pos, base_euler = tcp, base_euler + wrap_angle(tool_euler - base_euler)
-        target_pos = base_pos + POS_SCALE * action[:3]
+        base_pos, base_euler = self.action_base(state)
+        target_pos = base_pos + self.config.pos_scale * action[:3]
         target_pos = tcp + jnp.clip(target_pos - tcp, -MAX_TARGET_LEAD, MAX_TARGET_LEAD)
         target_pos = jnp.clip(target_pos, WORKSPACE[:, 0], WORKSPACE[:, 1])
-        target_euler = base_euler + ROT_SCALE * action[3:6]
+        target_euler = base_euler + self.config.rot_scale * action[3:6]
         grip = jnp.where(action[6] >= 0, 1.0, -1.0).astype(jnp.float32)
 
         q_cmd = self._ik(data, target_pos, target_euler)

@@ -3,9 +3,12 @@ emit the same 7-D relative actions a learned policy would. jit/vmap-able.
 
 An expert's plan is a fixed-size table of waypoints [N_PHASES, WP_DIM] computed from the state
 at the moment the plan is made: (x, y, z, yaw, gripper, tolerance, min_steps, max_steps, speed).
-Each step the expert moves the env's target pose towards the current waypoint at `speed`
-(fraction of the maximal action), and advances when the tcp is within `tolerance` of it (after at
-least `min_steps`) or after `max_steps`. When the plan ends without the task oracle reporting
+Each step the expert's action moves the pose that the env adds actions to (the previous target
+pose, or the tool's pose in the tool action frame: `PlayTableEnv.action_base`) towards the current
+waypoint, by at most `speed` (a fraction of the maximal action), so in the target frame the target
+advances at `speed` x pos_scale per step and in the tool frame it leads the tool by at most that.
+A phase advances when the tcp is within `tolerance` of its waypoint (after at least
+`min_steps`) or after `max_steps`. When the plan ends without the task oracle reporting
 success, the expert re-plans from the current state (a retry), so a slipped grasp is recovered.
 
 Programs (per task family):
@@ -279,12 +282,11 @@ class ScriptedExpert:
         """One action [7] for the current state, and the updated expert state."""
         info = state.info
         w = es.plan[es.phase]
-        speed = w[SPEED]
-        lead = (w[:3] - info["target_pos"]) / env_lib.POS_SCALE
-        a_pos = jnp.clip(lead, -speed, speed)
-        target_euler = info["target_euler"]
+        cfg = self.env.config
+        base_pos, base_euler = self.env.action_base(state)
+        a_pos = jnp.clip((w[:3] - base_pos) / cfg.pos_scale, -w[SPEED], w[SPEED])
         desired_euler = jnp.stack([jnp.float32(np.pi), 0.0, w[YAW]])
-        a_rot = jnp.clip((desired_euler - target_euler) / env_lib.ROT_SCALE, -0.8, 0.8)
+        a_rot = jnp.clip((desired_euler - base_euler) / cfg.rot_scale, -0.8, 0.8)
         action = jnp.concatenate([a_pos, a_rot, w[GRIP][None]])
 
         tcp = info["robot_obs"][layout.TCP_POS]
