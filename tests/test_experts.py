@@ -31,3 +31,15 @@ def test_expert_sweep(scene):
     rates = {k: v["success"].mean() for k, v in res.items()}
     low = {k: r for k, r in rates.items() if r < 0.9}
     assert not low, f"tasks under 90% on scene {scene}: {low}"
+
+
+@pytest.mark.slow
+def test_experts_solve_their_tasks_in_the_tool_frame_scene_a():
+    """In the tool action frame (actions add to the tool's pose) at the scales the tool-frame data
+    uses, the expert still pushes and pulls hard enough: its lead over the tool is speed x 0.1 m."""
+    from clover_jax.envs.env import EnvConfig
+
+    res = per_task_success("A", seeds=1, budget=240, seed=0,
+                           env_config=EnvConfig(action_frame="tool", pos_scale=0.1, rot_scale=0.25))
+    failed = [name for name, r in res.items() if not r["success"].all()]
+    assert len(failed) <= 3, f"tool-frame experts failed on {failed}"
