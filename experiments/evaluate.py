@@ -305,12 +305,12 @@ def check_config(cfg) -> list:
         raise ValueError("control.max_plans_per_step must be >= 0")
     if cfg.control.expert_assist:
         check_source(str(cfg.control.expert_assist))
-    from clover_jax.envs.env import check_action_frame
+    from clover_jax.envs.env import check_action_frame, recorded_action_space
 
     if cfg.action_frame:
         check_action_frame(str(cfg.action_frame))
     chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
-    sizes = {}
+    sizes, spaces = {}, {}
     needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),
              "planner_ckpt": any(r.planner == "diffusion" for r in rows)}
     for key, needed in needs.items():
@@ -322,8 +322,13 @@ def check_config(cfg) -> list:
             want = {"idm_ckpt": "idm", "bc_ckpt": "bc"}.get(key)
             if want and kind != want:
                 raise ValueError(f"{key} {cfg[key]!r} holds a {kind!r} policy, expected {want!r}")
+            if want:
+                spaces[key] = recorded_action_space(meta.get("dataset_stats"))
     if len(set(sizes.values())) > 1:
         raise ValueError(f"checkpoints disagree on the image size: {sizes}")
+    if len(spaces) > 1 and spaces["idm_ckpt"] != spaces["bc_ckpt"]:
+        raise ValueError(f"the IDM and BC checkpoints learned different action spaces ({spaces}): the rows would run "
+                         "in different envs; train both on the same demonstrations")
     return rows
 
 

@@ -91,3 +91,28 @@ def test_evaluate_refuses_an_unknown_action_frame_before_compiling():
     cfg.action_frame = "world"
     with pytest.raises(ValueError, match="action_frame must be one of"):
         check_config(cfg)
+
+
+def test_evaluate_refuses_idm_and_bc_of_different_action_spaces(tmp_path):
+    import glob
+    import json
+    import shutil
+
+    from clover_jax.configs.evaluation import get_config
+    from experiments.evaluate import check_config
+
+    bc = tmp_path / "bc"
+    shutil.copytree("checkpoints/policy_bc_cpu", bc)
+    (meta_file,) = glob.glob(str(bc / "*" / "meta" / "metadata"))
+    with open(meta_file) as f:
+        meta = json.load(f)
+    meta["dataset_stats"].setdefault("dataset", {})["action_space"] = {"frame": "tool", "pos_scale": 0.1,
+                                                                       "rot_scale": 0.25}
+    with open(meta_file, "w") as f:
+        json.dump(meta, f)
+    cfg = get_config("tiny")
+    cfg.methods, cfg.bc_ckpt = "clover_oracle,bc", str(bc)
+    with pytest.raises(ValueError, match="IDM and BC checkpoints learned different action spaces"):
+        check_config(cfg)
+    cfg.methods = "bc"  # alone it is fine: its env is built in its own action space
+    check_config(cfg)
