@@ -124,6 +124,27 @@ def test_planner_clips(table):
     assert set(seen[:ld.num_anchors]) == set(range(ld.num_anchors))  # every anchor once per epoch
 
 
+def test_hold_pairs_have_the_current_frame_as_goal_and_a_zero_arm_label(table):
+    ld = PolicyPairLoader(table, 64, seed=3, k_max=5, hold_fraction=0.5)
+    holds = 0
+    for step in range(4):
+        rows, ep = ld.sample_ids(step)
+        t, hold = ld.anchors[rows], ld.hold_mask(rows, ep)
+        b = ld.batch_at(step)
+        holds += int(hold.sum())
+        np.testing.assert_array_equal(b["goal_steps"][hold], 0)
+        np.testing.assert_array_equal(b["rgb_goal"][hold], b["rgb_cur"][hold])
+        np.testing.assert_array_equal(b["action"][hold, :6], 0)
+        np.testing.assert_array_equal(b["action"][hold, 6], table.action[t[hold], 6])  # gripper as recorded
+        np.testing.assert_array_equal(b["action"][~hold], table.action[t[~hold]])
+        assert b["goal_steps"][~hold].min() >= 1
+    assert 0.35 * 256 < holds < 0.65 * 256
+    assert ld.statistics()["hold_fraction"] == 0.5
+    assert not PolicyPairLoader(table, 64, seed=3).hold_mask(*ld.sample_ids(0)).any()  # off by default
+    with pytest.raises(ValueError, match="hold_fraction must be in"):
+        PolicyPairLoader(table, 8, hold_fraction=1.0)
+
+
 def test_policy_pairs(table):
     ld = PolicyPairLoader(table, 7, seed=3, k_max=5)
     b = next(ld.batches_from(0))

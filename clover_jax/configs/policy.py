@@ -98,6 +98,9 @@ def _base() -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict()
     c.data.path = ""  # empty: synthetic moving squares
     c.data.k_max = 5
+    # share of "hold" pairs (goal = current frame, arm label 0; beyond the paper's recipe, meant for
+    # tool-frame data, where a zero action stops the arm); 0 = off
+    c.data.hold_fraction = 0.0
     # further training datasets appended to data.path's train split, comma-separated (e.g. the
     # expert-relabelled on-policy data of data_pipelines.dagger; beyond the paper; "" = none)
     c.data.extra_train_paths = ""

@@ -21,7 +21,9 @@ K * stride + 1 frames has the single anchor s and frame indices past e - 1 are c
 
 Policy pairs (:class:`PolicyPairLoader`): an anchor is a frame t with t + 1 still inside its
 segment; k is uniform in [1, min(k_max, e - 1 - t)] (drawn per sample and epoch), the goal is
-frame t + k and the action is action[t].
+frame t + k and the action is action[t]. With `hold_fraction` h > 0 (beyond the paper's recipe)
+a share h of the samples are *hold* pairs instead: goal = current frame (k = 0) and the 6-D arm
+label zero (the gripper label as recorded), which means "stay" in the tool action frame.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -546,11 +548,14 @@ class PolicyPairLoader(_IndexedLoader):
 
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
-                 extra_paths: tuple = ()):
+                 extra_paths: tuple = (), hold_fraction: float = 0.0):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
+        if not 0.0 <= float(hold_fraction) < 1.0:
+            raise ValueError(f"hold_fraction must be in [0, 1), got {hold_fraction}")
         self.k_max = int(k_max)
+        self.hold_fraction = float(hold_fraction)
         last = table.seg_end[table.frame_seg] - 1
         self.anchors = np.nonzero(np.arange(table.num_frames) < last)[0].astype(np.int64)
         self.room = np.minimum(last[self.anchors] - self.anchors, self.k_max)  # k in [1, room]
@@ -564,7 +569,7 @@ class PolicyPairLoader(_IndexedLoader):
         s = self.stats
         return {"source": "rlds_policy_pairs", "path": self.table.path, "split": self.table.split,
                 "extra_paths": list(self.extra_paths),
-                **self.norm, "k_max": self.k_max,
+                **self.norm, "k_max": self.k_max, "hold_fraction": self.hold_fraction,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -576,15 +581,28 @@ class PolicyPairLoader(_IndexedLoader):
             u[m] = np.random.default_rng([self.seed, int(e), 1]).random(self.num_anchors)[rows[m]]
         return 1 + np.floor(u * self.room[rows]).astype(np.int64)
 
+    def hold_mask(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+        """bool per sample: a hold pair (goal = current, arm label 0), with probability hold_fraction."""
+        if self.hold_fraction == 0.0:
+            return np.zeros(len(rows), bool)
+        u = np.empty(len(rows))
+        for e in np.unique(epochs):
+            m = epochs == e
+            u[m] = np.random.default_rng([self.seed, int(e), 2]).random(self.num_anchors)[rows[m]]
+        return u < self.hold_fraction
+
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]
-        k = self.goal_offsets(rows, epochs)
+        hold = self.hold_mask(rows, epochs)
+        k = np.where(hold, 0, self.goal_offsets(rows, epochs))
         g = t + k
         tb = self.table
+        action = tb.action[t].copy()
+        action[hold, :6] = 0.0
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
         return {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
-                "action": tb.action[t].copy(), "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
+                "action": action, "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
                 "goal_steps": k.astype(np.float32),
                 "gripper_open_cur": gripper_opening(tb.robot_obs[t]),
                 "gripper_open_goal": gripper_opening(tb.robot_obs[g])}
@@ -613,4 +631,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
         stats = dataset_statistics(table)  # the demonstrations normalise the mixture
         table = FrameTable.concatenate([table] + [FrameTable.load(p, "train", height=size, width=size) for p in extra])
     return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats,
-                            extra_paths=extra if ds_split == "train" else ())
+                            extra_paths=extra if ds_split == "train" else (),
+                            hold_fraction=float(config.data.get("hold_fraction", 0.0)))
