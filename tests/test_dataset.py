@@ -357,6 +357,19 @@ def test_action_space_is_recorded_and_guards_the_directory(tmp_path):
     assert old.action_space is None
     with pytest.raises(ValueError, match="action space"):
         FrameTable.concatenate([t, old])
+    # goal relabelling: the arm label is the tool-frame action to the goal frame's tool pose
+    ld = PolicyPairLoader(t, 16, seed=1, k_max=3, goal_relabel=True)
+    rows, ep = ld.sample_ids(0)
+    cur = ld.anchors[rows]
+    goal = cur + ld.goal_offsets(rows, ep)
+    b = ld.batch_at(0)
+    want_pos = np.clip((t.robot_obs[goal, 0:3] - t.robot_obs[cur, 0:3]) / 0.07, -1, 1)
+    np.testing.assert_allclose(b["action"][:, :3], want_pos, rtol=1e-5, atol=1e-6)
+    d = (t.robot_obs[goal, 3:6] - t.robot_obs[cur, 3:6] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(b["action"][:, 3:6], np.clip(d / 0.2, -1, 1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(b["action"][:, 6], t.action[cur, 6])
+    with pytest.raises(ValueError, match="goal_relabel needs tool-frame data"):
+        PolicyPairLoader(old, 4, goal_relabel=True)
 
 
 def test_concatenated_tables_and_the_mixture_loader(dataset, table, tmp_path):

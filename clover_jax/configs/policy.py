@@ -101,6 +101,9 @@ def _base() -> ml_collections.ConfigDict:
     # share of "hold" pairs (goal = current frame, arm label 0; beyond the paper's recipe, meant for
     # tool-frame data, where a zero action stops the arm); 0 = off
     c.data.hold_fraction = 0.0
+    # arm labels from the goal frame's tool pose instead of the expert's action (tool-frame data
+    # only; beyond the paper's recipe; clover_jax.data.loaders.PolicyPairLoader)
+    c.data.goal_relabel = False
     # further training datasets appended to data.path's train split, comma-separated (e.g. the
     # expert-relabelled on-policy data of data_pipelines.dagger; beyond the paper; "" = none)
     c.data.extra_train_paths = ""

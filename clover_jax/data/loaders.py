@@ -23,7 +23,11 @@ Policy pairs (:class:`PolicyPairLoader`): an anchor is a frame t with t + 1 stil
 segment; k is uniform in [1, min(k_max, e - 1 - t)] (drawn per sample and epoch), the goal is
 frame t + k and the action is action[t]. With `hold_fraction` h > 0 (beyond the paper's recipe)
 a share h of the samples are *hold* pairs instead: goal = current frame (k = 0) and the 6-D arm
-label zero (the gripper label as recorded), which means "stay" in the tool action frame.
+label zero (the gripper label as recorded), which means "stay" in the tool action frame. With
+`goal_relabel` (beyond the paper's recipe; tool-frame data only) the 6-D arm label is the action
+that puts the target at the goal frame's tool pose: (tcp[t + k] - tcp[t]) / pos_scale and the
+wrapped euler difference / rot_scale, clipped to [-1, 1], instead of the expert's recorded action
+(which points at its waypoint, beyond the goal frame).
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -48,7 +52,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from clover_jax.data.rlds_format import ROBOT_OBS_DIM, DatasetFormatError, open_split, read_json, write_json_atomic
-from clover_jax.envs.layout import GRIPPER_MAX_WIDTH, GRIPPER_WIDTH
+from clover_jax.envs.layout import GRIPPER_MAX_WIDTH, GRIPPER_WIDTH, TCP_EULER, TCP_POS
 
 STATS_VERSION = 3
 DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
@@ -548,7 +552,7 @@ class PolicyPairLoader(_IndexedLoader):
 
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
-                 extra_paths: tuple = (), hold_fraction: float = 0.0):
+                 extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
@@ -556,6 +560,13 @@ class PolicyPairLoader(_IndexedLoader):
             raise ValueError(f"hold_fraction must be in [0, 1), got {hold_fraction}")
         self.k_max = int(k_max)
         self.hold_fraction = float(hold_fraction)
+        self.goal_relabel = bool(goal_relabel)
+        if self.goal_relabel:
+            space = table.action_space or {}
+            if space.get("frame") != "tool":
+                raise ValueError(f"goal_relabel needs tool-frame data (actions relative to the tool's pose); {table.path!r} "
+                                 f"records the action space {space or 'none (the legacy target frame)'}")
+            self._scales = (float(space["pos_scale"]), float(space["rot_scale"]))
         last = table.seg_end[table.frame_seg] - 1
         self.anchors = np.nonzero(np.arange(table.num_frames) < last)[0].astype(np.int64)
         self.room = np.minimum(last[self.anchors] - self.anchors, self.k_max)  # k in [1, room]
@@ -570,6 +581,7 @@ class PolicyPairLoader(_IndexedLoader):
         return {"source": "rlds_policy_pairs", "path": self.table.path, "split": self.table.split,
                 "extra_paths": list(self.extra_paths),
                 **self.norm, "k_max": self.k_max, "hold_fraction": self.hold_fraction,
+                "goal_relabel": self.goal_relabel,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -598,6 +610,12 @@ class PolicyPairLoader(_IndexedLoader):
         g = t + k
         tb = self.table
         action = tb.action[t].copy()
+        if self.goal_relabel:
+            pos_scale, rot_scale = self._scales
+            ro = tb.robot_obs
+            d_euler = np.angle(np.exp(1j * (ro[g, TCP_EULER] - ro[t, TCP_EULER])))  # wrapped to (-pi, pi]
+            action[:, :3] = np.clip((ro[g, TCP_POS] - ro[t, TCP_POS]) / pos_scale, -1.0, 1.0)
+            action[:, 3:6] = np.clip(d_euler / rot_scale, -1.0, 1.0)
         action[hold, :6] = 0.0
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
@@ -632,4 +650,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
         table = FrameTable.concatenate([table] + [FrameTable.load(p, "train", height=size, width=size) for p in extra])
     return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats,
                             extra_paths=extra if ds_split == "train" else (),
-                            hold_fraction=float(config.data.get("hold_fraction", 0.0)))
+                            hold_fraction=float(config.data.get("hold_fraction", 0.0)),
+                            goal_relabel=bool(config.data.get("goal_relabel", False)))
