@@ -42,18 +42,16 @@ def _time(fn, *args, repeats: int = 3) -> tuple[float, float]:
 
 
 def measure(batch: int, steps: int, a) -> dict:
-    from clover_jax.control.closed_loop import controller_from_checkpoint
+    from clover_jax.control.closed_loop import controller_from_checkpoint, env_config_from_checkpoint
     from clover_jax.control.oracle_planner import OraclePlanner
     from clover_jax.data.loaders import normalize_policy_frames
     from clover_jax.envs import tasks
-    from clover_jax.envs.env import InitialCondition, PlayTableEnv, env_config_for
+    from clover_jax.envs.env import InitialCondition, PlayTableEnv
     from clover_jax.envs.rollout import rollout_subtask
-    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+    from clover_jax.training.checkpoint import resolve_checkpoint_dir
 
     ckpt = resolve_checkpoint_dir(a.ckpt, "--ckpt")
-    meta = read_meta(ckpt)
-    size = int(meta["config"]["model"]["image_size"])
-    env = PlayTableEnv("D", env_config_for(meta.get("dataset_stats"), image_size=size))
+    env = PlayTableEnv("D", env_config_from_checkpoint(ckpt, "--ckpt"))
     if a.planner == "oracle":
         planner = OraclePlanner(env, num_frames=8, stride=5)
     else:

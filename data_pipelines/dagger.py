@@ -74,11 +74,9 @@ def idm_env_config(config) -> EnvConfig:
     """The env config the DAgger data is collected in: the camera of the config, the action space
     of the IDM's demonstrations (its checkpoint's dataset statistics), so the relabelled actions
     mean what the demonstrations' do."""
-    from clover_jax.envs.env import env_config_for
-    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+    from clover_jax.control.closed_loop import env_config_from_checkpoint
 
-    meta = read_meta(resolve_checkpoint_dir(config.idm_ckpt, "idm_ckpt"))
-    return env_config_for(meta.get("dataset_stats"), image_size=int(config.image_size))
+    return env_config_from_checkpoint(config.idm_ckpt, "idm_ckpt", image_size=int(config.image_size))
 
 
 def scene_episodes(config, scene: str, scene_index: int, n: int, start: int, stats: dict):

@@ -249,11 +249,12 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
     from clover_jax.control.closed_loop import controller_from_checkpoint
 
     if planner_kind == "oracle":
+        from clover_jax.control.closed_loop import env_config_from_checkpoint
         from clover_jax.control.oracle_planner import OraclePlanner
         from clover_jax.envs.env import PlayTableEnv
 
         # the expert's future as the demonstrations recorded it: in their action space
-        data_cfg = demonstration_env_config(cfg, "idm_ckpt")
+        data_cfg = env_config_from_checkpoint(cfg.idm_ckpt, "idm_ckpt")
         expert_env = env if env.config == data_cfg else PlayTableEnv(cfg.scene, data_cfg)
         planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride)
     else:
@@ -344,22 +345,13 @@ def main(argv=None):
     print(markdown(report), file=sys.stderr)
 
 
-def demonstration_env_config(cfg, ckpt_key: str):
-    """The EnvConfig of the policy checkpoint `cfg[ckpt_key]`'s demonstrations: its camera size
-    and the action space its training data recorded (clover_jax.envs.env.env_config_for)."""
-    from clover_jax.envs.env import env_config_for
-    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
-
-    meta = read_meta(resolve_checkpoint_dir(cfg[ckpt_key], ckpt_key))
-    return env_config_for(meta.get("dataset_stats"), image_size=int(meta["config"]["model"]["image_size"]))
-
-
 def evaluation_env(cfg, ckpt_key: str):
     """The scene-`cfg.scene` env a policy checkpoint is rolled out in: the demonstrations' camera
     and action space, the frame overridden by `cfg.action_frame` when that is set."""
+    from clover_jax.control.closed_loop import env_config_from_checkpoint
     from clover_jax.envs.env import PlayTableEnv
 
-    data_cfg = demonstration_env_config(cfg, ckpt_key)
+    data_cfg = env_config_from_checkpoint(cfg[ckpt_key], ckpt_key)
     env_cfg = dataclasses.replace(data_cfg, action_frame=str(cfg.action_frame)) if cfg.action_frame else data_cfg
     return PlayTableEnv(cfg.scene, env_cfg), data_cfg
 

@@ -36,14 +36,12 @@ def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, s
         gains=(1.0,), idm_ckpt: str = "checkpoints/policy_idm_cpu", scene_name: str = "D",
         action_frame: str = "") -> dict:
     """Load the IDM checkpoint, build the scene's env at its image size, and `measure`."""
-    from clover_jax.control.closed_loop import controller_from_checkpoint
+    from clover_jax.control.closed_loop import controller_from_checkpoint, env_config_from_checkpoint
     from clover_jax.envs import chains as chains_lib
-    from clover_jax.envs.env import PlayTableEnv, env_config_for
-    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+    from clover_jax.envs.env import PlayTableEnv
 
     check_settings(chains, lead, ahead, steps, gains)
-    meta = read_meta(resolve_checkpoint_dir(idm_ckpt, "idm_ckpt"))
-    data_cfg = env_config_for(meta.get("dataset_stats"), image_size=int(meta["config"]["model"]["image_size"]))
+    data_cfg = env_config_from_checkpoint(idm_ckpt, "idm_ckpt")
     env = PlayTableEnv(scene_name, data_cfg)
     action_frame = action_frame or data_cfg.action_frame
     idm_env = None if action_frame == data_cfg.action_frame else PlayTableEnv(

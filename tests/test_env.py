@@ -245,9 +245,8 @@ def test_tool_frame_actions_stop_where_the_tool_is(env, batched):
     assert coast["target"] > coast["tool"] + 0.01, coast
 
 
-def test_action_space_is_recorded_checked_and_rebuilt():
-    from clover_jax.envs.env import (LEGACY_ACTION_SPACE, EnvConfig, action_space, check_action_space,
-                                     env_config_for, recorded_action_space)
+def test_action_space_is_recorded_and_rebuilt():
+    from clover_jax.envs.env import LEGACY_ACTION_SPACE, EnvConfig, action_space, env_config_for, recorded_action_space
 
     tool = EnvConfig(action_frame="tool", pos_scale=0.07, rot_scale=0.2)
     rec = action_space(tool)
@@ -255,13 +254,7 @@ def test_action_space_is_recorded_checked_and_rebuilt():
     # dataset metadata, or a checkpoint's dataset statistics (nested under "dataset")
     for stats in ({"action_space": rec}, {"dataset": {"action_space": rec}}):
         assert recorded_action_space(stats) == rec
-        check_action_space(stats, tool, "IDM")
         cfg = env_config_for(stats, image_size=16)
         assert (cfg.action_frame, cfg.pos_scale, cfg.rot_scale, cfg.image_size) == ("tool", 0.07, 0.2, 16)
-    with pytest.raises(ValueError, match="IDM learned actions in the action space.*'tool'.*but the env uses"):
-        check_action_space({"action_space": rec}, EnvConfig(), "IDM")
-    with pytest.raises(ValueError, match="action space"):
-        check_action_space({"action_space": rec}, EnvConfig(action_frame="tool"), "IDM")  # same frame, other scale
     # data written before the record: the target frame at the module's scales
     assert recorded_action_space({"dataset": {"action_space": None}}) == LEGACY_ACTION_SPACE == action_space(EnvConfig())
-    check_action_space({}, EnvConfig(), "old IDM")

@@ -116,3 +116,8 @@ def test_evaluate_refuses_idm_and_bc_of_different_action_spaces(tmp_path):
         check_config(cfg)
     cfg.methods = "bc"  # alone it is fine: its env is built in its own action space
     check_config(cfg)
+    from clover_jax.control.closed_loop import env_config_from_checkpoint
+
+    env_cfg = env_config_from_checkpoint(str(bc), "bc_ckpt")
+    assert (env_cfg.action_frame, env_cfg.pos_scale, env_cfg.rot_scale, env_cfg.image_size) == ("tool", 0.1, 0.25, 64)
+    assert env_config_from_checkpoint(str(bc), "bc_ckpt", image_size=16).image_size == 16

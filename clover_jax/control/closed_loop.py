@@ -286,6 +286,18 @@ def check_min_dwell(min_dwell) -> int:
     return int(min_dwell)
 
 
+def env_config_from_checkpoint(path: str, what: str = "checkpoint", **overrides):
+    """The EnvConfig a policy checkpoint at `path` acts in: its model's image size and the action
+    space its demonstrations recorded (clover_jax.envs.env.env_config_for); `overrides` replace
+    fields (e.g. image_size)."""
+    from clover_jax.envs.env import env_config_for
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    meta = read_meta(resolve_checkpoint_dir(path, what))
+    fields = {"image_size": int(meta["config"]["model"]["image_size"]), **overrides}
+    return env_config_for(meta.get("dataset_stats"), **fields)
+
+
 def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, **kwargs) -> FeedbackController:
     """A FeedbackController around the IDM checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to FeedbackController."""

@@ -585,23 +585,23 @@ class PolicyPairLoader(_IndexedLoader):
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
-    def goal_offsets(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
-        """k per sample: uniform in [1, room], a pure function of (seed, epoch, anchor row)."""
+    def _uniform(self, rows: np.ndarray, epochs: np.ndarray, stream: int) -> np.ndarray:
+        """u in [0, 1) per sample, a pure function of (seed, epoch, anchor row, stream)."""
         u = np.empty(len(rows))
         for e in np.unique(epochs):
             m = epochs == e
-            u[m] = np.random.default_rng([self.seed, int(e), 1]).random(self.num_anchors)[rows[m]]
-        return 1 + np.floor(u * self.room[rows]).astype(np.int64)
+            u[m] = np.random.default_rng([self.seed, int(e), stream]).random(self.num_anchors)[rows[m]]
+        return u
+
+    def goal_offsets(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+        """k per sample: uniform in [1, room], a pure function of (seed, epoch, anchor row)."""
+        return 1 + np.floor(self._uniform(rows, epochs, 1) * self.room[rows]).astype(np.int64)
 
     def hold_mask(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
         """bool per sample: a hold pair (goal = current, arm label 0), with probability hold_fraction."""
         if self.hold_fraction == 0.0:
             return np.zeros(len(rows), bool)
-        u = np.empty(len(rows))
-        for e in np.unique(epochs):
-            m = epochs == e
-            u[m] = np.random.default_rng([self.seed, int(e), 2]).random(self.num_anchors)[rows[m]]
-        return u < self.hold_fraction
+        return self._uniform(rows, epochs, 2) < self.hold_fraction
 
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]

@@ -138,16 +138,6 @@ def recorded_action_space(stats: dict | None) -> dict:
     return dict(s.get("action_space") or (s.get("dataset") or {}).get("action_space") or LEGACY_ACTION_SPACE)
 
 
-def check_action_space(stats: dict | None, config: EnvConfig, what: str) -> None:
-    """Refuse to roll out a model (`what`, for the message) whose demonstrations used another
-    action space than an env built with `config`."""
-    have, want = recorded_action_space(stats), action_space(config)
-    if have["frame"] != want["frame"] or any(abs(have[k] - want[k]) > 1e-9 for k in ("pos_scale", "rot_scale")):
-        raise ValueError(f"{what} learned actions in the action space {have}, but the env uses {want}: build the env "
-                         f"with EnvConfig(action_frame={have['frame']!r}, pos_scale={have['pos_scale']}, "
-                         f"rot_scale={have['rot_scale']}) (see env_config_for)")
-
-
 def env_config_for(stats: dict | None, **kwargs) -> EnvConfig:
     """An EnvConfig (other fields from kwargs) in the action space recorded in `stats`."""
     a = recorded_action_space(stats)
