@@ -71,6 +71,7 @@ eval-policy:
 
 .PHONY: eval sweep
 # CALVIN-style evaluation on scene D (clover_jax/configs/evaluation.py; PRESET=tiny|cpu|paper,
+# default methods clover,clover_oracle,open_loop,bc on 32 chains;
 # ARGS="--config.methods=clover,clover_oracle,open_loop,no_replan,timeout,bc --config.chains=100")
 eval:
 	$(PY) -m experiments.evaluate --preset $(or $(PRESET),cpu) --out $(or $(OUT),outputs/eval) $(ARGS)

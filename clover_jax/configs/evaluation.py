@@ -35,7 +35,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.chain_seed = 0
     c.budget = 360
     c.batch = 16
-    c.methods = "clover_oracle,open_loop,no_replan,timeout"
+    # the paper's headline comparison: CLOVER, CLOVER with perfect (oracle) sub-goals, open loop and
+    # BC; the ablations no_replan / timeout by name (--config.methods=...)
+    c.methods = "clover,clover_oracle,open_loop,bc"
     c.idm_ckpt = "checkpoints/policy_idm_cpu"
     c.bc_ckpt = "checkpoints/policy_bc_cpu"
     c.planner_ckpt = "checkpoints/planner_cpu"
