@@ -109,8 +109,9 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
     return out
 
 
-def row_report(row, result: dict, chains: list, *, seed: int, checkpoint: str) -> dict:
-    """closed_loop_summary of one method row plus its controller figures and failure modes."""
+def row_report(row, result: dict, chains: list, *, chain_seed: int | None, checkpoint: str) -> dict:
+    """closed_loop_summary of one method row plus its controller figures and failure modes;
+    chain_seed: the seed `chains` were generated with, None for a chain file's."""
     from clover_jax.evaluation.failures import failure_table
 
     sub = max(result["subtasks"], 1)
@@ -126,7 +127,7 @@ def row_report(row, result: dict, chains: list, *, seed: int, checkpoint: str) -
                      steps_per_subgoal_hist=[int(x) for x in hist])
     extra["failure_analysis"] = failure_table([(f["task"], f["mode"], f["wrong_object"]) for f in result["failures"]])
     extra["failure_records"] = result["failures"]
-    return closed_loop_summary(result["num_successes"], chains, seed=seed, planner=row.planner or "none",
+    return closed_loop_summary(result["num_successes"], chains, seed=chain_seed, planner=row.planner or "none",
                                checkpoint=checkpoint, failure_counters=result["env_failures"],
                                steps=result["steps"], extra=extra)
 
@@ -135,8 +136,8 @@ def markdown(report: dict) -> str:
     from clover_jax.evaluation import stats
 
     rows = report["methods"]
-    lines = [f"# Evaluation on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
-             f"{report['config']['chain_seed']}\n", stats.format_metrics_table(rows), ""]
+    lines = [f"# Evaluation on scene {report['config']['scene']}: {report['num_chains']} chains, "
+             f"{chain_set_title(report)}\n", stats.format_metrics_table(rows), ""]
     reach = methods_lib.describe_reach(report["config"]["control"])
     if reach:
         lines += [reach + "\n"]
@@ -295,7 +296,6 @@ def parse_cli(description: str, default_out: str, argv=None):
 
 def check_config(cfg) -> list:
     """Everything that can be refused before a compile: methods, thresholds, chains, checkpoints."""
-    from clover_jax.envs import chains as chains_lib
     from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
     rows = methods_lib.expand_methods(methods_lib.parse_methods(cfg.methods), cfg.control)
@@ -310,7 +310,7 @@ def check_config(cfg) -> list:
 
     if cfg.action_frame:
         check_action_frame(str(cfg.action_frame))
-    chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))  # bad N / seed raise here
+    evaluation_chains(cfg)  # bad N / seed / chain file raise here
     sizes, spaces = {}, {}
     needs = {"idm_ckpt": any(r.planner for r in rows), "bc_ckpt": any(r.planner is None for r in rows),
              "planner_ckpt": any(r.planner == "diffusion" for r in rows)}
@@ -345,6 +345,28 @@ def main(argv=None):
     print(markdown(report), file=sys.stderr)
 
 
+def evaluation_chains(cfg) -> tuple[list, int | None]:
+    """(chains, chain_seed of the set or None): generate_chains(cfg.chains, cfg.chain_seed), or the
+    first cfg.chains chains of cfg.chain_file (checked: every start buildable, every task executable
+    in turn; ValueError naming the chain otherwise). cfg.chain_seed still seeds the rollouts."""
+    from clover_jax.envs import chains as chains_lib
+
+    if not cfg.get("chain_file"):
+        return list(chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))), int(cfg.chain_seed)
+    if int(cfg.chains) < 1:
+        raise ValueError(f"chains must be >= 1, got {cfg.chains}")
+    chains = chains_lib.load_chains(str(cfg.chain_file))
+    if int(cfg.chains) > len(chains):
+        raise ValueError(f"chains = {cfg.chains} but chain file {cfg.chain_file!r} holds {len(chains)}")
+    return list(chains[: int(cfg.chains)]), None
+
+
+def chain_set_title(report: dict) -> str:
+    """'chain seed S' or 'chains of FILE' for a report's heading."""
+    c = report["config"]
+    return f"chains of {c['chain_file']}" if c.get("chain_file") else f"chain seed {c['chain_seed']}"
+
+
 def evaluation_env(cfg, ckpt_key: str):
     """The scene-`cfg.scene` env a policy checkpoint is rolled out in: the demonstrations' camera
     and action space, the frame overridden by `cfg.action_frame` when that is set."""
@@ -358,12 +380,11 @@ def evaluation_env(cfg, ckpt_key: str):
 
 def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     """The whole evaluation of `cfg` (clover_jax.configs.evaluation) -> the report dict."""
-    from clover_jax.envs import chains as chains_lib
     from clover_jax.envs.env import action_space
     from clover_jax.evaluation import stats
 
     rows = check_config(cfg)
-    chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
+    chains, set_seed = evaluation_chains(cfg)
     ckpt_key = "idm_ckpt" if any(r.planner for r in rows) else "bc_ckpt"
     env, data_cfg = evaluation_env(cfg, ckpt_key)
     size = env.config.image_size
@@ -382,7 +403,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
                                     budget=int(cfg.budget), out_dir=video_dir)
         ckpt = checkpoint_identity(cfg.bc_ckpt if planner_kind is None else cfg.idm_ckpt)["path"]
         for row in group:
-            reports[row.label] = row_report(row, res[row.label], chains, seed=int(cfg.chain_seed), checkpoint=ckpt)
+            reports[row.label] = row_report(row, res[row.label], chains, chain_seed=set_seed, checkpoint=ckpt)
         walls[str(planner_kind or "bc")] = round(time.time() - t, 1)
     order = [r.label for r in rows]
     reports = {k: reports[k] for k in order}

@@ -43,16 +43,15 @@ def sweep_rows(cfg) -> list[MethodRow]:
 
 
 def run_sweep(cfg, progress: bool = True) -> dict:
-    from clover_jax.envs import chains as chains_lib
     from clover_jax.envs.env import action_space
     from experiments.evaluate import (_finite_json, build_controller, check_run_settings, checkpoint_identity,
-                                      evaluation_env, evaluate_rows, row_report)
+                                      evaluation_chains, evaluation_env, evaluate_rows, row_report)
 
     import json
 
     rows = sweep_rows(cfg)
     check_run_settings(cfg)
-    chains = chains_lib.generate_chains(int(cfg.chains), seed=int(cfg.chain_seed))
+    chains, set_seed = evaluation_chains(cfg)
     env, data_cfg = evaluation_env(cfg, "idm_ckpt")
     size = env.config.image_size
     t0 = time.time()
@@ -60,7 +59,7 @@ def run_sweep(cfg, progress: bool = True) -> dict:
     res = evaluate_rows(env, ctrl, rows, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
                         batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
     ckpt = checkpoint_identity(cfg.idm_ckpt)
-    points = {r.label: row_report(r, res[r.label], chains, seed=int(cfg.chain_seed), checkpoint=ckpt["path"])
+    points = {r.label: row_report(r, res[r.label], chains, chain_seed=set_seed, checkpoint=ckpt["path"])
               for r in rows}
     idents = {"idm_ckpt": ckpt}
     if rows[0].planner == "diffusion":
@@ -76,8 +75,10 @@ def markdown(report: dict) -> str:
     from clover_jax.evaluation import stats
 
     reach = describe_reach(report["config"]["control"])
-    return (f"# Threshold sweep on scene {report['config']['scene']}: {report['num_chains']} chains, chain seed "
-            f"{report['config']['chain_seed']}, {report['config']['sweep']['method']}\n\n"
+    from experiments.evaluate import chain_set_title
+
+    return (f"# Threshold sweep on scene {report['config']['scene']}: {report['num_chains']} chains, "
+            f"{chain_set_title(report)}, {report['config']['sweep']['method']}\n\n"
             + (reach + "\n\n" if reach else "")
             + stats.format_metrics_table(report["points"]))
 

@@ -266,3 +266,56 @@ def test_chain_metrics():
     for bad in ([], [6], [-1], [[1, 2]], [1.5]):
         with pytest.raises(ValueError):
             C.chain_metrics(bad)
+
+
+# ------------------------------------------------------------------------------------ chain files
+def test_chain_file_round_trip_and_cli(tmp_path):
+    path = str(tmp_path / "chains.json")
+    C.main(["--out", path, "--num_chains", "20", "--seed", "3"])
+    assert C.load_chains(path) == C.generate_chains(20, seed=3)
+
+
+def _doc(tmp_path, chains, edit=None):
+    import json
+
+    doc = C.chains_to_json(chains)
+    if edit:
+        edit(doc)
+    path = tmp_path / "chains.json"
+    path.write_text(json.dumps(doc))
+    return str(path)
+
+
+def test_chain_files_that_break_the_protocol_are_refused_with_the_chain_named(tmp_path):
+    good = C.generate_chains(3, seed=0)
+    first = good[0].tasks[0]
+
+    def repeat_first_task(doc):  # a task twice: its category repeats (or it is not executable again)
+        doc["chains"][1]["tasks"][1] = doc["chains"][1]["tasks"][0]
+
+    def open_an_open_drawer(doc):
+        doc["chains"][2]["initial_state"]["drawer"] = "open"
+        rest = [t for t in doc["chains"][2]["tasks"] if TASK_CATEGORY[t] != TASK_CATEGORY["open_drawer"]]
+        doc["chains"][2]["tasks"] = ["open_drawer"] + rest[:4]
+
+    def unknown_task(doc):
+        doc["chains"][0]["tasks"][0] = "juggle_blocks"
+
+    def grasped_start(doc):
+        doc["chains"][0]["initial_state"]["blocks"][0] = "grasped"
+
+    for edit, match in ((repeat_first_task, "chain 1: "), (open_an_open_drawer, "chain 2: open_drawer is not executable"),
+                        (unknown_task, "chain 0: unknown task 'juggle_blocks'"), (grasped_start, "chain 0: no physical start"),
+                        (lambda d: d["chains"][1]["tasks"].pop(), "share one length"),
+                        (lambda d: d.update(format="something else"), "not a chain file"),
+                        (lambda d: d["chains"][0]["initial_state"].pop("slider"), r"chain 0: initial_state lacks \['slider'\]")):
+        with pytest.raises(ValueError, match=match):
+            C.load_chains(_doc(tmp_path, good, edit))
+    assert C.load_chains(_doc(tmp_path, good)) == good and first
+    (tmp_path / "broken.json").write_text('{"format": ')
+    with pytest.raises(ValueError, match="not valid JSON"):
+        C.load_chains(str(tmp_path / "broken.json"))
+    with pytest.raises(ValueError, match="does not exist"):
+        C.load_chains(str(tmp_path / "absent.json"))
+    with pytest.raises(ValueError, match="no physical start"):
+        C.save_chains(str(tmp_path / "x.json"), [C.Chain(S(blocks=("grasped", "table", "slider_left")), good[0].tasks)])

@@ -246,7 +246,7 @@ def test_batched_sweep_equals_separate_runs(env16, idm):
     assert both["always"]["transitions"] == 6  # D < 5 always: advance every step
     assert both["always"]["plans"] == 2  # K = 4 > 3 steps: one plan per subtask
     assert len(both["never"]["failures"]) == 2
-    rep = row_report(rows[1], both["always"], chains, seed=0, checkpoint=None)
+    rep = row_report(rows[1], both["always"], chains, chain_seed=0, checkpoint=None)
     assert rep["avg_len"] == 0.0 and rep["plans_per_subtask"] == 1.0 and rep["failure_analysis"]["total"] == 2
 
 

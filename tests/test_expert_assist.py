@@ -121,3 +121,32 @@ def test_evaluate_refuses_idm_and_bc_of_different_action_spaces(tmp_path):
     env_cfg = env_config_from_checkpoint(str(bc), "bc_ckpt")
     assert (env_cfg.action_frame, env_cfg.pos_scale, env_cfg.rot_scale, env_cfg.image_size) == ("tool", 0.1, 0.25, 64)
     assert env_config_from_checkpoint(str(bc), "bc_ckpt", image_size=16).image_size == 16
+
+
+def test_evaluate_takes_the_first_chains_of_a_chain_file_and_refuses_a_bad_one(tmp_path):
+    """A chain file replaces the seed's generated set; a chain that violates a task's precondition,
+    or asking for more chains than the file holds, is refused before anything compiles."""
+    import json
+
+    from clover_jax.configs.evaluation import get_config
+    from clover_jax.envs import chains as C
+    from experiments.evaluate import check_config, evaluation_chains
+
+    path = tmp_path / "chains.json"
+    C.save_chains(str(path), C.generate_chains(6, seed=2))
+    cfg = get_config("cpu")
+    cfg.methods, cfg.chain_file, cfg.chains = "clover_oracle", str(path), 4
+    chains, set_seed = evaluation_chains(cfg)
+    assert chains == list(C.generate_chains(4, seed=2)) and set_seed is None
+    check_config(cfg)
+    cfg.chains = 7
+    with pytest.raises(ValueError, match="holds 6"):
+        check_config(cfg)
+    doc = json.loads(path.read_text())
+    doc["chains"][3]["tasks"] = doc["chains"][3]["tasks"][::-1]  # reversed: some precondition fails
+    assert not C.is_valid_chain(C.Chain(C.generate_chains(6, seed=2)[3].initial_state,
+                                        tuple(doc["chains"][3]["tasks"])))
+    path.write_text(json.dumps(doc))
+    cfg.chains = 4
+    with pytest.raises(ValueError, match="chain 3: "):
+        check_config(cfg)

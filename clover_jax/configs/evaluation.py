@@ -7,7 +7,7 @@
   paper  accelerators: CALVIN's 1000 chains, batch 250
 
 Sections:
-  top level  scene, chains, chain_seed, budget (steps per subtask, CALVIN 360), batch, methods
+  top level  scene, chains, chain_seed, chain_file, budget (steps per subtask, CALVIN 360), batch, methods
              (comma-separated names from clover_jax.control.methods.METHODS), checkpoints, the
              env's action frame
   control    K, stride (oracle planner), D_S, D_R, the reach test's switches, the release's
@@ -32,7 +32,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.preset = preset
     c.scene = "D"
     c.chains = 32
-    c.chain_seed = 0
+    c.chain_seed = 0  # the chain set generate_chains(chains, chain_seed), and the rollouts' rng seed
+    # a chain file (clover_jax.envs.chains.save_chains; `python -m clover_jax.envs.chains --out F`)
+    # to evaluate its first `chains` chains instead of the seed's generated set; "" = generate
+    c.chain_file = ""
     c.budget = 360
     c.batch = 16
     # the paper's headline comparison: CLOVER, CLOVER with perfect (oracle) sub-goals, open loop and

@@ -528,3 +528,121 @@ def chain_metrics(num_successes, chain_len: int = DEFAULT_CHAIN_LEN) -> dict:
         raise ValueError(f"num_successes must lie in [0, {chain_len}], got range [{n.min()}, {n.max()}]")
     sr = [float(np.mean(n >= i)) for i in range(1, chain_len + 1)]
     return {"sr": sr, "avg_len": float(sum(sr))}
+
+
+# ---------------------------------------------------------------------------------------------
+# Chain files (a fixed evaluation set on disk, as CALVIN's file of 1000 sequences)
+# ---------------------------------------------------------------------------------------------
+CHAIN_FILE_FORMAT = "clover-jax chains v1"
+_STATE_FIELDS = ("led", "lightbulb", "slider", "drawer", "blocks")
+
+
+def chains_to_json(chains: Sequence[Chain], source: str = "") -> dict:
+    """The JSON document of a chain file: {"format", "source", "chain_len", "chains": [{"initial_state":
+    {led, lightbulb, slider, drawer, blocks: [red, blue, pink]}, "tasks": [...]}, ...]}."""
+    chains = list(chains)
+    if not chains:
+        raise ValueError("a chain file needs at least one chain")
+    chain_task_ids(chains)  # one length, known tasks
+    rows = [{"initial_state": {"led": c.initial_state.led, "lightbulb": c.initial_state.lightbulb,
+                               "slider": c.initial_state.slider, "drawer": c.initial_state.drawer,
+                               "blocks": list(c.initial_state.blocks)},
+             "tasks": list(c.tasks)} for c in chains]
+    return {"format": CHAIN_FILE_FORMAT, "source": source, "chain_len": len(chains[0].tasks), "chains": rows}
+
+
+def save_chains(path: str, chains: Sequence[Chain], source: str = "") -> None:
+    """Write `chains` as a chain file (see chains_to_json); every chain is checked first."""
+    import json
+    import os
+
+    for i, c in enumerate(chains):
+        _check_file_chain(c, f"chain {i}")
+    doc = chains_to_json(chains, source)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=1)
+    os.replace(tmp, path)
+
+
+def _check_file_chain(chain: Chain, where: str) -> None:
+    """ValueError naming `where` if the env cannot start `chain` or a task's precondition fails."""
+    try:
+        numeric_state(chain.initial_state)
+        simulate_chain(chain)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def chains_from_json(doc, where: str = "chain file") -> tuple[Chain, ...]:
+    """Parse and check a chain file's document: every start state must be one the env can build
+    (nothing grasped or stacked), every task known and executable in turn (exactly one of its rules
+    applies, categories pairwise distinct), all chains of one length. ValueError naming the chain
+    and the reason otherwise."""
+    if not isinstance(doc, dict) or doc.get("format") != CHAIN_FILE_FORMAT or not isinstance(doc.get("chains"), list):
+        raise ValueError(f"{where}: not a chain file (expected a JSON object with format {CHAIN_FILE_FORMAT!r} "
+                         "and a list 'chains')")
+    if not doc["chains"]:
+        raise ValueError(f"{where}: holds no chains")
+    out = []
+    for i, row in enumerate(doc["chains"]):
+        at = f"{where}: chain {i}"
+        if not isinstance(row, dict) or not isinstance(row.get("initial_state"), dict) or not isinstance(row.get("tasks"), list):
+            raise ValueError(f"{at}: needs an object 'initial_state' and a list 'tasks'")
+        s = row["initial_state"]
+        missing = [k for k in _STATE_FIELDS if k not in s]
+        if missing:
+            raise ValueError(f"{at}: initial_state lacks {missing}")
+        blocks = s["blocks"]
+        try:
+            state = SymbolicState(led=s["led"], lightbulb=s["lightbulb"], slider=s["slider"], drawer=s["drawer"],
+                                  blocks=tuple(blocks) if isinstance(blocks, list) else blocks,
+                                  grasped=int(isinstance(blocks, list) and "grasped" in blocks))
+            for t in row["tasks"]:
+                task_index(t)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{at}: {e}") from None
+        chain = Chain(state, tuple(row["tasks"]))
+        _check_file_chain(chain, at)
+        out.append(chain)
+    lens = sorted({len(c.tasks) for c in out})
+    if len(lens) != 1:
+        raise ValueError(f"{where}: chains must share one length, got lengths {lens}")
+    _check_chain_len(lens[0])
+    if "chain_len" in doc and doc["chain_len"] != lens[0]:
+        raise ValueError(f"{where}: says chain_len {doc['chain_len']} but its chains have {lens[0]} tasks")
+    return tuple(out)
+
+
+def load_chains(path: str) -> tuple[Chain, ...]:
+    """The chains of a chain file written by save_chains (or by hand), checked by chains_from_json."""
+    import json
+
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"chain file {path!r} does not exist") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"chain file {path!r} is not valid JSON: {e}") from None
+    return chains_from_json(doc, f"chain file {path!r}")
+
+
+def main(argv=None) -> None:
+    """python -m clover_jax.envs.chains --out chains.json [--num_chains 1000] [--seed 0]: write the
+    seed's fixed chain set (generate_chains) as a chain file, to edit or to pin an evaluation to."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=main.__doc__.split(":")[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--num_chains", type=int, default=DEFAULT_NUM_CHAINS)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    chains = generate_chains(a.num_chains, seed=a.seed)
+    save_chains(a.out, chains, source=f"generate_chains({a.num_chains}, seed={a.seed})")
+    print(f"wrote {len(chains)} chains to {a.out}")
+
+
+if __name__ == "__main__":
+    main()
