@@ -5,8 +5,10 @@ one subtask each: every step the controller acts, the env steps, the oracle chec
 an episode that succeeded, ran out of budget or is inactive is frozen (its state, controller
 state and step count stop changing), so each episode's result equals a run alone. It is a
 `lax.while_loop` that stops when no episode runs (loop="while"), or a fixed-length `lax.scan`
-that also returns a per-step record (loop="scan"). The chain protocol (`evaluate_chains`), the
-oracle planner, the evaluation methods and the expert benchmark all call it.
+that also returns a per-step record (loop="scan"); `ChunkedRollout` drives the same loop from the
+host in jitted chunks and restarts finished rows on their next subtask. The chain protocol
+(`evaluate_chains`), the oracle planner, the evaluation methods, the expert benchmark, the DAgger
+collector and the demonstration recorder (`clover_jax.envs.sequences`) all run on it.
 
 Controllers are *batched* and take their parameters as arguments (brax's make_policy(params)
 shape): `init(params, task_ids [B], states [B], rng, **settings) -> cstate` and
@@ -85,8 +87,6 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
     (SubtaskResult, trajectory), the trajectory stacking `record(states_before, actions,
     states_after, running, controller_state_after)` over the steps ([budget, B, ...]; the "after"
     values already frozen; default record: (observation before the step, action, running))."""
-    from clover_jax.evaluation import failures
-
     if loop not in ("while", "scan"):
         raise ValueError(f"loop must be 'while' or 'scan', got {loop!r}")
     if record is not None and loop != "scan":
@@ -103,12 +103,49 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
         budget = jnp.asarray(budget, jnp.int32)
     active = jnp.broadcast_to(jnp.asarray(active), (b,))
     rng = jax.random.PRNGKey(0) if rng is None else rng
+    init, start = _loop_init(env, controller, params, task_ids, states, rng, init_kwargs, track)
+    running, advance = _loop_step(env, controller, params, task_ids, start, budget, active, track)
+    if loop == "while":
+        carry = jax.lax.while_loop(lambda c: jnp.any(running(c[2], c[3])), lambda c: advance(c)[0], init)
+        traj = None
+    else:
+        record = record or default_record
+
+        def body(c, _):
+            c, (before, action, after, run, cs) = advance(c)
+            return c, record(before, action, after, run, cs)
+
+        carry, traj = jax.lax.scan(body, init, None, length=budget)
+    result = _result(carry, active)
+    return result if loop == "while" else (result, traj)
+
+
+def default_record(before: State, action, after: State, run, cstate):
+    """What a recording keeps per step by default: (observation before the step, action, running)."""
+    return before.obs, action, run
+
+
+def _loop_init(env, controller, params, task_ids, states, rng, init_kwargs, track):
+    """The masked loop's carry (states, controller state, done, steps, tracks) before the first
+    step, and the oracle's view of the start (what success is judged against)."""
+    from clover_jax.evaluation import failures
+
     cstate = controller.init(params, task_ids, states, rng, **(init_kwargs or {}))
+    start = jax.vmap(env.oracle_info)(states)
+    tracks = failures.init_tracks(start) if track else None
+    b = task_ids.shape[0]
+    return (states, cstate, jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32), tracks), start
+
+
+def _loop_step(env, controller, params, task_ids, start, budget, active, track):
+    """(running(done, steps) -> bool [B], advance(carry) -> (carry, (before, action, after, run,
+    cstate_after))): one step of the masked loop; rows not running are frozen."""
+    from clover_jax.evaluation import failures
+
     oracle = jax.vmap(env.oracle_info)
-    start = oracle(states)
     step = jax.vmap(env.step)
     success = jax.vmap(tasks.task_success)
-    record = record or (lambda before, action, after, run, cs: (before.obs, action, run))
+    b = task_ids.shape[0]
 
     def running(done, steps):
         return active & ~done & (steps < budget)
@@ -126,20 +163,82 @@ def rollout_subtask(env: PlayTableEnv, controller, task_ids: jax.Array, states: 
         new = (keep(st_new, st), keep(cs_new, cs), done | (run & ok), steps + run.astype(jnp.int32), keep(tr_new, tr))
         return new, (st, action, new[0], run, new[1])
 
-    tracks = failures.init_tracks(start) if track else None
-    init = (states, cstate, jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32), tracks)
-    if loop == "while":
-        carry = jax.lax.while_loop(lambda c: jnp.any(running(c[2], c[3])), lambda c: advance(c)[0], init)
-        traj = None
-    else:
+    return running, advance
+
+
+def _result(carry, active) -> SubtaskResult:
+    final, cs, done, steps, tracks = carry
+    return SubtaskResult(success=done & active, steps=steps, final=final, controller=cs, tracks=tracks)
+
+
+class ChunkedRollout:
+    """`rollout_subtask`'s masked loop driven from the host in jitted chunks of `chunk` steps, with
+    rows restartable on a new subtask between chunks: recordings of unknown length without a
+    fixed-length scan's idle steps, and sequences of subtasks in which an episode that finished one
+    starts its next at the following chunk instead of waiting for the slowest episode of the batch
+    (the demonstration recorder, clover_jax.envs.sequences). Per row, the steps taken, the freezing
+    and the results are those of rollout_subtask; a row that finished mid-chunk stays frozen until
+    the chunk ends.
+
+        roll = ChunkedRollout(env, controller, chunk=10, record=fn)
+        carry, start = roll.init(task_ids, states, rng, init_kwargs={...})
+        carry, traj, running = roll.advance(carry, task_ids, start, budget, active)
+        carry, start = roll.restart(rows, carry, start, new_task_ids, rng, init_kwargs={...})
+
+    carry: (states, controller state, done [B], steps [B], tracks); traj: the record pytree as
+    numpy arrays [chunk, B, ...] (default record: observation before the step, action, running);
+    running: bool [B] after the chunk. The three jitted programs compile once per batch shape."""
+
+    def __init__(self, env: PlayTableEnv, controller, chunk: int = 10, record: Callable | None = None,
+                 track: bool = False):
+        if int(chunk) < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        self.env, self.controller = env, as_batched(controller)
+        self.chunk, self.record, self.track = int(chunk), record or default_record, bool(track)
+        self._init = jax.jit(self._init_impl)
+        self._advance = jax.jit(self._chunk_impl)
+        self._restart = jax.jit(self._restart_impl)
+
+    def _init_impl(self, params, task_ids, states, rng, init_kwargs):
+        return _loop_init(self.env, self.controller, params, task_ids, states, rng, init_kwargs, self.track)
+
+    def _chunk_impl(self, params, carry, task_ids, start, budget, active):
+        running, advance = _loop_step(self.env, self.controller, params, task_ids, start, budget, active, self.track)
+
         def body(c, _):
             c, (before, action, after, run, cs) = advance(c)
-            return c, record(before, action, after, run, cs)
+            return c, self.record(before, action, after, run, cs)
 
-        carry, traj = jax.lax.scan(body, init, None, length=budget)
-    final, cs, done, steps, tracks = carry
-    result = SubtaskResult(success=done & active, steps=steps, final=final, controller=cs, tracks=tracks)
-    return result if loop == "while" else (result, traj)
+        carry, traj = jax.lax.scan(body, carry, None, length=self.chunk)
+        return carry, traj, running(carry[2], carry[3])
+
+    def _restart_impl(self, params, rows, carry, start, task_ids, rng, init_kwargs):
+        fresh, fresh_start = self._init_impl(params, task_ids, carry[0], rng, init_kwargs)
+        pick = lambda new, old: jax.tree.map(
+            lambda x, o: jnp.where(rows.reshape(rows.shape + (1,) * (x.ndim - 1)), x, o), new, old)
+        return pick(fresh, carry), pick(fresh_start, start)
+
+    def _params(self, params):
+        return self.controller.params if params is None else params
+
+    def init(self, task_ids, states: State, rng=None, *, params=None, init_kwargs: dict | None = None):
+        """(carry, start) for a batch beginning subtasks `task_ids` int [B] in `states`."""
+        rng = jax.random.PRNGKey(0) if rng is None else rng
+        return self._init(self._params(params), jnp.asarray(task_ids, jnp.int32), states, rng, init_kwargs or {})
+
+    def advance(self, carry, task_ids, start, budget: int, active, *, params=None):
+        """`chunk` more steps: (carry, traj numpy [chunk, B, ...], running numpy bool [B])."""
+        task_ids = jnp.asarray(task_ids, jnp.int32)
+        active = jnp.broadcast_to(jnp.asarray(active, bool), task_ids.shape)
+        carry, traj, running = self._advance(self._params(params), carry, task_ids, start, jnp.int32(budget), active)
+        return carry, jax.device_get(traj), np.asarray(running)
+
+    def restart(self, rows, carry, start, task_ids, rng=None, *, params=None, init_kwargs: dict | None = None):
+        """Rows `rows` (bool [B]) begin subtask task_ids[row] from where they are (controller
+        re-initialised, step count 0, success judged from here); the other rows are unchanged."""
+        rng = jax.random.PRNGKey(0) if rng is None else rng
+        return self._restart(self._params(params), jnp.asarray(rows, bool), carry, start,
+                             jnp.asarray(task_ids, jnp.int32), rng, init_kwargs or {})
 
 
 def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chains_lib.Chain], rng: jax.Array,
