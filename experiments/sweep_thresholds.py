@@ -12,6 +12,14 @@ clover_oracle (oracle sub-goals, the default) or clover (the diffusion planner);
 is the same for the whole grid. Writes `<out>/sweep.json` (every grid point's report: SR_i, average length with
 95% bootstrap interval, per-task success, failure modes, controller figures), `<out>/sweep.md`
 and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% intervals).
+
+    python -m experiments.sweep_thresholds --merge A/sweep.json B/evaluation.json --out outputs/sweep
+
+combines grid points measured in separate runs into one report, table and plot: sweep reports, and
+evaluation reports' rows of the sweep's method (their D_S / D_R). Each episode's result does not
+depend on its batch-mates (tests/test_evaluation.py), so points of separate runs are comparable
+when they share the chains, scene, budget, IDM checkpoint and every other control setting; the
+merge checks that and refuses otherwise.
 """
 from __future__ import annotations
 
@@ -107,12 +115,85 @@ def plot(report: dict, path: str) -> None:
     plt.close(fig)
 
 
-def main(argv=None):
-    from experiments.evaluate import parse_cli
+_RUN_KEYS = ("scene", "chain_seed", "chain_file", "budget")
+_FREE_CONTROL = ("d_s", "d_r")  # what may differ between merged points
 
-    a, cfg = parse_cli(__doc__.split("\n")[0], "outputs/sweep", argv)
-    report = run_sweep(cfg, progress=not a.no_progress)
+
+def _with_defaults(report: dict) -> dict:
+    """The report with config keys it predates filled in from its preset's current defaults (new
+    settings are added switched off, i.e. at the behaviour of the runs before them)."""
+    from clover_jax.configs.evaluation import get_config
+
+    defaults = get_config(report["config"].get("preset", "cpu")).to_dict()
+    cfg = {**{k: v for k, v in defaults.items() if k != "control"}, **report["config"]}
+    cfg["control"] = {**defaults["control"], **report["config"].get("control", {})}
+    return dict(report, config=cfg)
+
+
+def merge_reports(reports: list[dict], paths: list[str], method: str = "clover_oracle") -> dict:
+    """One sweep report from sweep reports and evaluation reports (their rows of `method`); see the
+    module docstring. ValueError when the runs are not comparable or a grid point repeats with
+    different results."""
+    if not reports:
+        raise ValueError("merge needs at least one report")
+    reports = [_with_defaults(r) for r in reports]
+    base = reports[0]
+    ckpt = base["checkpoints"]["idm_ckpt"]["meta_sha256"]
+    points, grid = {}, {}
+    for rep, path in zip(reports, paths):
+        for k in _RUN_KEYS:
+            if rep["config"].get(k) != base["config"].get(k):
+                raise ValueError(f"{path}: {k} = {rep['config'].get(k)!r}, but {paths[0]} has {base['config'].get(k)!r}")
+        if rep["checkpoints"]["idm_ckpt"]["meta_sha256"] != ckpt:
+            raise ValueError(f"{path}: another IDM checkpoint ({rep['checkpoints']['idm_ckpt']['path']})")
+        a, b = rep["config"]["control"], base["config"]["control"]
+        diff = sorted(k for k in set(a) | set(b) if k not in _FREE_CONTROL and a.get(k) != b.get(k))
+        if diff:
+            raise ValueError(f"{path}: control settings differ from {paths[0]}'s: {diff}")
+        if "points" in rep:
+            if rep["config"]["sweep"]["method"] != method:
+                raise ValueError(f"{path}: a sweep of {rep['config']['sweep']['method']!r}, not {method!r}")
+            rows = rep["points"]
+        else:
+            rows = {f"d_s={m['d_s']:g},d_r={m['d_r'] if m['d_r'] == 'off' else format(m['d_r'], 'g')}": m
+                    for m in rep["methods"].values() if m.get("method") == method}
+        for label, pt in rows.items():
+            label = label.replace("d_r=off", "d_r=inf")
+            if label in points and points[label]["chain_successes"] != pt["chain_successes"]:
+                raise ValueError(f"{path}: grid point {label} was measured before with other results")
+            if points and pt["chain_set_sha256"] != next(iter(points.values()))["chain_set_sha256"]:
+                raise ValueError(f"{path}: point {label} ran on other chains")
+            points[label] = dict(pt, merged_from=path)
+            grid[label] = {"label": label, "d_s": float(pt["d_s"]), "d_r": pt["d_r"]}
+    if not points:
+        raise ValueError(f"no grid point of method {method!r} in {paths}")
+    order = sorted(grid.values(), key=lambda g: (str(g["d_r"]), g["d_s"]))
+    cfg = dict(base["config"], sweep=dict(base["config"].get("sweep", {}), method=method))
+    return {"config": cfg, "checkpoints": base["checkpoints"], "num_chains": base["num_chains"], "grid": order,
+            "points": {g["label"]: points[g["label"]] for g in order}, "merged_from": list(paths)}
+
+
+def main(argv=None):
+    import argparse
+    import json
+
+    from experiments.evaluate import parse_cli
     from experiments.reporting import emit_report
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--merge", nargs="+", default=None)
+    pre.add_argument("--method", default="clover_oracle")
+    m, rest = pre.parse_known_args(sys.argv[1:] if argv is None else argv)
+    if m.merge:
+        a, _ = parse_cli(__doc__.split("\n")[0], "outputs/sweep", rest)
+        reports = []
+        for path in m.merge:
+            with open(path) as f:
+                reports.append(json.load(f))
+        report = merge_reports(reports, m.merge, m.method)
+    else:
+        a, cfg = parse_cli(__doc__.split("\n")[0], "outputs/sweep", rest)
+        report = run_sweep(cfg, progress=not a.no_progress)
 
     os.makedirs(a.out, exist_ok=True)
     emit_report(report, os.path.join(a.out, "sweep.json"))

@@ -328,3 +328,45 @@ def test_compare_evaluations_pairs_the_common_chains(tmp_path):
     pb.write_text(json.dumps(b))
     ce.main([str(pa), str(pb), "--out", str(tmp_path / "d.json")])
     assert json.loads((tmp_path / "d.json").read_text())["methods"]["bc"] == want
+
+
+def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():
+    """Points of separate runs merge into one grid (sorted by D_S), evaluation rows of the sweep's
+    method included, other methods ignored; other chains, another IDM or another control setting
+    are refused."""
+    import copy
+
+    from experiments.sweep_thresholds import merge_reports
+
+    control = eval_config("cpu").control.to_dict()
+
+    def point(d_s, succ, sha="abc"):
+        return {"method": "clover_oracle", "d_s": d_s, "d_r": 1.0, "chain_successes": succ, "chain_set_sha256": sha,
+                "avg_len": float(np.mean(succ)), "avg_len_ci": [0.0, 1.0]}
+
+    def sweep(points, **cfg):
+        return {"config": {"preset": "cpu", "scene": "D", "chain_seed": 0, "budget": 360, "control": dict(control),
+                           "sweep": {"method": "clover_oracle"}, **cfg},
+                "checkpoints": {"idm_ckpt": {"path": "x", "meta_sha256": "m1"}}, "num_chains": 2,
+                "points": {f"d_s={p['d_s']:g},d_r=1": p for p in points}}
+
+    a = sweep([point(0.05, [0, 1]), point(0.005, [0, 0])])
+    ev = {"config": dict(a["config"]), "checkpoints": a["checkpoints"], "num_chains": 2,
+          "methods": {"clover_oracle": point(0.02, [1, 2]), "open_loop_dt5": dict(point(0.02, [2, 2]), method="open_loop")}}
+    merged = merge_reports([a, ev], ["a.json", "ev.json"])
+    assert [g["d_s"] for g in merged["grid"]] == [0.005, 0.02, 0.05]
+    assert merged["points"]["d_s=0.02,d_r=1"]["chain_successes"] == [1, 2]
+    other_chains = sweep([point(0.03, [0, 0], sha="zzz")])
+    with pytest.raises(ValueError, match="other chains"):
+        merge_reports([a, other_chains], ["a.json", "b.json"])
+    other_idm = copy.deepcopy(a)
+    other_idm["checkpoints"]["idm_ckpt"]["meta_sha256"] = "m2"
+    with pytest.raises(ValueError, match="another IDM"):
+        merge_reports([a, other_idm], ["a.json", "b.json"])
+    dwell = copy.deepcopy(a)
+    dwell["config"]["control"]["min_dwell"] = 3
+    with pytest.raises(ValueError, match="min_dwell"):
+        merge_reports([a, dwell], ["a.json", "b.json"])
+    clash = sweep([point(0.05, [1, 1])])
+    with pytest.raises(ValueError, match="measured before with other results"):
+        merge_reports([a, clash], ["a.json", "b.json"])
