@@ -188,8 +188,14 @@ def main(argv=None):
         a, _ = parse_cli(__doc__.split("\n")[0], "outputs/sweep", rest)
         reports = []
         for path in m.merge:
-            with open(path) as f:
-                reports.append(json.load(f))
+            try:
+                with open(path) as f:
+                    reports.append(json.load(f))
+            except (OSError, json.JSONDecodeError) as e:
+                raise SystemExit(f"--merge: cannot read report {path!r}: {e}") from None
+            if not isinstance(reports[-1], dict) or not {"config", "checkpoints"} <= set(reports[-1]) \
+                    or not ({"points"} & set(reports[-1]) or {"methods"} & set(reports[-1])):
+                raise SystemExit(f"--merge: {path!r} is not a sweep or evaluation report")
         report = merge_reports(reports, m.merge, m.method)
     else:
         a, cfg = parse_cli(__doc__.split("\n")[0], "outputs/sweep", rest)
