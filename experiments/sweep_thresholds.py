@@ -155,10 +155,9 @@ def merge_reports(reports: list[dict], paths: list[str], method: str = "clover_o
                 raise ValueError(f"{path}: a sweep of {rep['config']['sweep']['method']!r}, not {method!r}")
             rows = rep["points"]
         else:
-            rows = {f"d_s={m['d_s']:g},d_r={m['d_r'] if m['d_r'] == 'off' else format(m['d_r'], 'g')}": m
+            rows = {f"d_s={m['d_s']:g},d_r={'inf' if m['d_r'] == 'off' else format(m['d_r'], 'g')}": m
                     for m in rep["methods"].values() if m.get("method") == method}
         for label, pt in rows.items():
-            label = label.replace("d_r=off", "d_r=inf")
             if label in points and points[label]["chain_successes"] != pt["chain_successes"]:
                 raise ValueError(f"{path}: grid point {label} was measured before with other results")
             if points and pt["chain_set_sha256"] != next(iter(points.values()))["chain_set_sha256"]:

@@ -145,7 +145,6 @@ def _loop_step(env, controller, params, task_ids, start, budget, active, track):
     oracle = jax.vmap(env.oracle_info)
     step = jax.vmap(env.step)
     success = jax.vmap(tasks.task_success)
-    b = task_ids.shape[0]
 
     def running(done, steps):
         return active & ~done & (steps < budget)
@@ -157,13 +156,17 @@ def _loop_step(env, controller, params, task_ids, start, budget, active, track):
         st_new = step(st, action)
         info = oracle(st_new)
         ok = success(task_ids, start, info)
-        keep = lambda new, old: jax.tree.map(
-            lambda x, o: jnp.where(run.reshape((b,) + (1,) * (x.ndim - 1)), x, o), new, old)
+        keep = lambda new, old: _where_rows(run, new, old)
         tr_new = failures.update_tracks(tr, start, info) if track else tr
         new = (keep(st_new, st), keep(cs_new, cs), done | (run & ok), steps + run.astype(jnp.int32), keep(tr_new, tr))
         return new, (st, action, new[0], run, new[1])
 
     return running, advance
+
+
+def _where_rows(mask, new, old):
+    """Per row of the batch: `new` where mask [B] holds, else `old` (pytrees of [B, ...] leaves)."""
+    return jax.tree.map(lambda x, o: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, o), new, old)
 
 
 def _result(carry, active) -> SubtaskResult:
@@ -214,9 +217,7 @@ class ChunkedRollout:
 
     def _restart_impl(self, params, rows, carry, start, task_ids, rng, init_kwargs):
         fresh, fresh_start = self._init_impl(params, task_ids, carry[0], rng, init_kwargs)
-        pick = lambda new, old: jax.tree.map(
-            lambda x, o: jnp.where(rows.reshape(rows.shape + (1,) * (x.ndim - 1)), x, o), new, old)
-        return pick(fresh, carry), pick(fresh_start, start)
+        return _where_rows(rows, fresh, carry), _where_rows(rows, fresh_start, start)
 
     def _params(self, params):
         return self.controller.params if params is None else params
