@@ -123,14 +123,36 @@ def test_condition_dropout_rate():
     assert not np.any(np.asarray(none))
 
 
-def test_residual_target_round_trip():
-    diff = Diffusion(residual=True)
+@pytest.mark.parametrize("scale", [1.0, 4.0])
+def test_residual_target_round_trip(scale):
+    diff = Diffusion(residual=True, residual_scale=scale)
     r = np.random.default_rng(0)
     frames = jnp.asarray(r.uniform(-1, 1, (2, 3, 4, 4, 4)), jnp.float32)
     cond = jnp.asarray(r.uniform(-1, 1, (2, 4, 4, 4)), jnp.float32)
     x0 = diff.to_x0(frames, cond)
-    assert float(jnp.abs(x0).max()) <= 1.0
-    np.testing.assert_allclose(np.asarray(diff.to_frames(x0, cond)), np.asarray(frames), atol=1e-6)
+    assert float(jnp.abs(x0).max()) <= diff.x0_bound == scale
+    np.testing.assert_allclose(np.asarray(x0), scale * 0.5 * (np.asarray(frames) - np.asarray(cond)[:, None]),
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(diff.to_frames(x0, cond)), np.asarray(frames), atol=1e-5)
+
+
+def test_residual_scale_widens_the_sampler_clip_and_is_checked():
+    """A scaled x_0 estimate beyond the unscaled range survives a DDIM step (clipped to +-scale,
+    not to +-1), and bad scales are refused."""
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="residual_scale"):
+            Diffusion(residual_scale=bad)
+    diff = Diffusion(num_timesteps=10, residual=True, residual_scale=4.0)
+    x = jnp.zeros((1, 1, 2, 2, 4))
+    cond = jnp.zeros((1, 2, 2, 4))
+    text, mask = jnp.zeros((1, 1, 3)), jnp.ones((1, 1), bool)
+    target = 3.0  # a clean sample well outside [-1, 1], inside [-4, 4]
+    ab = diff.alpha_bar[10]
+    # v such that x0 = sqrt(ab) x - sqrt(1 - ab) v = target, with x = 0
+    den = lambda x_t, c, t, tx, m: jnp.full_like(x_t, -target / jnp.sqrt(1.0 - ab))
+    out = diff.ddim_step(den, x, 10, 0, cond, text, mask, text, mask, 0.0)
+    np.testing.assert_allclose(np.asarray(out), target, rtol=1e-4)
+    assert float(jnp.abs(diff.to_frames(out, cond)).max()) <= 1.0
 
 
 def test_bad_inputs_raise_clear_errors(tiny):

@@ -13,7 +13,8 @@
 
 Sections:
   model      UNet architecture (must match to resume or load a checkpoint) and image size
-  diffusion  schedule length T, min-SNR gamma, condition dropout, residual target, motion weight
+  diffusion  schedule length T, min-SNR gamma, condition dropout, residual target and its scale,
+             motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
   augment    beyond the paper, off: per-clip random shift (pixels) and colour jitter in training
   sample     DDIM steps, guidance weight, sampler loop
@@ -56,6 +57,10 @@ def _base() -> ml_collections.ConfigDict:
     c.diffusion.min_snr_gamma = 5.0
     c.diffusion.cond_drop = 0.1
     c.diffusion.residual = True
+    # x_0 = residual_scale * (frames - cond) / 2: the halved change has std ~0.14 on the demonstration
+    # clips, x4 brings it to ~0.56, the spread the cosine schedule is built for (1 = unscaled;
+    # clover_jax.models.diffusion says why)
+    c.diffusion.residual_scale = 4.0
     c.diffusion.motion_weight = 0.0  # beyond the paper: extra loss weight on pixels that change (0 = off)
     c.diffusion.motion_threshold = 0.1  # |future - cond| (normalised [-1, 1] units) above which a pixel "changes"
 

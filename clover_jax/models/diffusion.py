@@ -8,15 +8,22 @@ normalised so alpha_bar(0) = 1, s = 0.008; the model sees the continuous time t/
 Loss: mean over pixels of (v_pred - v)^2 times the min-SNR-gamma weight for v-prediction,
 min(SNR, gamma) / (SNR + 1), SNR = ab / (1 - ab). RGB and depth noise are drawn separately.
 
-The diffusion variable x_0 is either the future frames themselves or, with `residual=True`, half
-their change relative to the conditioning frame, (frames - cond) / 2, which is in [-1, 1] and mostly
-zero (most of the scene is static); `to_frames` maps a sample back.
+The diffusion variable x_0 is either the future frames themselves or, with `residual=True`, their
+change relative to the conditioning frame, residual_scale * (frames - cond) / 2, which lies in
+[-residual_scale, residual_scale] and is mostly zero (most of the scene is static); `to_frames` maps
+a sample back. Why the scale: the noise schedule assumes data of roughly unit spread (images in
+[-1, 1] have std ~0.6), but the halved change of the demonstration clips has std ~0.14, so its
+effective signal-to-noise ratio is ~0.02 of the schedule's nominal one and the signal only
+emerges in the last ~10% of the trajectory: a 5-10-step DDIM sampler then decides the whole plan in
+its last step, from near-pure noise, and returns the blurred conditional mean. Scaling the change
+by ~4 (std ~0.56) restores the image regime (as latent diffusion scales its latents to unit
+variance); 1 is the unscaled target.
 
 Classifier-free guidance: training drops the text condition (tokens zeroed, mask all true) with
 probability `cond_drop`; sampling runs the conditional and the null branch in one batched call and
 uses v = (1 + w) v_cond - w v_uncond.
 
-DDIM (eta = 0): `num_steps` <= T evenly spaced times; each step predicts x_0 (clipped to [-1, 1]),
+DDIM (eta = 0): `num_steps` <= T evenly spaced times; each step predicts x_0 (clipped to its range),
 the implied eps, and moves to the previous time. The loop is selectable: "unroll" (a Python loop
 traced into one program), "scan" (lax.scan), or "python" (one jitted step called from Python; not
 traceable inside another jit). benchmarks/planner_speed.py measures them.
@@ -58,27 +65,33 @@ class Diffusion:
     """
 
     def __init__(self, num_timesteps: int = 100, min_snr_gamma: float = 5.0, cond_drop: float = 0.1,
-                 residual: bool = True, rgb_channels: int = 3):
+                 residual: bool = True, rgb_channels: int = 3, residual_scale: float = 1.0):
         if num_timesteps < 2:
             raise ValueError(f"num_timesteps must be >= 2, got {num_timesteps}")
         if not 0.0 <= cond_drop < 1.0:
             raise ValueError(f"cond_drop must be in [0, 1), got {cond_drop}")
         if min_snr_gamma <= 0:
             raise ValueError(f"min_snr_gamma must be > 0, got {min_snr_gamma}")
+        if not (np.isfinite(residual_scale) and residual_scale > 0):
+            raise ValueError(f"residual_scale must be finite and > 0, got {residual_scale}")
         self.T = int(num_timesteps)
         self.alpha_bar = jnp.asarray(cosine_alpha_bar(self.T), jnp.float32)
         self.gamma = float(min_snr_gamma)
         self.cond_drop = float(cond_drop)
         self.residual = bool(residual)
         self.rgb_channels = int(rgb_channels)
+        self.residual_scale = float(residual_scale) if self.residual else 1.0
+        self.x0_bound = self.residual_scale  # |x_0| <= this: the sampler clips its x_0 estimates to it
 
     # ------------------------------------------------------------------ data <-> diffusion variable
     def to_x0(self, frames: jax.Array, cond: jax.Array) -> jax.Array:
         """frames [B,K,H,W,C] in [-1,1], cond [B,H,W,C] -> diffusion variable x_0."""
-        return 0.5 * (frames - cond[:, None]) if self.residual else frames
+        return (0.5 * self.residual_scale) * (frames - cond[:, None]) if self.residual else frames
 
     def to_frames(self, x0: jax.Array, cond: jax.Array) -> jax.Array:
-        return jnp.clip(2.0 * x0 + cond[:, None], -1.0, 1.0) if self.residual else jnp.clip(x0, -1.0, 1.0)
+        if self.residual:
+            return jnp.clip((2.0 / self.residual_scale) * x0 + cond[:, None], -1.0, 1.0)
+        return jnp.clip(x0, -1.0, 1.0)
 
     # ------------------------------------------------------------------ training
     def noise(self, rng: jax.Array, shape) -> jax.Array:
@@ -145,7 +158,7 @@ class Diffusion:
             v = denoise(x, cond, t_cont, text, mask)
         ab = self.alpha_bar[t_now]
         ab_prev = self.alpha_bar[t_prev]
-        x0 = jnp.clip(jnp.sqrt(ab) * x - jnp.sqrt(1.0 - ab) * v, -1.0, 1.0)
+        x0 = jnp.clip(jnp.sqrt(ab) * x - jnp.sqrt(1.0 - ab) * v, -self.x0_bound, self.x0_bound)
         eps = (x - jnp.sqrt(ab) * x0) / jnp.sqrt(1.0 - ab)
         return jnp.sqrt(ab_prev) * x0 + jnp.sqrt(1.0 - ab_prev) * eps
 

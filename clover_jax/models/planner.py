@@ -127,7 +127,8 @@ def build_planner(config) -> VisualPlanner:
     flow_kwargs = dict(hidden=int(m.flow_hidden), context=int(m.flow_context), corr_levels=int(m.flow_corr_levels),
                        corr_radius=int(m.flow_corr_radius), iters=int(m.flow_iters))
     diffusion = Diffusion(num_timesteps=int(d.num_timesteps), min_snr_gamma=float(d.min_snr_gamma),
-                          cond_drop=float(d.cond_drop), residual=bool(d.residual))
+                          cond_drop=float(d.cond_drop), residual=bool(d.residual),
+                          residual_scale=float(d.get("residual_scale", 1.0)))
     return VisualPlanner(PlannerNet(unet=unet, flow_kwargs=flow_kwargs), diffusion, image_size=int(m.image_size),
                          num_frames=int(m.num_frames), lang_dim=int(m.lang_dim))
 
@@ -181,6 +182,7 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None) -> Ca
         diffusion_loss = jnp.mean(per * terms["weight"])
         x0_pred = diff.predict_x0(terms["x_t"], terms["t_idx"], v_pred)
         x0_err = (x0_pred - terms["x0"]) ** 2
+        x0_err = x0_err / diff.residual_scale ** 2  # in units of the halved change, whatever the scale
         metrics = {"diffusion_loss": diffusion_loss, "v_mse": jnp.mean(sq), "x0_mse": jnp.mean(x0_err),
                    "x0_mse_changed": jnp.sum(x0_err * changed) / jnp.maximum(jnp.sum(changed) * x0_err.shape[-1], 1.0),
                    "changed_fraction": jnp.mean(changed)}
