@@ -16,7 +16,9 @@ true frame k: whether a plan carries the motion the policy needs. Change metrics
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
 and the IoU of their changed-pixel masks (change_iou; copy-frame scores 0 wherever the truth moves).
 Action agreement: the IDM's action from the conditioning frame towards sub-goal 1 of the plan
-against its action towards the true frame 1 (mean cosine of the 6-D actions, gripper agreement).
+against its action towards the true frame 1 (mean cosine of the 6-D actions, gripper agreement);
+action_cosine_by_goal[k-1] is the same cosine with the plan's frame k as the goal instead (a
+goal further ahead whose motion stands out of the planner's noise may steer the IDM better).
 LPIPS / FID / FVD need pretrained networks that cannot be had offline and are left out.
 """
 from __future__ import annotations
@@ -52,21 +54,28 @@ def goal_distance(policy, params, norm, pred_rgb, pred_depth, true_rgb, true_dep
 
 def action_agreement(policy, params, norm, cond_rgb, cond_depth, goal_rgb, goal_depth, true_rgb, true_depth,
                      batch: int = 256) -> dict:
-    """Does the first sub-goal steer the IDM as the true one does? For each clip, the IDM's action
-    from (conditioning frame, goal_1) against its action from (conditioning frame, true frame 1):
-    mean cosine of the 6-D relative actions and the fraction of equal gripper commands."""
+    """Does a sub-goal steer the IDM as the true first one does? goal_rgb [N, K, H, W, 3] /
+    goal_depth [N, K, H, W]: a plan; true_rgb / true_depth [N, H, W, ...]: the true frame 1. For
+    each clip and plan frame k, the IDM's action from (conditioning frame, goal_k) against its
+    action from (conditioning frame, true frame 1): mean cosine of the 6-D relative actions
+    (action_cosine_by_goal [K]; its first entry is action_cosine_k1) and, for k = 1, the fraction
+    of equal gripper commands."""
     from clover_jax.models.policy import cosine_distance
 
-    n = cond_rgb.shape[0]
+    n, k = goal_rgb.shape[:2]
     act = jax.jit(lambda cr, cd, gr, gd: _idm_action(policy, params, norm, cr, cd, gr, gd))
-    cos, grip = [], []
+    cos, grip = [[] for _ in range(k)], []
     for lo in range(0, n, batch):
         sl = slice(lo, lo + batch)
-        a = np.asarray(act(cond_rgb[sl], cond_depth[sl], goal_rgb[sl], goal_depth[sl]))
         b = np.asarray(act(cond_rgb[sl], cond_depth[sl], true_rgb[sl], true_depth[sl]))
-        cos.append(1.0 - np.asarray(cosine_distance(a[:, :6], b[:, :6])))
-        grip.append(a[:, 6] == b[:, 6])
-    return {"action_cosine_k1": float(np.concatenate(cos).mean()), "gripper_agree_k1": float(np.concatenate(grip).mean())}
+        for j in range(k):
+            a = np.asarray(act(cond_rgb[sl], cond_depth[sl], goal_rgb[sl, j], goal_depth[sl, j]))
+            cos[j].append(1.0 - np.asarray(cosine_distance(a[:, :6], b[:, :6])))
+            if j == 0:
+                grip.append(a[:, 6] == b[:, 6])
+    by_goal = [float(np.concatenate(c).mean()) for c in cos]
+    return {"action_cosine_k1": by_goal[0], "gripper_agree_k1": float(np.concatenate(grip).mean()),
+            "action_cosine_by_goal": by_goal}
 
 
 def _idm_action(policy, params, norm, cur_rgb, cur_depth, goal_rgb, goal_depth):
@@ -90,8 +99,8 @@ def score(pred_rgb, pred_depth, true_rgb, true_depth, policy=None, cond_rgb=None
         out["goal_embedding_distance"] = goal_distance(*policy, pred_rgb, pred_depth, true_rgb, true_depth)
     res = {k: [round(float(x), 5) for x in v] for k, v in out.items()}
     if policy is not None and cond_rgb is not None and cond_depth is not None:
-        res.update({k: round(v, 5) for k, v in action_agreement(*policy, cond_rgb, cond_depth, pred_rgb[:, 0],
-                                                                pred_depth[:, 0], true_rgb[:, 0], true_depth[:, 0]).items()})
+        agree = action_agreement(*policy, cond_rgb, cond_depth, pred_rgb, pred_depth, true_rgb[:, 0], true_depth[:, 0])
+        res.update({k: [round(x, 5) for x in v] if isinstance(v, list) else round(v, 5) for k, v in agree.items()})
     return res
 
 

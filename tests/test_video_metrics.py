@@ -104,7 +104,13 @@ def test_action_agreement_is_one_for_the_true_goal_and_lower_for_another():
     dep = lambda n: r.uniform(0.5, 1.5, (n, s, s)).astype(np.float32)
     norm = {"depth_mean": 1.0, "depth_std": 0.3}
     cr, cd, tr, td = rgb(6), dep(6), rgb(6), dep(6)
-    same = action_agreement(policy, params, norm, cr, cd, tr, td, tr, td)
-    assert same == {"action_cosine_k1": pytest.approx(1.0, abs=1e-5), "gripper_agree_k1": 1.0}
-    other = action_agreement(policy, params, norm, cr, cd, rgb(6), dep(6), tr, td)
-    assert other["action_cosine_k1"] < 0.999
+    # a 2-frame plan whose frame 1 is the truth and frame 2 another image
+    other_rgb, other_d = rgb(6), dep(6)
+    plan_rgb, plan_d = np.stack([tr, other_rgb], 1), np.stack([td, other_d], 1)
+    same = action_agreement(policy, params, norm, cr, cd, plan_rgb, plan_d, tr, td)
+    assert same["action_cosine_k1"] == pytest.approx(1.0, abs=1e-5) and same["gripper_agree_k1"] == 1.0
+    assert same["action_cosine_by_goal"][0] == same["action_cosine_k1"]
+    assert same["action_cosine_by_goal"][1] < 0.999
+    swapped = action_agreement(policy, params, norm, cr, cd, plan_rgb[:, ::-1], plan_d[:, ::-1], tr, td)
+    assert swapped["action_cosine_k1"] == pytest.approx(same["action_cosine_by_goal"][1], abs=1e-5)
+    assert swapped["action_cosine_by_goal"][1] == pytest.approx(1.0, abs=1e-5)
