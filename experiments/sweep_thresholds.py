@@ -192,8 +192,8 @@ def main(argv=None):
                     reports.append(json.load(f))
             except (OSError, json.JSONDecodeError) as e:
                 raise SystemExit(f"--merge: cannot read report {path!r}: {e}") from None
-            if not isinstance(reports[-1], dict) or not {"config", "checkpoints"} <= set(reports[-1]) \
-                    or not ({"points"} & set(reports[-1]) or {"methods"} & set(reports[-1])):
+            keys = set(reports[-1]) if isinstance(reports[-1], dict) else set()
+            if not ({"config", "checkpoints"} <= keys and {"points", "methods"} & keys):
                 raise SystemExit(f"--merge: {path!r} is not a sweep or evaluation report")
         report = merge_reports(reports, m.merge, m.method)
     else:

@@ -6,6 +6,7 @@ check through the real chain protocol.
 """
 from __future__ import annotations
 
+import json
 import math
 import types
 from functools import partial
@@ -370,3 +371,21 @@ def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():
     clash = sweep([point(0.05, [1, 1])])
     with pytest.raises(ValueError, match="measured before with other results"):
         merge_reports([a, clash], ["a.json", "b.json"])
+
+
+def test_sweep_merge_refuses_unreadable_and_foreign_report_files(tmp_path):
+    """--merge names the file that is missing, not JSON, or neither a sweep nor an evaluation report."""
+    from experiments.sweep_thresholds import main
+
+    good = {"config": {}, "checkpoints": {}, "points": {}}
+    (tmp_path / "good.json").write_text(json.dumps(good))
+    (tmp_path / "broken.json").write_text("{not json")
+    (tmp_path / "foreign.json").write_text(json.dumps({"config": {}, "checkpoints": {}, "rows": []}))
+    (tmp_path / "list.json").write_text(json.dumps([good]))
+    out = str(tmp_path / "out")
+    for name, message in (("missing.json", "cannot read report"), ("broken.json", "cannot read report"),
+                          ("foreign.json", "not a sweep or evaluation report"),
+                          ("list.json", "not a sweep or evaluation report")):
+        with pytest.raises(SystemExit, match=message) as e:
+            main(["--merge", str(tmp_path / "good.json"), str(tmp_path / name), "--out", out])
+        assert name in str(e.value)
