@@ -158,6 +158,9 @@ def generate(config, out: str, progress: bool = True) -> dict:
     for split, scenes, n in (("train", config.train_scenes, config.episodes_per_scene),
                              ("validation", config.val_scenes, config.val_episodes_per_scene)):
         scenes = [s for s in scenes.split(",") if s]
+        if not scenes or n <= 0:  # e.g. extra training data: --set val_scenes= (no validation split written)
+            print(f"split {split!r}: no scenes or episodes requested, not written")
+            continue
         writer = RLDSWriter(out, split, height=config.image_size, width=config.image_size,
                             episodes_per_shard=config.episodes_per_shard, progress=progress,
                             scene_signature=scene_lib.appearance_signature(),

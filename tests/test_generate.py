@@ -125,3 +125,13 @@ def test_command_line_overrides_are_typed():
         parse_args(["--set", "episodes=3"])
     with pytest.raises(ValueError, match="expected int"):
         parse_args(["--set", "episodes_per_scene=many"])
+
+
+def test_a_split_without_scenes_is_skipped_not_written(tmp_path):
+    """Extra training data is generated with `--set val_scenes=`: that split is skipped (nothing is
+    rolled out or written for it) instead of failing on an empty write."""
+    cfg = generate.get_config("tiny")
+    cfg.train_scenes = ""
+    cfg.val_scenes = ""
+    assert generate.generate(cfg, str(tmp_path / "empty"), progress=False) == {}
+    assert not (tmp_path / "empty" / "progress-validation.json").exists()
