@@ -397,6 +397,15 @@ def test_concatenated_tables_and_the_mixture_loader(dataset, table, tmp_path):
     other.scene_signature = "0000"
     with pytest.raises(ValueError, match="scene signature"):
         FrameTable.concatenate([table, other])
+    # an unrecorded action space is the legacy one: it mixes with data that records it, not with another
+    from clover_jax.envs.env import LEGACY_ACTION_SPACE
+
+    legacy, recorded = (FrameTable.load(extra_path, "train", height=H, width=W) for _ in range(2))
+    legacy.action_space, recorded.action_space = None, dict(LEGACY_ACTION_SPACE)
+    assert FrameTable.concatenate([legacy, recorded]).num_frames == 2 * extra.num_frames
+    recorded.action_space = dict(LEGACY_ACTION_SPACE, frame="tool")
+    with pytest.raises(ValueError, match="action space"):
+        FrameTable.concatenate([legacy, recorded])
     # the training source: the demonstrations' statistics normalise the mixture, their cache is untouched
     stats_before = dataset_statistics(table)
     c = get_config("tiny")

@@ -187,6 +187,11 @@ class FrameTable:
         first = tables[0]
         if len(tables) == 1:
             return first
+        from clover_jax.envs.env import LEGACY_ACTION_SPACE
+
+        def space(tb):  # data that predates recorded action spaces was taken in the legacy one
+            return dict(tb.action_space or LEGACY_ACTION_SPACE)
+
         for tb in tables[1:]:
             if (tb.height, tb.width) != (first.height, first.width):
                 raise ValueError(f"cannot mix {tb.path!r} ({tb.height}x{tb.width}) with {first.path!r} "
@@ -194,7 +199,7 @@ class FrameTable:
             if tb.scene_signature != first.scene_signature:
                 raise ValueError(f"cannot mix {tb.path!r} (scene signature {tb.scene_signature}) with {first.path!r} "
                                  f"({first.scene_signature}): the frames were rendered from different scenes")
-            if tb.action_space != first.action_space:
+            if space(tb) != space(first):
                 raise ValueError(f"cannot mix {tb.path!r} (action space {tb.action_space}) with {first.path!r} "
                                  f"({first.action_space}): the actions mean different motions")
         sentences: dict[str, int] = {}
