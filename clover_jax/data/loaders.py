@@ -187,10 +187,10 @@ class FrameTable:
         first = tables[0]
         if len(tables) == 1:
             return first
-        from clover_jax.envs.env import LEGACY_ACTION_SPACE
+        from clover_jax.envs.env import recorded_action_space
 
-        def space(tb):  # data that predates recorded action spaces was taken in the legacy one
-            return dict(tb.action_space or LEGACY_ACTION_SPACE)
+        def space(tb):  # the env's one reading of an unrecorded space: the legacy target frame
+            return recorded_action_space({"action_space": tb.action_space})
 
         for tb in tables[1:]:
             if (tb.height, tb.width) != (first.height, first.width):
