@@ -65,6 +65,38 @@ def _controller(idm, **kw):
     return FeedbackController(policy, params, NORM, FakePlanner(), K, **kw)
 
 
+class FakeMemoryPlanner(FakePlanner):
+    """A planner with memory: the memory counts the states it was shown, and every plan's frames
+    are filled with that count (so a plan tells which memory it was made with)."""
+
+    has_memory = True
+
+    def init_memory(self, task_ids, states):
+        return {"seen": jnp.zeros(task_ids.shape, jnp.int32)}
+
+    def update_memory(self, memory, states):
+        return {"seen": memory["seen"] + 1}
+
+    def plan(self, params, task_ids, states, rng, memory=None):
+        assert memory is not None and memory["seen"].shape == task_ids.shape
+        v = memory["seen"].astype(jnp.uint8)[:, None, None, None, None]
+        return {"rgb": jnp.broadcast_to(v, (task_ids.shape[0], K, S, S, 3)),
+                "depth": jnp.ones((task_ids.shape[0], K, S, S), jnp.float32)}
+
+
+def test_a_planner_with_memory_gets_the_memory_of_every_state_before_the_plan(idm):
+    """The controller keeps the planner's memory in its loop state, plans with it, then shows it
+    the current state: a plan made at step t has seen the t states before it."""
+    policy, params = idm
+    c = FeedbackController(policy, params, NORM, FakeMemoryPlanner(), K)
+    _, hist = _run(c, 4, d_s=-1.0, d_r=-1.0)  # D_R < 0: every plan is rejected, so every step plans
+    for t, h in enumerate(hist):
+        np.testing.assert_array_equal(h.planner_memory["seen"], t + 1)
+        np.testing.assert_array_equal(h.plan_rgb[:, 0, 0, 0, 0], t)
+    plain = _controller(idm)
+    assert plain.init(plain.params, jnp.zeros((B,), jnp.int32), fake_states(0), jax.random.PRNGKey(0)).planner_memory is None
+
+
 @pytest.fixture(scope="module")
 def ctrl(idm):
     """One controller (one compiled act) for the tests that only vary D_S / D_R (loop-state arrays)."""
@@ -259,6 +291,40 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
 
         OraclePlanner(types.SimpleNamespace(camera=None))
     del PlayTableEnv
+
+
+@pytest.mark.slow
+def test_oracle_planner_with_memory_continues_the_experts_program(env16):
+    """Shown the states of one uninterrupted expert rollout, a planner with memory plans exactly
+    that rollout's future; without memory the expert starts its program over (here: back to the
+    first waypoint), so the plan differs."""
+    from clover_jax.control.oracle_planner import OraclePlanner
+    from clover_jax.envs import tasks
+    from clover_jax.envs.env import InitialCondition
+    from clover_jax.envs.experts import ScriptedExpert
+    from clover_jax.envs.rollout import rollout_subtask
+
+    cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
+                                              block_location=[0, 0, 0]))
+    st = jax.tree.map(lambda x: x[None], env16.reset(jax.random.PRNGKey(0), cond))
+    tid = jnp.asarray([tasks.task_index("lift_red_block_table")], jnp.int32)
+    n, stride, k = 12, 2, 3
+    keep = lambda before, action, after, run, cs: (before, after.obs["rgb"])
+    _, (before, after_rgb) = jax.jit(lambda s: rollout_subtask(env16, ScriptedExpert(env16), tid, s,
+                                                               budget=n + k * stride, loop="scan", record=keep))(st)
+    with_memory = OraclePlanner(env16, num_frames=k, stride=stride, memory=True)
+    memory = with_memory.init_memory(tid, st)
+    update = jax.jit(with_memory.update_memory)
+    for t in range(n):  # the shadow expert sees states 0 .. n-1
+        memory = update(memory, jax.tree.map(lambda x: x[t], before))
+    now = jax.tree.map(lambda x: x[n], before)
+    plan = jax.jit(with_memory.plan)(None, tid, now, None, memory)
+    future = np.asarray(after_rgb[n + stride * np.arange(1, k + 1) - 1, 0])
+    np.testing.assert_array_equal(np.asarray(plan["rgb"][0]), future)
+    fresh = jax.jit(OraclePlanner(env16, num_frames=k, stride=stride).plan)(None, tid, now)
+    assert not np.array_equal(np.asarray(fresh["rgb"][0]), future)
+    with pytest.raises(ValueError, match="memory"):
+        with_memory.plan(None, tid, now)
 
 
 def _batched_subtask(env16, ctrl, budget=5):

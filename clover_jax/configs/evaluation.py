@@ -65,6 +65,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.min_dwell = 1  # D_S may advance a sub-goal only after this many steps on it (1: off)
     c.control.timeout = 10  # the "timeout" method: the official release's sub-goal timeout (steps)
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
+    # the oracle planner's program memory (beyond the paper; clover_jax.control.oracle_planner): each
+    # plan continues one shadow expert per episode, stepped on the visited states, instead of starting
+    # the expert's program afresh at every plan
+    c.control.oracle_memory = False
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)

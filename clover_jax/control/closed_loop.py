@@ -56,7 +56,8 @@ class LoopState:
     (plans rejected by D_R), num_transitions; subgoal_steps int32 [B, SUBGOAL_HIST_BINS]: how many
     sub-goals were left after 1, 2, ... steps on them (last bin: that many or more; the paper's
     Fig. 5b histogram); rng [B, 2]: each episode's planner key (an episode's plans do not depend on
-    its batch-mates).
+    its batch-mates); planner_memory: the planner's per-episode memory (None for a planner without
+    one; clover_jax.control.oracle_planner's program memory).
     """
 
     task_id: jax.Array
@@ -80,6 +81,7 @@ class LoopState:
     num_transitions: jax.Array
     subgoal_steps: jax.Array
     rng: jax.Array
+    planner_memory: Any = None
 
 
 SUBGOAL_HIST_BINS = 41  # bin i: left after i steps (bin 0 unused), bin 40: after >= 40
@@ -139,6 +141,7 @@ class FeedbackController:
         self.reach_goal_query = reach_query_flag(reach_query)
         self.d_s_relative = bool(d_s_relative)
         self.min_dwell = check_min_dwell(min_dwell)
+        self._planner_memory = bool(getattr(planner, "has_memory", False))
 
     # ------------------------------------------------------------------ pieces
     def embed(self, policy_params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -184,7 +187,8 @@ class FeedbackController:
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
             num_plans=zi, num_unreachable=zi, num_transitions=zi,
             subgoal_steps=jnp.zeros((b, SUBGOAL_HIST_BINS), jnp.int32),
-            rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b))
+            rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b),
+            planner_memory=self.planner.init_memory(task_ids, states) if self._planner_memory else None)
 
     def _replan(self, params, ls: LoopState, states, e_now_goal: jax.Array, need: jax.Array) -> LoopState:
         """New plans for the rows in `need`. With max_plans_per_step = M < B, only the first M
@@ -207,7 +211,8 @@ class FeedbackController:
         else:
             rows, planned = jnp.arange(b), need
         sub = jax.tree.map(lambda x: x[rows], states)
-        plan = self.planner.plan(params["planner"], ls.task_id[rows], sub, keys[rows, 1])
+        memory = {} if ls.planner_memory is None else {"memory": jax.tree.map(lambda x: x[rows], ls.planner_memory)}
+        plan = self.planner.plan(params["planner"], ls.task_id[rows], sub, keys[rows, 1], **memory)
         n, k = plan["rgb"].shape[:2]
         if k != self.K:
             raise ValueError(f"the planner returned {k} sub-goals, the controller was built for {self.K}")
@@ -235,6 +240,8 @@ class FeedbackController:
             need &= jnp.asarray(active)
         ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(params, l, states, e_now_goal, need),
                           lambda l: l, ls)
+        if ls.planner_memory is not None:  # the planner's memory sees the state the episode is in now
+            ls = ls.replace(planner_memory=self.planner.update_memory(ls.planner_memory, states))
 
         b = rgb.shape[0]
         rows = jnp.arange(b)
