@@ -2,6 +2,7 @@
 
     python -m benchmarks.closed_loop_speed [--batches 1,16] [--steps 20] [--planner oracle|diffusion]
         [--max_plans_per_step 0] [--ckpt checkpoints/policy_idm_cpu] [--planner_ckpt checkpoints/planner_cpu]
+        [--no_oracle_memory]
 
 For each batch size B it times, on scene D at the policy's image size, each piece as its own
 compiled program (median of 3 runs after a warm-up):
@@ -53,7 +54,7 @@ def measure(batch: int, steps: int, a) -> dict:
     ckpt = resolve_checkpoint_dir(a.ckpt, "--ckpt")
     env = PlayTableEnv("D", env_config_from_checkpoint(ckpt, "--ckpt"))
     if a.planner == "oracle":
-        planner = OraclePlanner(env, num_frames=8, stride=5)
+        planner = OraclePlanner(env, num_frames=8, stride=5, memory=a.oracle_memory)
     else:
         from clover_jax.control.diffusion_planner import planner_from_checkpoint
 
@@ -81,7 +82,12 @@ def measure(batch: int, steps: int, a) -> dict:
 
     _, out["policy_s"] = _time(jax.jit(policy), rgb, depth)
     keys = jax.random.split(jax.random.PRNGKey(2), batch)
-    _, out["planner_s"] = _time(jax.jit(planner.plan), planner.params, tid, states, keys)
+    if getattr(planner, "has_memory", False):  # as evaluate runs it: a plan continues each episode's memory
+        memory = jax.jit(planner.init_memory)(tid, states)
+        plan = jax.jit(lambda params, t, st, k, m: planner.plan(params, t, st, k, memory=m))
+        _, out["planner_s"] = _time(plan, planner.params, tid, states, keys, memory)
+    else:
+        _, out["planner_s"] = _time(jax.jit(planner.plan), planner.params, tid, states, keys)
     loop = jax.jit(lambda st, key: rollout_subtask(env, ctrl, tid, st, budget=steps, rng=key).steps)
     out["loop_compile_s"], out["loop_s"] = _time(loop, states, keys)
     out["loop_steps_per_s"] = batch * steps / out["loop_s"]
@@ -97,6 +103,8 @@ def main(argv=None):
     p.add_argument("--max_plans_per_step", type=int, default=0)
     p.add_argument("--ckpt", default="checkpoints/policy_idm_cpu")
     p.add_argument("--planner_ckpt", default="checkpoints/planner_cpu")
+    p.add_argument("--no_oracle_memory", dest="oracle_memory", action="store_false",
+                   help="the memoryless oracle planner (evaluate's control.oracle_memory=False)")
     a = p.parse_args(argv)
     batches = [int(x) for x in a.batches.split(",")]
     if min(batches) < 1 or a.steps < 1:
@@ -104,7 +112,7 @@ def main(argv=None):
     rows = [measure(b, a.steps, a) for b in batches]
     base = next((r for r in rows if r["batch"] == 1), None)
     print(f"device {jax.devices()[0].platform}, planner {a.planner}, {a.steps} loop steps, "
-          f"max_plans_per_step {a.max_plans_per_step}")
+          f"max_plans_per_step {a.max_plans_per_step}, oracle memory {a.oracle_memory}")
     print("| B | physics s | render s | policy s | planner s (one plan) | loop steps/s | gain vs B x (B=1) |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:

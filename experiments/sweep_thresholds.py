@@ -120,13 +120,15 @@ _FREE_CONTROL = ("d_s", "d_r")  # what may differ between merged points
 
 
 def _with_defaults(report: dict) -> dict:
-    """The report with config keys it predates filled in from its preset's current defaults (new
-    settings are added switched off, i.e. at the behaviour of the runs before them)."""
-    from clover_jax.configs.evaluation import get_config
+    """The report with config keys it predates filled in: from its preset's current defaults (new
+    settings are added switched off, i.e. at the behaviour of the runs before them), except the
+    control keys whose default changed later, which read as the behaviour before they existed
+    (`CONTROL_BEFORE_KEY_EXISTED`)."""
+    from clover_jax.configs.evaluation import CONTROL_BEFORE_KEY_EXISTED, get_config
 
     defaults = get_config(report["config"].get("preset", "cpu")).to_dict()
     cfg = {**{k: v for k, v in defaults.items() if k != "control"}, **report["config"]}
-    cfg["control"] = {**defaults["control"], **report["config"].get("control", {})}
+    cfg["control"] = {**defaults["control"], **CONTROL_BEFORE_KEY_EXISTED, **report["config"].get("control", {})}
     return dict(report, config=cfg)
 
 

@@ -371,6 +371,16 @@ def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():
     clash = sweep([point(0.05, [1, 1])])
     with pytest.raises(ValueError, match="measured before with other results"):
         merge_reports([a, clash], ["a.json", "b.json"])
+    # a report from before control.oracle_memory existed ran the memoryless oracle: it merges with
+    # memoryless runs, not with runs at today's default (memory on)
+    assert control["oracle_memory"] is True
+    old = copy.deepcopy(a)
+    del old["config"]["control"]["oracle_memory"]
+    memoryless = sweep([point(0.03, [1, 0])])
+    memoryless["config"]["control"]["oracle_memory"] = False
+    assert "d_s=0.03,d_r=1" in merge_reports([old, memoryless], ["old.json", "b.json"])["points"]
+    with pytest.raises(ValueError, match="oracle_memory"):
+        merge_reports([old, sweep([point(0.03, [1, 0])])], ["old.json", "b.json"])
 
 
 def test_sweep_merge_refuses_unreadable_and_foreign_report_files(tmp_path):

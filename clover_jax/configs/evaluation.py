@@ -24,6 +24,10 @@ import ml_collections
 
 PRESETS = ("tiny", "cpu", "paper")
 
+# control settings whose default changed after reports were written: a report that lacks the key
+# ran at the value here (the behaviour before the key existed), not at today's default
+CONTROL_BEFORE_KEY_EXISTED = {"oracle_memory": False}
+
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     if preset not in PRESETS:
@@ -67,8 +71,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     # the oracle planner's program memory (beyond the paper; clover_jax.control.oracle_planner): each
     # plan continues one shadow expert per episode, stepped on the visited states, instead of starting
-    # the expert's program afresh at every plan
-    c.control.oracle_memory = False
+    # the expert's program afresh at every plan (False: the memoryless oracle of the earlier reports)
+    c.control.oracle_memory = True
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)
