@@ -62,7 +62,7 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
                   track: bool = True, progress: bool = True) -> dict:
     """Run `rows` (MethodRows sharing `controller`) on `chains` as one batch of (chain, row)
     episodes. Returns {label: {num_successes [N], steps [N, L], failures [...], env_failures {...},
-    plans, unreachable, transitions (totals over attempted subtasks), subtasks, subgoal_steps
+    env_failure_chains {chain: {counter: count}} (the chains with a non-zero counter), plans, unreachable, transitions (totals over attempted subtasks), subtasks, subgoal_steps
     [bins] (histogram)}}."""
     from clover_jax.envs.rollout import evaluate_chains
 
@@ -103,6 +103,9 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
         out[row.label] = {
             "num_successes": res["num_successes"][sl], "steps": res["steps"][sl], "failures": fails,
             "env_failures": {k: int(v[sl].sum()) for k, v in env_fail.items()},
+            # which chains the counts come from, to replay them ({chain: {counter: count}}, nonzero only)
+            "env_failure_chains": {int(c): {k: int(v[sl][c]) for k, v in env_fail.items() if v[sl][c]}
+                                   for c in range(n) if any(v[sl][c] for v in env_fail.values())},
             **{k: int(v[sl].sum()) for k, v in per_ep.items()},
             "subgoal_steps": None if hist is None else hist[sl].sum(axis=0),
         }
@@ -127,6 +130,7 @@ def row_report(row, result: dict, chains: list, *, chain_seed: int | None, check
                      steps_per_subgoal_hist=[int(x) for x in hist])
     extra["failure_analysis"] = failure_table([(f["task"], f["mode"], f["wrong_object"]) for f in result["failures"]])
     extra["failure_records"] = result["failures"]
+    extra["env_failure_chains"] = {str(c): v for c, v in result.get("env_failure_chains", {}).items()}
     return closed_loop_summary(result["num_successes"], chains, seed=chain_seed, planner=row.planner or "none",
                                checkpoint=checkpoint, failure_counters=result["env_failures"],
                                steps=result["steps"], extra=extra)

@@ -240,8 +240,11 @@ def test_batched_sweep_equals_separate_runs(env16, idm):
         alone = evaluate_rows(env16, ctrl, [row], chains, **kw)[row.label]
         for key in ("num_successes", "steps", "subgoal_steps"):
             np.testing.assert_array_equal(both[row.label][key], alone[key], err_msg=f"{row.label} {key}")
-        for key in ("plans", "transitions", "subtasks", "env_failures"):
+        for key in ("plans", "transitions", "subtasks", "env_failures", "env_failure_chains"):
             assert both[row.label][key] == alone[key], (row.label, key)
+        per_chain = both[row.label]["env_failure_chains"]
+        for k, total in both[row.label]["env_failures"].items():
+            assert sum(c.get(k, 0) for c in per_chain.values()) == total, (row.label, k)
     # a random policy fails the first subtask of both chains within 3 steps: one attempt each
     assert both["never"]["subtasks"] == 2 and both["never"]["transitions"] == 0
     assert both["always"]["transitions"] == 6  # D < 5 always: advance every step
