@@ -188,11 +188,70 @@ def test_reach_query_selects_which_embedding_of_the_current_frame_is_compared(id
     assert np.all(paper > 1e-6)  # the two queries differ on the same frame (slightly, at random init)
     d_s = float(paper.min()) / 2
     ls = ctrl.init(ctrl.params, jnp.zeros((2,), jnp.int32), st, jax.random.PRNGKey(0), d_s=d_s, d_r=10.0,
-                   reach_goal_query=jnp.asarray([False, True]))
+                   reach_mode=jnp.asarray([0, 1]))
     _, ls = jax.jit(partial(ctrl.act, ctrl.params))(ls, st)
     np.testing.assert_allclose(ls.distance[0], paper[0], atol=3e-7)  # the paper's pair (1 - cos near 1: float32)
     assert abs(float(ls.distance[1])) < d_s / 4  # goal query on both sides: the same embedding
     np.testing.assert_array_equal(ls.index, [0, 1])
+
+
+class ToolCopyPlanner(CopyPlanner):
+    """CopyPlanner whose plans also carry tool states: episode e's sub-goal k has its tool e * 0.01 +
+    k * 0.1 metres along x from the tool now, and a gripper opening 0.005 wider for episode 1."""
+
+    gives_tool_state = True
+
+    def plan(self, params, task_ids, states, rng):
+        from clover_jax.control.closed_loop import tool_state
+
+        now = tool_state(states.obs["robot_obs"])
+        b = now.shape[0]
+        off = (0.01 * jnp.arange(b)[:, None] + 0.1 * jnp.arange(K)[None, :])[..., None] * jnp.asarray([1.0, 0, 0, 0])
+        off = off.at[1, :, 3].set(0.005)
+        return dict(super().plan(params, task_ids, states, rng), tool_state=now[:, None] + off)
+
+
+def test_tool_reach_test_measures_metres_to_the_subgoals_tool_state_and_needs_the_oracle(idm):
+    """reach_query "tool" (a diagnostic): D is |tool position now - the sub-goal's| + |gripper opening
+    now - the sub-goal's| (metres); per episode beside the paper's test; refused for a planner
+    without tool states and with a relative D_S."""
+    from clover_jax.envs import layout
+
+    policy, params = idm
+    st = fake_states(1, 3)
+    robot = jnp.zeros((3, layout.ROBOT_OBS_DIM), jnp.float32).at[:, :3].set(jnp.asarray([[0.1, 0.2, 0.3]] * 3))
+    robot = robot.at[:, layout.GRIPPER_WIDTH].set(0.04)
+    st = FakeStates(obs=dict(st.obs, robot_obs=robot))
+    ctrl = FeedbackController(policy, params, NORM, ToolCopyPlanner(), K, reach_query="tool")
+    assert ctrl.reach_mode == 2
+    ls = ctrl.init(ctrl.params, jnp.zeros((3,), jnp.int32), st, jax.random.PRNGKey(0), d_s=0.02, d_r=10.0,
+                   reach_mode=jnp.asarray([2, 2, 0]))
+    _, ls = jax.jit(partial(ctrl.act, ctrl.params))(ls, st)
+    np.testing.assert_allclose(ls.distance[:2], [0.0, 0.015], atol=1e-6)  # episode 1: 1 cm + 0.5 cm wider
+    np.testing.assert_allclose(ls.plan_tool[1, 2], [0.1 + 0.01 + 0.2, 0.2, 0.3, 0.045], atol=1e-6)
+    # both within D_S = 2 cm: both advance; episode 2 runs the paper's embedding test
+    np.testing.assert_array_equal(ls.index[:2], [1, 1])
+    e_cur, e_goal = _embeddings(ctrl, st.obs["rgb"], st.obs["depth"])
+    from clover_jax.models.policy import cosine_distance
+
+    np.testing.assert_allclose(ls.distance[2], cosine_distance(e_cur, e_goal)[2], atol=3e-7)
+    # the next sub-goal is 10 cm further: nobody reaches it
+    _, ls2 = jax.jit(partial(ctrl.act, ctrl.params))(ls, st)
+    np.testing.assert_allclose(ls2.distance[:2], [0.1, 0.115], atol=1e-6)
+    np.testing.assert_array_equal(ls2.index[:2], [1, 1])
+    with pytest.raises(ValueError, match="gives none"):
+        FeedbackController(policy, params, NORM, CopyPlanner(), K, reach_query="tool")
+    plain = FeedbackController(policy, params, NORM, CopyPlanner(), K)
+    with pytest.raises(ValueError, match="gives none"):
+        plain.init(plain.params, jnp.zeros((3,), jnp.int32), st, jax.random.PRNGKey(0), reach_mode=np.asarray([0, 2, 0]))
+    with pytest.raises(ValueError, match="codes must be in"):
+        plain.init(plain.params, jnp.zeros((3,), jnp.int32), st, jax.random.PRNGKey(0), reach_mode=np.asarray([0, 5, 0]))
+    with pytest.raises(ValueError, match="does not combine"):
+        FeedbackController(policy, params, NORM, ToolCopyPlanner(), K, reach_query="tool", d_s_relative=True)
+    no_robot = FeedbackController(policy, params, NORM, ToolCopyPlanner(), K)
+    ls = no_robot.init(no_robot.params, jnp.zeros((3,), jnp.int32), fake_states(1, 3), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="lack robot_obs"):
+        no_robot.act(no_robot.params, ls, fake_states(1, 3))
 
 
 def test_relative_d_s_scales_with_each_subgoals_own_step(idm):

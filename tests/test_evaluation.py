@@ -128,7 +128,7 @@ def test_methods_are_controller_settings():
     assert (by["clover_oracle"].reach_query, by["clover_oracle"].d_s_relative) == ("goal", True)
     assert (by["timeout"].reach_query, by["open_loop_dt5"].reach_query) == ("goal", "cur")
     s = methods_lib.row_settings(list(by.values()), 1)
-    np.testing.assert_array_equal(s["reach_goal_query"], [True, False, False, True])
+    np.testing.assert_array_equal(s["reach_mode"], [1, 0, 0, 1])
     np.testing.assert_array_equal(s["d_s_relative"], [True, False, False, True])
     np.testing.assert_array_equal(s["min_dwell"], [1, 1, 1, 1])
     assert methods_lib.describe_reach(eval_config("cpu").control.to_dict()) == ""  # the paper's test
@@ -150,6 +150,15 @@ def test_bad_method_settings_are_clear_errors():
         bad[key] = value
         with pytest.raises(ValueError, match=match):
             methods_lib.expand_methods(["clover_oracle"], bad)
+    # the oracle's tool reach test: oracle-planner rows only, and D_S in metres, not relative
+    tool = eval_config("cpu").control
+    tool.reach_query = "tool"
+    assert methods_lib.expand_methods(["clover_oracle", "timeout"], tool)[1].reach_query == "tool"
+    with pytest.raises(ValueError, match="'clover' plans with the diffusion planner"):
+        methods_lib.expand_methods(["clover_oracle", "clover"], tool)
+    tool.d_s_relative = True
+    with pytest.raises(ValueError, match="does not combine"):
+        methods_lib.expand_methods(["clover_oracle"], tool)
 
 
 def _controller(idm, **kw):

@@ -14,7 +14,10 @@ Every control step, for a batch of B episodes at once:
      d_s_relative makes D_S a fraction of the sub-goal's own step, D(g(O_k-1), g(O_k)) with the
      goal query (O_-1: the frame the plan was made from), so a sub-goal that changes little
      needs a proportionally closer match. min_dwell m (1: off) lets D_S advance only once m steps
-     were spent on the sub-goal.
+     were spent on the sub-goal. reach_query "tool" (a diagnostic, oracle planner only) replaces
+     the embedding distance by the oracle's, in metres: |tool position now - the expert's at the
+     sub-goal| + |gripper opening now - the expert's| (the plan's "tool_state"), D_S then in metres.
+     It tells what a reach test that sees the robot's true state would give this policy.
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
 D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
@@ -34,6 +37,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
@@ -49,7 +53,9 @@ class LoopState:
     plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
     thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
-    reach_goal_query bool, d_s_relative bool, min_dwell int32: the reach-test switches (module docstring);
+    reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool, min_dwell
+    int32: the reach-test switches (module docstring); plan_tool float32 [B,K,4]: the sub-goals' tool
+    states (`tool_state`; zeros unless the planner gives them);
     step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
     distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
@@ -64,13 +70,14 @@ class LoopState:
     plan_rgb: jax.Array
     plan_depth: jax.Array
     plan_emb: jax.Array
+    plan_tool: jax.Array
     index: jax.Array
     steps_on_subgoal: jax.Array
     replan: jax.Array
     d_s: jax.Array
     d_r: jax.Array
     timeout: jax.Array
-    reach_goal_query: jax.Array
+    reach_mode: jax.Array
     d_s_relative: jax.Array
     min_dwell: jax.Array
     step_dist: jax.Array
@@ -104,8 +111,9 @@ class FeedbackController:
     gripper_open_threshold: gripper hysteresis (None: off): a gripper whose last command was
     "close" (the env's robot_obs, the controller's own last action) opens only when the policy's
     P(close) falls below this value, instead of below gripper_close_threshold.
-    reach_query ("cur": the paper's pair, "goal": the goal query on both sides) and d_s_relative:
-    the default reach test of `init` (module docstring).
+    reach_query ("cur": the paper's pair, "goal": the goal query on both sides, "tool": the oracle's
+    tool-state distance, for a planner whose `gives_tool_state` is true) and d_s_relative: the default reach
+    test of `init` (module docstring).
     """
 
     batched = True
@@ -138,10 +146,23 @@ class FeedbackController:
                              f"{gripper_close_threshold}] (None: no hysteresis), got {gripper_open_threshold}")
         self.gripper_open_threshold = None if gripper_open_threshold is None else float(gripper_open_threshold)
         self.max_plans_per_step = int(max_plans_per_step)
-        self.reach_goal_query = reach_query_flag(reach_query)
-        self.d_s_relative = bool(d_s_relative)
+        self.gives_tool_state = bool(getattr(planner, "gives_tool_state", False))
+        self.reach_mode = reach_query_code(reach_query, self.gives_tool_state)
+        self.d_s_relative = check_reach_combination(reach_query, d_s_relative)
         self.min_dwell = check_min_dwell(min_dwell)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
+
+    def _check_reach_mode(self, reach_mode):
+        """A concrete reach_mode array must name known codes, and "tool" only with tool positions."""
+        try:
+            codes = set(int(c) for c in np.unique(np.asarray(reach_mode)))
+        except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):  # traced: checked where it was built (methods.row_settings)
+            return reach_mode
+        if not codes <= set(range(len(REACH_QUERIES))):
+            raise ValueError(f"reach_mode codes must be in 0..{len(REACH_QUERIES) - 1}, got {sorted(codes)}")
+        if 2 in codes and not self.gives_tool_state:
+            reach_query_code("tool", False)
+        return reach_mode
 
     # ------------------------------------------------------------------ pieces
     def embed(self, policy_params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -161,11 +182,12 @@ class FeedbackController:
 
     # ------------------------------------------------------------------ protocol
     def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
-             reach_goal_query=None, d_s_relative=None, min_dwell=None) -> LoopState:
+             reach_mode=None, d_s_relative=None, min_dwell=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
-        reach_goal_query (bool: goal query on both sides) / d_s_relative (bool) / min_dwell: scalars or [B]
+        reach_mode (int: `reach_query_code`) / d_s_relative (bool) / min_dwell: scalars or [B]
         arrays (default: the controller's), so one batch can hold several settings. rng: one key
-        (split into B episode keys) or per-episode keys [B, 2]."""
+        (split into B episode keys) or per-episode keys [B, 2]. A concrete reach_mode "tool" with a
+        planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
         b, s = rgb.shape[0], self.policy.image_size
         e = jax.eval_shape(lambda: self.embed(params["policy"], rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
@@ -177,10 +199,12 @@ class FeedbackController:
             plan_rgb=jnp.zeros((b, self.K, s, s, 3), jnp.uint8),
             plan_depth=jnp.zeros((b, self.K, s, s), jnp.float32),
             plan_emb=jnp.zeros((b, self.K, e), jnp.float32),
+            plan_tool=jnp.zeros((b, self.K, 4), jnp.float32),
             index=zi, steps_on_subgoal=zi, replan=jnp.ones((b,), bool),
             d_s=full(d_s, self.d_s), d_r=full(d_r, self.d_r),
             timeout=jnp.broadcast_to(jnp.asarray(self.subgoal_timeout if timeout is None else timeout, jnp.int32), (b,)),
-            reach_goal_query=flag(reach_goal_query, self.reach_goal_query),
+            reach_mode=jnp.broadcast_to(jnp.asarray(self.reach_mode if reach_mode is None else
+                                                    self._check_reach_mode(reach_mode), jnp.int32), (b,)),
             d_s_relative=flag(d_s_relative, self.d_s_relative),
             min_dwell=jnp.broadcast_to(jnp.asarray(self.min_dwell if min_dwell is None else min_dwell, jnp.int32), (b,)),
             step_dist=jnp.zeros((b, self.K), jnp.float32),
@@ -224,7 +248,9 @@ class FeedbackController:
         put = lambda full, part: full.at[rows].set(part)
         consistency = put(ls.plan_consistency, consistency)
         unreachable = consistency > ls.d_r
+        tool = plan["tool_state"] if self.gives_tool_state else ls.plan_tool[rows]
         new = ls.replace(plan_rgb=put(ls.plan_rgb, plan["rgb"]), plan_depth=put(ls.plan_depth, plan["depth"]),
+                         plan_tool=put(ls.plan_tool, tool.astype(jnp.float32)),
                          plan_emb=put(ls.plan_emb, emb), step_dist=put(ls.step_dist, steps),
                          index=jnp.zeros_like(ls.index), steps_on_subgoal=jnp.zeros_like(ls.index),
                          replan=unreachable, plan_consistency=consistency, num_plans=ls.num_plans + 1,
@@ -233,6 +259,9 @@ class FeedbackController:
 
     def act(self, params, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
         rgb, depth = self._check_obs(states)
+        if self.gives_tool_state and "robot_obs" not in states.obs:
+            raise ValueError("the planner gives tool states, but the observations lack robot_obs "
+                             "(the tool reach test's current tool state)")
         r, dn = normalize_policy_frames(rgb, depth, self.norm)
         e_cur, e_now_goal = self.policy.embed_both(params["policy"], r, dn)
         need = ls.replan | (ls.index >= self.K)
@@ -246,7 +275,10 @@ class FeedbackController:
         b = rgb.shape[0]
         rows = jnp.arange(b)
         idx = jnp.minimum(ls.index, self.K - 1)
-        d = cosine_distance(jnp.where(ls.reach_goal_query[:, None], e_now_goal, e_cur), ls.plan_emb[rows, idx])
+        d = cosine_distance(jnp.where((ls.reach_mode == 1)[:, None], e_now_goal, e_cur), ls.plan_emb[rows, idx])
+        if self.gives_tool_state:  # the oracle's reach test (a diagnostic): metres to the sub-goal's tool state
+            gap = tool_state(states.obs["robot_obs"]) - ls.plan_tool[rows, idx]
+            d = jnp.where(ls.reach_mode == 2, jnp.linalg.norm(gap[:, :3], axis=-1) + jnp.abs(gap[:, 3]), d)
         threshold = jnp.where(ls.d_s_relative, ls.d_s * ls.step_dist[rows, idx], ls.d_s)
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
         has_plan = ls.num_plans > 0
@@ -276,14 +308,31 @@ class FeedbackController:
         return action, ls
 
 
-REACH_QUERIES = ("cur", "goal")
+REACH_QUERIES = ("cur", "goal", "tool")
 
 
-def reach_query_flag(reach_query: str) -> bool:
-    """"cur" (the paper's reach test) -> False, "goal" (goal query on both sides) -> True."""
+def tool_state(robot_obs: jax.Array) -> jax.Array:
+    """robot_obs [..., 15] -> [..., 4]: tool position (metres) and gripper opening (metres), what
+    the tool reach test compares."""
+    return jnp.concatenate([robot_obs[..., layout.TCP_POS], robot_obs[..., layout.GRIPPER_WIDTH, None]], axis=-1)
+
+
+def reach_query_code(reach_query: str, gives_tool_state: bool = True) -> int:
+    """The reach test's code in LoopState.reach_mode: "cur" (the paper's) 0, "goal" (goal query on
+    both sides) 1, "tool" (the oracle's tool-state distance; needs a planner that gives tool states) 2."""
     if reach_query not in REACH_QUERIES:
         raise ValueError(f"reach_query must be one of {REACH_QUERIES}, got {reach_query!r}")
-    return reach_query == "goal"
+    if reach_query == "tool" and not gives_tool_state:
+        raise ValueError("reach_query 'tool' needs the oracle planner (its plans carry the expert's tool "
+                         "states); this planner gives none")
+    return REACH_QUERIES.index(reach_query)
+
+
+def check_reach_combination(reach_query: str, d_s_relative) -> bool:
+    """d_s_relative as a bool; with reach_query "tool" (D_S in metres) it must be off."""
+    if reach_query == "tool" and bool(d_s_relative):
+        raise ValueError("d_s_relative scales D_S by an embedding step; it does not combine with reach_query 'tool'")
+    return bool(d_s_relative)
 
 
 def check_min_dwell(min_dwell) -> int:

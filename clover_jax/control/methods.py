@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from clover_jax.control.closed_loop import check_min_dwell, reach_query_flag
+from clover_jax.control.closed_loop import check_min_dwell, check_reach_combination, reach_query_code
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -70,7 +70,8 @@ def reach_settings(control) -> dict:
     (reach_query, d_s_relative, min_dwell); bad values are a ValueError."""
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
                  min_dwell=check_min_dwell(control.min_dwell))
-    reach_query_flag(reach["reach_query"])
+    reach_query_code(reach["reach_query"])
+    check_reach_combination(reach["reach_query"], reach["d_s_relative"])
     return reach
 
 
@@ -115,17 +116,21 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
             rows.append(MethodRow(m, m, ablation, d_s, d_r, timeout, **reach))
         else:
             rows.append(MethodRow(m, m, None))
+    for r in rows:
+        if r.reach_query == "tool" and r.planner == "diffusion":
+            raise ValueError(f"method {r.label!r} plans with the diffusion planner, but control.reach_query "
+                             "'tool' needs the oracle planner's tool positions")
     return rows
 
 
 def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray]:
     """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
     episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N],
-    "reach_goal_query", "d_s_relative": bool [R*N], "min_dwell": int32 [R*N]} (FeedbackController.init's
-    arguments)."""
+    "reach_mode": int32 [R*N] (closed_loop.reach_query_code), "d_s_relative": bool [R*N], "min_dwell":
+    int32 [R*N]} (FeedbackController.init's arguments)."""
     rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
     return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
             "timeout": rep([r.timeout for r in rows], np.int32),
-            "reach_goal_query": rep([reach_query_flag(r.reach_query) for r in rows], bool),
+            "reach_mode": rep([reach_query_code(r.reach_query) for r in rows], np.int32),
             "d_s_relative": rep([r.d_s_relative for r in rows], bool),
             "min_dwell": rep([r.min_dwell for r in rows], np.int32)}

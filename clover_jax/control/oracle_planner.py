@@ -6,6 +6,10 @@ same one):
     plan(params, task_ids int32 [B], states State [B], rng [B, 2] per-episode keys)
         -> {"rgb": uint8 [B, K, H, W, 3], "depth": float32 [B, K, H, W] (metres)}
 
+This one also returns "tool_state": float32 [B, K, 4], the expert's tool position and gripper
+opening at each sub-goal (`gives_tool_state = True`; closed_loop.tool_state), which only the
+controller's oracle reach test (reach_query "tool", a diagnostic) reads.
+
 with `planner.params` the planner's own parameters (None here: the oracle has none).
 
 `OraclePlanner` rolls a copy of each episode's env state forward with the task's scripted expert
@@ -15,7 +19,8 @@ free and the episodes themselves do not move. After the expert reaches oracle su
 frozen, so the remaining sub-goals repeat the finished scene. It is the upper bound for a learned
 planner and what tests the policy and the controller without one.
 
-Program memory (`memory=True`, beyond the paper; off by default). Without it every plan starts
+Program memory (`memory=True`, beyond the paper; off by default here, on in experiments.evaluate's
+config, `control.oracle_memory`). Without it every plan starts
 the expert's waypoint program afresh from the plan's state (phase 0: e.g. "above the block, gripper
 open"), so a plan made mid-subtask (every K sub-goals, or on D_R) shows the expert start the
 task over: a block already in the hand is let go and approached again. With memory the planner
@@ -38,6 +43,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from clover_jax.control.closed_loop import tool_state
 from clover_jax.envs.env import PlayTableEnv, State
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.rollout import rollout_subtask
@@ -47,6 +53,7 @@ class OraclePlanner:
     """Expert-rollout sub-goals; see the module docstring. `env` must render images."""
 
     params = None
+    gives_tool_state = True
 
     def __init__(self, env: PlayTableEnv, num_frames: int = 8, stride: int = 5, expert: ScriptedExpert | None = None,
                  memory: bool = False):
@@ -67,8 +74,9 @@ class OraclePlanner:
         return jax.vmap(self.expert.act)(memory, states)[1]
 
     def plan(self, params, task_ids: jax.Array, states: State, rng: jax.Array | None = None, memory=None) -> dict:
-        """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W]: the expert's
-        frames after steps stride, 2 stride, ..., K stride (frozen after its success); with
+        """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W], tool_state
+        [B, K, 4]: the expert's frames (and tool states) after steps stride, 2 stride, ...,
+        K stride (frozen after its success); with
         `memory` (the shadow experts' programs [B]) the expert continues those programs instead of
         starting its own."""
         del params, rng  # no parameters; deterministic
@@ -76,13 +84,15 @@ class OraclePlanner:
             raise ValueError("plan got an expert memory, but this OraclePlanner was built with memory=False")
         if memory is None and self.has_memory:
             raise ValueError("this OraclePlanner has program memory: pass memory= (from init_memory / update_memory)")
-        frames = lambda before, action, after, run, cs: (after.obs["rgb"], after.obs["depth"])
+        frames = lambda before, action, after, run, cs: (after.obs["rgb"], after.obs["depth"],
+                                                         tool_state(after.info["robot_obs"]))
         expert, kwargs = (self.expert, None) if memory is None else (_ResumedExpert(self.expert), {"memory": memory})
-        _, (rgb, depth) = rollout_subtask(self.env, expert, jnp.asarray(task_ids, jnp.int32), states,
+        _, (rgb, depth, tool) = rollout_subtask(self.env, expert, jnp.asarray(task_ids, jnp.int32), states,
                                           budget=self.num_frames * self.stride, loop="scan", record=frames,
                                           init_kwargs=kwargs)
         pick = jnp.arange(1, self.num_frames + 1) * self.stride - 1
-        return {"rgb": jnp.swapaxes(rgb[pick], 0, 1), "depth": jnp.swapaxes(depth[pick], 0, 1)}
+        return {"rgb": jnp.swapaxes(rgb[pick], 0, 1), "depth": jnp.swapaxes(depth[pick], 0, 1),
+                "tool_state": jnp.swapaxes(tool[pick], 0, 1)}
 
 
 class _ResumedExpert:
