@@ -141,6 +141,28 @@ def test_nonfinite_and_out_of_range_actions(env, batched):
     np.testing.assert_allclose(t1[1] - t0[1], [0.02, 0, 0], atol=1e-6)
 
 
+def test_a_blown_up_step_keeps_the_positions_and_calms_the_velocities(env, batched):
+    """A step whose physics blows up (here: a block given a non-physical spin) is counted as
+    diverged, keeps the previous positions with zero velocities, and the episode goes on: the next
+    step is a normal one (before, the kept state carried the blow-up into every later step)."""
+    from clover_jax.envs.env import MAX_QVEL
+
+    reset, step = batched
+    st0 = reset(jax.random.split(jax.random.PRNGKey(2), 2), _stack([_cond(), _cond()]))
+    qvel = np.asarray(st0.data.qvel).copy()
+    qvel[0, -1] = 50 * MAX_QVEL  # episode 0: the last dof (a block's free joint) spins
+    st0 = st0.replace(data=st0.data.replace(qvel=jnp.asarray(qvel)))
+    hold = jnp.asarray([[0, 0, 0, 0, 0, 0, 1.0]] * 2)
+    st1 = step(st0, hold)
+    np.testing.assert_array_equal(np.asarray(st1.metrics["diverged_steps"]), [1, 0])
+    np.testing.assert_array_equal(np.asarray(st1.data.qpos[0]), np.asarray(st0.data.qpos[0]))
+    assert not np.asarray(st1.data.qvel[0]).any()
+    assert np.abs(np.asarray(st1.data.qvel[1])).max() <= MAX_QVEL
+    st2 = step(st1, hold)
+    np.testing.assert_array_equal(np.asarray(st2.metrics["diverged_steps"]), [1, 0])
+    assert np.isfinite(np.asarray(st2.data.qpos)).all()
+
+
 def test_same_seed_same_trajectory(env, batched, scan_random):
     reset, _ = batched
     conds = _stack([_cond()] * 2)

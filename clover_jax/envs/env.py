@@ -38,6 +38,9 @@ ACTION_DIM = 7
 # target positions are kept inside this box (world, m) and within MAX_TARGET_LEAD of the tcp
 WORKSPACE = np.array([[-0.55, 0.58], [-0.62, 0.30], [-0.13, 0.50]])
 MAX_TARGET_LEAD = 0.08
+# joint speeds (rad/s or m/s) no body of this scene reaches physically: a step above it has blown
+# up (a block jammed between the fingers and the desk gains speed for a few steps, then turns NaN)
+MAX_QVEL = 1e3
 ACTION_FRAMES = ("target", "tool")
 HOME_TCP = np.array([0.0, -0.10, 0.28])
 HOME_EULER = np.array([np.pi, 0.0, 0.0])
@@ -343,9 +346,14 @@ class PlayTableEnv:
             return mjx.step(self.mjx_model, d), None
 
         new_data, _ = jax.lax.scan(substep, data, None, length=self.config.n_substeps)
-        # Never hand out NaN physics: a diverged step keeps the previous state (and is counted).
-        diverged = ~(jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel)))
-        data = jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new_data, data)
+        # Never hand out blown-up physics: a diverged step (non-finite, or joint speeds above
+        # MAX_QVEL) keeps the previous positions and is counted. Its velocities are zeroed: the
+        # previous state already carried the growth, so keeping them would diverge again at
+        # every later step and freeze the episode.
+        physics_finite = jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
+        diverged = ~(physics_finite & (jnp.max(jnp.abs(new_data.qvel)) <= MAX_QVEL))
+        calm = data.replace(qvel=jnp.zeros_like(data.qvel), qacc_warmstart=jnp.zeros_like(data.qacc_warmstart))
+        data = jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new_data, calm)
 
         button_q = data.qpos[self._mech_qadr[2]]
         down = button_q > 0.5 * layout.BUTTON_RANGE
