@@ -160,8 +160,8 @@ class FeedbackController:
             return reach_mode
         if not codes <= set(range(len(REACH_QUERIES))):
             raise ValueError(f"reach_mode codes must be in 0..{len(REACH_QUERIES) - 1}, got {sorted(codes)}")
-        if 2 in codes and not self.gives_tool_state:
-            reach_query_code("tool", False)
+        for c in codes:
+            reach_query_code(REACH_QUERIES[c], self.gives_tool_state)
         return reach_mode
 
     # ------------------------------------------------------------------ pieces
@@ -248,9 +248,8 @@ class FeedbackController:
         put = lambda full, part: full.at[rows].set(part)
         consistency = put(ls.plan_consistency, consistency)
         unreachable = consistency > ls.d_r
-        tool = plan["tool_state"] if self.gives_tool_state else ls.plan_tool[rows]
-        new = ls.replace(plan_rgb=put(ls.plan_rgb, plan["rgb"]), plan_depth=put(ls.plan_depth, plan["depth"]),
-                         plan_tool=put(ls.plan_tool, tool.astype(jnp.float32)),
+        tool = {"plan_tool": put(ls.plan_tool, plan["tool_state"].astype(jnp.float32))} if self.gives_tool_state else {}
+        new = ls.replace(plan_rgb=put(ls.plan_rgb, plan["rgb"]), plan_depth=put(ls.plan_depth, plan["depth"]), **tool,
                          plan_emb=put(ls.plan_emb, emb), step_dist=put(ls.step_dist, steps),
                          index=jnp.zeros_like(ls.index), steps_on_subgoal=jnp.zeros_like(ls.index),
                          replan=unreachable, plan_consistency=consistency, num_plans=ls.num_plans + 1,
@@ -275,10 +274,10 @@ class FeedbackController:
         b = rgb.shape[0]
         rows = jnp.arange(b)
         idx = jnp.minimum(ls.index, self.K - 1)
-        d = cosine_distance(jnp.where((ls.reach_mode == 1)[:, None], e_now_goal, e_cur), ls.plan_emb[rows, idx])
+        d = cosine_distance(jnp.where((ls.reach_mode == REACH_GOAL)[:, None], e_now_goal, e_cur), ls.plan_emb[rows, idx])
         if self.gives_tool_state:  # the oracle's reach test (a diagnostic): metres to the sub-goal's tool state
             gap = tool_state(states.obs["robot_obs"]) - ls.plan_tool[rows, idx]
-            d = jnp.where(ls.reach_mode == 2, jnp.linalg.norm(gap[:, :3], axis=-1) + jnp.abs(gap[:, 3]), d)
+            d = jnp.where(ls.reach_mode == REACH_TOOL, jnp.linalg.norm(gap[:, :3], axis=-1) + jnp.abs(gap[:, 3]), d)
         threshold = jnp.where(ls.d_s_relative, ls.d_s * ls.step_dist[rows, idx], ls.d_s)
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
         has_plan = ls.num_plans > 0
@@ -309,6 +308,7 @@ class FeedbackController:
 
 
 REACH_QUERIES = ("cur", "goal", "tool")
+REACH_GOAL, REACH_TOOL = REACH_QUERIES.index("goal"), REACH_QUERIES.index("tool")  # LoopState.reach_mode codes
 
 
 def tool_state(robot_obs: jax.Array) -> jax.Array:

@@ -119,7 +119,7 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
     for r in rows:
         if r.reach_query == "tool" and r.planner == "diffusion":
             raise ValueError(f"method {r.label!r} plans with the diffusion planner, but control.reach_query "
-                             "'tool' needs the oracle planner's tool positions")
+                             "'tool' needs the oracle planner's tool states")
     return rows
 
 

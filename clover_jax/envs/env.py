@@ -39,7 +39,8 @@ ACTION_DIM = 7
 WORKSPACE = np.array([[-0.55, 0.58], [-0.62, 0.30], [-0.13, 0.50]])
 MAX_TARGET_LEAD = 0.08
 # joint speeds (rad/s or m/s) no body of this scene reaches physically: a step above it has blown
-# up (a block jammed between the fingers and the desk gains speed for a few steps, then turns NaN)
+# up (in a replayed episode the largest speed grew from 1e5 to 6.8e8 over 5 steps, gripper closed
+# and in contact, then the step turned NaN)
 MAX_QVEL = 1e3
 ACTION_FRAMES = ("target", "tool")
 HOME_TCP = np.array([0.0, -0.10, 0.28])
