@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from clover_jax.data.loaders import FrameTable, gripper_opening, normalize_policy_frames
+from clover_jax.data.loaders import FrameTable, gripper_opening, normalize_policy_frames, previous_frames
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
 from experiments.reporting import emit_report
@@ -175,6 +175,9 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         if policy.kind == "idm":
             rg, dg = normalize_policy_frames(table.rgb[g[idx_p]], table.depth[g[idx_p]], norm)
             batch.update(rgb_goal=rg, depth_goal=dg)
+            if policy.motion_offset:
+                pv = previous_frames(table, t[idx_p], policy.motion_offset)
+                batch["rgb_prev"], batch["depth_prev"] = normalize_policy_frames(table.rgb[pv], table.depth[pv], norm)
         else:
             batch["lang_emb"] = table.sentence_emb[table.seg_sentence[table.frame_seg[t[idx_p]]]]
         a, lg, w = predict(params, jax.tree.map(jnp.asarray, batch))

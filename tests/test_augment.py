@@ -27,6 +27,15 @@ def test_pairs_share_one_shift_and_one_colour_change():
     assert not np.allclose(np.asarray(out["rgb_cur"]), np.asarray(b["rgb_cur"]))
 
 
+def test_a_motion_idms_earlier_frame_gets_the_same_transform():
+    b = _batch()
+    same = dict(b, rgb_goal=b["rgb_cur"], depth_goal=b["depth_cur"], rgb_prev=b["rgb_cur"], depth_prev=b["depth_cur"])
+    out = jax.jit(lambda x, k: augment_policy_batch(x, k, shift=2, color_jitter=0.2))(same, jax.random.PRNGKey(1))
+    for key in ("rgb", "depth"):
+        np.testing.assert_array_equal(np.asarray(out[f"{key}_prev"]), np.asarray(out[f"{key}_cur"]))
+    assert not np.allclose(np.asarray(out["rgb_prev"]), np.asarray(b["rgb_cur"]))
+
+
 def test_shift_moves_a_pixel_in_both_frames():
     z = jnp.zeros((1, 9, 9, 1))
     dot = z.at[0, 4, 4, 0].set(1.0)

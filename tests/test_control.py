@@ -471,3 +471,26 @@ def test_reach_precision_measures_the_tool_distance_per_gain(env16, idm):
     assert out["embedding_distance"]["states"] == 2 * 2 * 3
     with pytest.raises(ValueError, match="gains must be positive"):
         measure(env16, ctrl, generate_chains(2, seed=0), gains=(0.0,))
+
+
+def test_a_motion_idm_acts_on_the_embedding_of_the_frame_d_steps_earlier():
+    """With motion_offset d the controller keeps the last d "cur" embeddings: the action at step t
+    is the heads' on e_prev = the embedding of frame max(t - d, 0), 0 the subtask's first frame."""
+    cfg = get_config("tiny")
+    cfg.model.motion_offset = 2
+    policy = build_policy(cfg)
+    params = policy.init(jax.random.PRNGKey(0))
+    c = FeedbackController(policy, params, NORM, FakePlanner(), K)
+    frames = [fake_states(10 + t) for t in range(5)]
+    ls = c.init(c.params, jnp.zeros((B,), jnp.int32), frames[0], jax.random.PRNGKey(3), d_s=-1.0, d_r=10.0)
+    act = jax.jit(partial(c.act, c.params))
+    embed = lambda st: c.embed(params, st.obs["rgb"], st.obs["depth"], "cur")
+    for t, st in enumerate(frames):
+        a, ls = act(ls, st)
+        e_goal = ls.plan_emb[:, 0]
+        want = policy.predict_action_from_embeddings(params, embed(st), e_goal, c.gripper_close_threshold,
+                                                     e_prev=embed(frames[max(t - 2, 0)]))
+        np.testing.assert_allclose(np.asarray(a[:, :6]), np.asarray(want[:, :6]), atol=1e-5)
+        if t >= 3:  # not the first frame's: the history moved on
+            other = policy.predict_action_from_embeddings(params, embed(st), e_goal, e_prev=embed(frames[0]))
+            assert not np.allclose(np.asarray(a[:, :6]), np.asarray(other[:, :6]), atol=1e-4)

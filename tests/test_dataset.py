@@ -181,6 +181,26 @@ def test_policy_pairs(table):
         np.testing.assert_array_equal(b[k], b2[k])
 
 
+def test_motion_pairs_add_the_frame_d_steps_earlier_clamped_to_the_segment_start(table):
+    ld = PolicyPairLoader(table, 64, seed=3, k_max=5, motion_offset=3)
+    clamped = 0
+    for step in range(4):
+        rows, _ = ld.sample_ids(step)
+        t = ld.anchors[rows]
+        start = table.seg_start[table.frame_seg[t]]
+        prev = np.maximum(t - 3, start)
+        clamped += int(np.sum(t - 3 < start))
+        b = ld.batch_at(step)
+        np.testing.assert_allclose(b["rgb_prev"], table.rgb[prev] / 127.5 - 1, atol=1e-6)
+        assert b["depth_prev"].shape == b["depth_cur"].shape
+        np.testing.assert_array_equal(b["rgb_cur"], PolicyPairLoader(table, 64, seed=3, k_max=5).batch_at(step)["rgb_cur"])
+    assert 0 < clamped < 256  # both cases were drawn
+    assert ld.statistics()["motion_offset"] == 3
+    assert "rgb_prev" not in PolicyPairLoader(table, 8, seed=3).batch_at(0)  # off by default
+    with pytest.raises(ValueError, match="motion_offset must be an integer >= 0"):
+        PolicyPairLoader(table, 8, motion_offset=-1)
+
+
 def test_statistics_cached(dataset, table):
     st = dataset_statistics(table)
     f = os.path.join(dataset, "stats-train.json")

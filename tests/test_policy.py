@@ -7,7 +7,7 @@ import pytest
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.policy import get_config
 from clover_jax.data.synthetic import SyntheticMovingSquares
-from clover_jax.models.policy import build_policy, cosine_distance, make_policy_loss
+from clover_jax.models.policy import build_policy, check_motion_offset, cosine_distance, make_policy_loss
 from clover_jax.training.step import make_train_fn
 from clover_jax.training.train_state import create_train_state, make_optimizer
 
@@ -122,13 +122,16 @@ def test_loss_options_and_gripper_target(idm):
         make_policy_loss(policy, bad)
 
 
-@pytest.mark.parametrize("kind", ["idm", "bc"])
-def test_loss_decreases_on_synthetic_data(kind, idm, bc):
-    config, policy, params = (idm[0], idm[1], idm[2]) if kind == "idm" else bc
+@pytest.mark.parametrize("kind", ["idm", "bc", "motion"])
+def test_loss_decreases_on_synthetic_data(kind, idm, bc, motion_idm):
+    config, policy, params = {"idm": idm[:3], "bc": bc, "motion": motion_idm[:3]}[kind]
     data = idm[3]
     tx, schedule = make_optimizer(config.optim, config.train.num_steps)
     state = create_train_state(params, tx, jax.random.PRNGKey(1))
-    train = make_train_fn(make_policy_loss(policy, config.loss), tx, ema_decay=config.ema.decay, schedule=schedule)
+    # the motion IDM trains with augmentation, which must shift its earlier frame with the others
+    augment = config.augment if kind == "motion" else None
+    train = make_train_fn(make_policy_loss(policy, config.loss, augment), tx, ema_decay=config.ema.decay,
+                          schedule=schedule)
     losses = []
     for call in range(5):  # 5 calls x 8 scanned steps = 40 steps
         items = [data.batch_at(call * 8 + i) for i in range(8)]
@@ -266,3 +269,49 @@ def test_gripper_probe_loss_matches_its_definition_and_needs_its_switches(idm):
     bc_config.model.kind, bc_config.model.gripper_probe = "bc", True
     with pytest.raises(ValueError, match="gripper_probe needs the IDM"):
         build_policy(bc_config)
+
+
+@pytest.fixture(scope="module")
+def motion_idm():
+    config = get_config("tiny")
+    config.model.motion_offset = 2
+    policy = build_policy(config)
+    data = SyntheticMovingSquares(config.model.image_size, config.train.batch_size, seed=0)
+    return config, policy, policy.init(jax.random.PRNGKey(0)), data
+
+
+def test_motion_idm_reads_the_earlier_frame_and_its_embedding_path_matches(motion_idm):
+    config, policy, params, data = motion_idm
+    batch = data.batch_at(0)
+    out = jax.jit(policy.apply)(params, batch)
+    assert policy.motion_offset == 2 and out["e_prev"].shape == out["e_cur"].shape
+    # the earlier frame changes the action: the heads read e_cur - e_prev
+    still = jax.jit(policy.apply)(params, dict(batch, rgb_prev=batch["rgb_cur"], depth_prev=batch["depth_cur"]))
+    assert not np.allclose(out["action"], still["action"], atol=1e-4)
+    embed = jax.jit(policy.embed, static_argnums=3)
+    e_prev = embed(params, batch["rgb_prev"], batch["depth_prev"], "cur")
+    np.testing.assert_allclose(e_prev, out["e_prev"], atol=1e-5)
+    a_emb = policy.predict_action_from_embeddings(params, out["e_cur"], out["e_goal"], 0.4, e_prev=e_prev)
+    np.testing.assert_allclose(a_emb[:, :6], out["action"], atol=1e-5)
+    with pytest.raises(ValueError, match="e_prev, that frame's 'cur' embedding, is needed"):
+        policy.predict_action_from_embeddings(params, out["e_cur"], out["e_goal"], 0.4)
+    no_prev = {k: v for k, v in batch.items() if not k.endswith("_prev")}
+    with pytest.raises(ValueError, match="the batch needs rgb_prev and depth_prev"):
+        policy.apply(params, no_prev)
+    with pytest.raises(ValueError, match=r"rgb_prev must have shape \[B, 16, 16, 3\]"):
+        policy.apply(params, dict(batch, rgb_prev=batch["rgb_prev"][:, :8]))
+
+
+def test_motion_offset_is_checked_and_idm_only():
+    config = get_config("tiny")
+    config.model.motion_offset = -1
+    with pytest.raises(ValueError, match="motion_offset must be an integer >= 0"):
+        build_policy(config)
+    for bad in (1.5, True, "2"):  # the ConfigDict refuses other types; the check covers other callers
+        with pytest.raises(ValueError, match="motion_offset must be an integer >= 0"):
+            check_motion_offset(bad)
+    config = get_config("tiny")
+    config.model.update(kind="bc", motion_offset=1)
+    with pytest.raises(ValueError, match="motion_offset needs the IDM"):
+        build_policy(config)
+

@@ -53,6 +53,9 @@ def _base() -> ml_collections.ConfigDict:
     # IDM only, beyond the paper: linear probes of e_cur / e_goal onto the recorded gripper
     # opening, trained with loss.gripper_probe_weight (training-only target; see make_policy_loss)
     c.model.gripper_probe = False
+    # IDM only, beyond the paper: the heads also read e_cur - e_prev, e_prev the "cur" embedding of
+    # the frame this many steps earlier (clamped to the subtask's first frame); 0 = off
+    c.model.motion_offset = 0
 
     c.loss = ml_collections.ConfigDict()
     c.loss.action_loss = "huber"

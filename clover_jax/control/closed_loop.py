@@ -62,8 +62,11 @@ class LoopState:
     (plans rejected by D_R), num_transitions; subgoal_steps int32 [B, SUBGOAL_HIST_BINS]: how many
     sub-goals were left after 1, 2, ... steps on them (last bin: that many or more; the paper's
     Fig. 5b histogram); rng [B, 2]: each episode's planner key (an episode's plans do not depend on
-    its batch-mates); planner_memory: the planner's per-episode memory (None for a planner without
-    one; clover_jax.control.oracle_planner's program memory).
+    its batch-mates); motion_hist float32 [B, max(d, 1), E]: the "cur" embeddings of the last d
+    frames, oldest first, for an IDM with motion_offset d > 0 (filled with the first frame's at the
+    subtask's first step, motion_fresh bool [B], as the training pairs clamp to the segment's first
+    frame); planner_memory: the planner's per-episode memory (None for a planner without one;
+    clover_jax.control.oracle_planner's program memory).
     """
 
     task_id: jax.Array
@@ -88,6 +91,8 @@ class LoopState:
     num_transitions: jax.Array
     subgoal_steps: jax.Array
     rng: jax.Array
+    motion_hist: jax.Array
+    motion_fresh: jax.Array
     planner_memory: Any = None
 
 
@@ -212,6 +217,8 @@ class FeedbackController:
             num_plans=zi, num_unreachable=zi, num_transitions=zi,
             subgoal_steps=jnp.zeros((b, SUBGOAL_HIST_BINS), jnp.int32),
             rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b),
+            motion_hist=jnp.zeros((b, max(self.policy.motion_offset, 1), e), jnp.float32),
+            motion_fresh=jnp.ones((b,), bool),
             planner_memory=self.planner.init_memory(task_ids, states) if self._planner_memory else None)
 
     def _replan(self, params, ls: LoopState, states, e_now_goal: jax.Array, need: jax.Array) -> LoopState:
@@ -256,6 +263,14 @@ class FeedbackController:
                          num_unreachable=ls.num_unreachable + unreachable.astype(jnp.int32), rng=keys[:, 0])
         return _where(planned, new, ls)
 
+    def _motion(self, ls: LoopState, e_cur: jax.Array):
+        """(e_prev [B,E] or None, the history after this step) for an IDM with motion_offset d:
+        e_prev is the "cur" embedding of the frame d steps ago, or of the subtask's first frame."""
+        if not self.policy.motion_offset:
+            return None, ls.motion_hist
+        hist = jnp.where(ls.motion_fresh[:, None, None], e_cur[:, None], ls.motion_hist)
+        return hist[:, 0], jnp.concatenate([hist[:, 1:], e_cur[:, None]], axis=1)
+
     def act(self, params, ls: LoopState, states, active: jax.Array | None = None) -> tuple[jax.Array, LoopState]:
         rgb, depth = self._check_obs(states)
         if self.gives_tool_state and "robot_obs" not in states.obs:
@@ -263,6 +278,7 @@ class FeedbackController:
                              "(the tool reach test's current tool state)")
         r, dn = normalize_policy_frames(rgb, depth, self.norm)
         e_cur, e_now_goal = self.policy.embed_both(params["policy"], r, dn)
+        e_prev, motion_hist = self._motion(ls, e_cur)
         need = ls.replan | (ls.index >= self.K)
         if active is not None:
             need &= jnp.asarray(active)
@@ -296,12 +312,13 @@ class FeedbackController:
         closed = last_grip < 0 if self.gripper_open_threshold is not None else None
         action = self.policy.predict_action_from_embeddings(params["policy"], e_cur, ls.plan_emb[rows, goal],
                                                             self.gripper_close_threshold, closed,
-                                                            self.gripper_open_threshold)
+                                                            self.gripper_open_threshold, e_prev=e_prev)
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)
         spent = jnp.minimum(ls.steps_on_subgoal + 1, SUBGOAL_HIST_BINS - 1)
         on_subgoal = jnp.where(advance, 0, ls.steps_on_subgoal + has_plan.astype(jnp.int32))
-        ls = ls.replace(index=index, steps_on_subgoal=on_subgoal, distance=d,
+        ls = ls.replace(index=index, steps_on_subgoal=on_subgoal, distance=d, motion_hist=motion_hist,
+                        motion_fresh=jnp.zeros_like(ls.motion_fresh),
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32),
                         subgoal_steps=ls.subgoal_steps.at[rows, spent].add(advance.astype(jnp.int32)))
         return action, ls

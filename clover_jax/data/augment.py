@@ -9,7 +9,8 @@ motion from the conditioning frame through the K future frames for the planner.
 
     augment_policy_batch(batch, rng, shift=4, color_jitter=0.1) -> batch
       batch: rgb_cur, rgb_goal float32 [B, H, W, 3] in [-1, 1]; depth_cur, depth_goal [B, H, W, 1]
-      (a BC batch without the goal frames is augmented the same way)
+      (a BC batch without the goal frames is augmented the same way; rgb_prev / depth_prev, the
+      earlier frame of a motion IDM, get the same transform when present)
     augment_clip_batch(batch, rng, shift=4, color_jitter=0.1) -> batch
       batch: cond_rgbd [B, H, W, 4] and frames_rgbd [B, K, H, W, 4], normalised RGB-D in [-1, 1]
       (channels 0-2 RGB, 3 depth: depth is shifted, never colour-changed)
@@ -19,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-PAIR_KEYS = ("rgb_cur", "depth_cur", "rgb_goal", "depth_goal")
+PAIR_KEYS = ("rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "rgb_prev", "depth_prev")
 CLIP_KEYS = ("cond_rgbd", "frames_rgbd")
 
 
@@ -67,7 +68,7 @@ def augment_policy_batch(batch: dict, rng: jax.Array, *, shift: int = 4, color_j
     if missing:
         raise ValueError(f"augment_policy_batch needs at least rgb_cur and depth_cur, missing {missing}")
     keys = [k for k in PAIR_KEYS if k in batch]  # a BC batch has no goal frames
-    rgb_keys = [k for k in ("rgb_cur", "rgb_goal") if k in batch]
+    rgb_keys = [k for k in ("rgb_cur", "rgb_goal", "rgb_prev") if k in batch]
     out = dict(batch)
     d, con, bri = _draw(rng, batch["rgb_cur"].shape[0], shift, color_jitter)
     if shift:

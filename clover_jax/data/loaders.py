@@ -27,7 +27,9 @@ label zero (the gripper label as recorded), which means "stay" in the tool actio
 `goal_relabel` (beyond the paper's recipe; tool-frame data only) the 6-D arm label is the action
 that puts the target at the goal frame's tool pose: (tcp[t + k] - tcp[t]) / pos_scale and the
 wrapped euler difference / rot_scale, clipped to [-1, 1], instead of the expert's recorded action
-(which points at its waypoint, beyond the goal frame).
+(which points at its waypoint, beyond the goal frame). With `motion_offset` d > 0 (beyond the
+paper's recipe; the IDM's model.motion_offset) a pair also holds the frame max(t - d, s), s the
+segment's first frame: the controller starts every subtask with an empty history the same way.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -552,15 +554,20 @@ class PolicyPairLoader(_IndexedLoader):
       gripper_open_cur, gripper_open_goal  float32 [B]  recorded gripper opening width of the
                              current / goal frame over its maximum (0 closed .. 1 open); targets of
                              the optional gripper-state probe loss, never a policy input
+      rgb_prev, depth_prev   (motion_offset > 0 only) the frame max(t - motion_offset, segment start)
     Also has `statistics()` (JSON-able; saved in checkpoints) and `batch_at(step)`.
     """
 
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
-                 extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False):
+                 extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
+                 motion_offset: int = 0):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
+        if isinstance(motion_offset, bool) or int(motion_offset) != motion_offset or motion_offset < 0:
+            raise ValueError(f"motion_offset must be an integer >= 0, got {motion_offset!r}")
+        self.motion_offset = int(motion_offset)
         if not 0.0 <= float(hold_fraction) < 1.0:
             raise ValueError(f"hold_fraction must be in [0, 1), got {hold_fraction}")
         self.k_max = int(k_max)
@@ -586,7 +593,7 @@ class PolicyPairLoader(_IndexedLoader):
         return {"source": "rlds_policy_pairs", "path": self.table.path, "split": self.table.split,
                 "extra_paths": list(self.extra_paths),
                 **self.norm, "k_max": self.k_max, "hold_fraction": self.hold_fraction,
-                "goal_relabel": self.goal_relabel,
+                "goal_relabel": self.goal_relabel, "motion_offset": self.motion_offset,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -624,11 +631,20 @@ class PolicyPairLoader(_IndexedLoader):
         action[hold, :6] = 0.0
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
-        return {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
-                "action": action, "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
-                "goal_steps": k.astype(np.float32),
-                "gripper_open_cur": gripper_opening(tb.robot_obs[t]),
-                "gripper_open_goal": gripper_opening(tb.robot_obs[g])}
+        out = {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
+               "action": action, "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
+               "goal_steps": k.astype(np.float32),
+               "gripper_open_cur": gripper_opening(tb.robot_obs[t]),
+               "gripper_open_goal": gripper_opening(tb.robot_obs[g])}
+        if self.motion_offset:
+            p = previous_frames(tb, t, self.motion_offset)
+            out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
+        return out
+
+
+def previous_frames(table: FrameTable, t: np.ndarray, offset: int) -> np.ndarray:
+    """Frame indices max(t - offset, first frame of t's segment) [P] for frames t [P]."""
+    return np.maximum(t - int(offset), table.seg_start[table.frame_seg[t]])
 
 
 def gripper_opening(robot_obs: np.ndarray) -> np.ndarray:
@@ -656,4 +672,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
     return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats,
                             extra_paths=extra if ds_split == "train" else (),
                             hold_fraction=float(config.data.get("hold_fraction", 0.0)),
-                            goal_relabel=bool(config.data.get("goal_relabel", False)))
+                            goal_relabel=bool(config.data.get("goal_relabel", False)),
+                            motion_offset=int(config.model.get("motion_offset", 0)))

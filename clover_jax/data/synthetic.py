@@ -7,6 +7,8 @@ will yield the same):
   action                 [B, 7] float32: 6-D relative action (each in [-1, 1]), then the gripper
                          in {-1, +1} (+1 = open)
   lang_emb               [B, 384] float32 instruction embedding (used by the BC baseline only)
+  rgb_prev, depth_prev   an earlier frame (read only by an IDM with model.motion_offset > 0; here
+                         the agent square a random small step back, which the action ignores)
 A data source has `batches_from(start_step) -> iterator` of such dicts (numpy), where item n of
 batches_from(0) is the batch of optimizer step n, and `statistics() -> dict` (JSON-able; saved in
 checkpoints).
@@ -102,6 +104,8 @@ class SyntheticMovingSquares:
             return im, de
 
         rgb_cur, depth_cur = frame(cy0, cx0, half0, z0, open_prev)
+        vy, vx = rng.uniform(-1.0, 1.0, size=(2, b)).astype(f32) * 0.04 * s  # the square's recent motion
+        rgb_prev, depth_prev = frame(cy0 - vy, cx0 - vx, half0, z0, open_prev)
         rgb_goal, depth_goal = frame(cy0 + dy * self.max_shift, cx0 + dx * self.max_shift, half0 + ds * self.max_ds,
                                      z0 + dz[:, None] * self.max_dz, gripper)
         action = np.stack([dx, dy, dz, ds, np.zeros_like(dx), np.zeros_like(dx), gripper], axis=1).astype(f32)
@@ -110,6 +114,7 @@ class SyntheticMovingSquares:
         norm = lambda d: ((d - DEPTH_MEAN) / DEPTH_STD).astype(f32)
         return {"rgb_cur": np.clip(rgb_cur, -1, 1).astype(f32), "depth_cur": norm(depth_cur),
                 "rgb_goal": np.clip(rgb_goal, -1, 1).astype(f32), "depth_goal": norm(depth_goal),
+                "rgb_prev": np.clip(rgb_prev, -1, 1).astype(f32), "depth_prev": norm(depth_prev),
                 "action": action, "lang_emb": lang.astype(f32), "goal_steps": np.ones(b, f32)}
 
     def batches_from(self, start_step: int = 0) -> Iterator[dict]:

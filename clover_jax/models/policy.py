@@ -6,7 +6,10 @@ State encoder (shared by current and goal frames):
   token aggregator: multi-head attention pooling with a learned query (one for "cur", one for
   "goal"; every other weight shared) -> 2-layer MLP -> state embedding [B,E]
 Feedback policy (IDM): error = e_goal - e_cur -> MLP heads: action [B,6] (tanh) and gripper
-  logit [B] (logit of "gripper open").
+  logit [B] (logit of "gripper open"). With motion_offset d > 0 (beyond the paper's recipe, 0 =
+  off) the heads also read the motion e_cur - e_prev, e_prev the "cur" embedding of the frame d
+  steps earlier (the first frame of the subtask when there are fewer): the env's relative actions
+  move a target pose that the arm trails, and the recent motion says how far it trails.
 BC baseline: the same backbone on the current frame only ("cur" query); its embedding is
   concatenated with a projection of the 384-d instruction embedding before the same heads.
 
@@ -159,8 +162,9 @@ def _encoder_kwargs(m) -> dict:
 class FeedbackPolicy(BackboneFields):
     """Inverse-dynamics policy pi(a | O_cur, O_goal) acting on the embedding error e_goal - e_cur.
 
-    __call__(rgb_cur, depth_cur, rgb_goal, depth_goal) -> dict
-      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E], and e_goal_self [B,E] (the
+    __call__(rgb_cur, depth_cur, rgb_goal, depth_goal[, rgb_prev, depth_prev]) -> dict
+      (the previous frame with motion_offset > 0 only)
+      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E], e_prev [B,E] (motion_offset > 0), and e_goal_self [B,E] (the
       goal query on the current frame: the embedding of "already at the goal", used only by
       the optional distance loss; unused outputs cost nothing under jit); with gripper_probe,
       also gripper_open_cur_pred / gripper_open_goal_pred [B]: linear probes of e_cur / e_goal
@@ -172,6 +176,7 @@ class FeedbackPolicy(BackboneFields):
 
     head_hidden: tuple
     gripper_probe: bool = False
+    motion_offset: int = 0
 
     def setup(self):
         self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=2)
@@ -196,27 +201,49 @@ class FeedbackPolicy(BackboneFields):
         tokens = self.encoder.tokens(rgb, depth)
         return self.encoder.aggregate(tokens, "cur"), self.encoder.aggregate(tokens, "goal")
 
-    def __call__(self, rgb_cur, depth_cur, rgb_goal, depth_goal):
+    def __call__(self, rgb_cur, depth_cur, rgb_goal, depth_goal, rgb_prev=None, depth_prev=None):
         self._check(rgb_cur, depth_cur, "_cur")
         self._check(rgb_goal, depth_goal, "_goal")
         if rgb_cur.shape[0] != rgb_goal.shape[0]:
             raise ValueError(f"current and goal batches differ: {rgb_cur.shape[0]} vs {rgb_goal.shape[0]}")
         b = rgb_cur.shape[0]
-        # one backbone pass over current and goal frames together, then the two queries
-        tokens = self.encoder.tokens(jnp.concatenate([rgb_cur, rgb_goal]), jnp.concatenate([depth_cur, depth_goal]))
+        rgbs, depths = [rgb_cur, rgb_goal], [depth_cur, depth_goal]
+        if self.motion_offset:
+            if rgb_prev is None or depth_prev is None:
+                raise ValueError(f"this IDM reads the motion since the frame {self.motion_offset} steps earlier "
+                                 "(model.motion_offset): the batch needs rgb_prev and depth_prev")
+            self._check(rgb_prev, depth_prev, "_prev")
+            if rgb_prev.shape[0] != b:
+                raise ValueError(f"current and previous batches differ: {b} vs {rgb_prev.shape[0]}")
+            rgbs, depths = rgbs + [rgb_prev], depths + [depth_prev]
+        # one backbone pass over all frames together, then the queries
+        tokens = self.encoder.tokens(jnp.concatenate(rgbs), jnp.concatenate(depths))
         e_cur = self.encoder.aggregate(tokens[:b], "cur")
-        e_goal = self.encoder.aggregate(tokens[b:], "goal")
-        action, gripper = self.heads(e_goal - e_cur)
+        e_goal = self.encoder.aggregate(tokens[b:2 * b], "goal")
+        e_prev = self.encoder.aggregate(tokens[2 * b:], "cur") if self.motion_offset else None
+        action, gripper = self.heads(self._head_input(e_cur, e_goal, e_prev))
         out = {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal,
                "e_goal_self": self.encoder.aggregate(tokens[:b], "goal")}
+        if self.motion_offset:
+            out["e_prev"] = e_prev
         if self.gripper_probe:
             out["gripper_open_cur_pred"] = self.probe_cur(e_cur)[:, 0]
             out["gripper_open_goal_pred"] = self.probe_goal(e_goal)[:, 0]
         return out
 
-    def from_embeddings(self, e_cur, e_goal):
-        """The heads alone on precomputed embeddings [B,E] (cur query, goal query)."""
-        action, gripper = self.heads(e_goal - e_cur)
+    def _head_input(self, e_cur, e_goal, e_prev):
+        """[B, E] (the error e_goal - e_cur), or [B, 2E] with the motion e_cur - e_prev."""
+        if not self.motion_offset:
+            return e_goal - e_cur
+        if e_prev is None:
+            raise ValueError(f"this IDM reads the motion since the frame {self.motion_offset} steps earlier "
+                             "(model.motion_offset): e_prev, that frame's 'cur' embedding, is needed")
+        return jnp.concatenate([e_goal - e_cur, e_cur - e_prev], axis=-1)
+
+    def from_embeddings(self, e_cur, e_goal, e_prev=None):
+        """The heads alone on precomputed embeddings [B,E] (cur query, goal query, and with
+        motion_offset the earlier frame's cur query)."""
+        action, gripper = self.heads(self._head_input(e_cur, e_goal, e_prev))
         return {"action": action, "gripper_logit": gripper}
 
 
@@ -255,7 +282,8 @@ class BCPolicy(BackboneFields):
 class Policy:
     """A built policy: the linen module plus the pure functions a trainer/controller needs.
 
-    kind "idm": apply(params, batch) reads rgb_cur, depth_cur, rgb_goal, depth_goal.
+    kind "idm": apply(params, batch) reads rgb_cur, depth_cur, rgb_goal, depth_goal (and with
+                motion_offset > 0 rgb_prev, depth_prev: the frame motion_offset steps earlier).
     kind "bc" : apply(params, batch) reads rgb_cur, depth_cur, lang_emb.
     """
 
@@ -263,6 +291,7 @@ class Policy:
     kind: str
     image_size: int
     lang_dim: int
+    motion_offset: int = 0
 
     def init(self, rng: jax.Array):
         """Parameters for this architecture (traced on a batch of 1 dummy frames, one jit compile)."""
@@ -270,13 +299,16 @@ class Policy:
         rgb = jnp.zeros((1, s, s, 3), jnp.float32)
         depth = jnp.zeros((1, s, s, 1), jnp.float32)
         if self.kind == "idm":
-            return jax.jit(self.module.init)(rng, rgb, depth, rgb, depth)
+            prev = (rgb, depth) if self.motion_offset else ()
+            return jax.jit(self.module.init)(rng, rgb, depth, rgb, depth, *prev)
         return jax.jit(self.module.init)(rng, rgb, depth, jnp.zeros((1, self.lang_dim), jnp.float32))
 
     def apply(self, params, batch: dict) -> dict:
         """batch (see clover_jax.data.synthetic) -> outputs dict (action [B,6], gripper_logit [B], ...)."""
         if self.kind == "idm":
-            return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["rgb_goal"], batch["depth_goal"])
+            prev = (batch.get("rgb_prev"), batch.get("depth_prev")) if self.motion_offset else ()
+            return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["rgb_goal"], batch["depth_goal"],
+                                     *prev)
         return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["lang_emb"])
 
     def embed(self, params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -302,16 +334,19 @@ class Policy:
     def predict_action_from_embeddings(self, params, e_cur: jax.Array, e_goal: jax.Array,
                                        gripper_close_threshold: float = 0.4,
                                        gripper_closed: jax.Array | None = None,
-                                       gripper_open_threshold: float | None = None) -> jax.Array:
+                                       gripper_open_threshold: float | None = None,
+                                       e_prev: jax.Array | None = None) -> jax.Array:
         """predict_action of the IDM from embeddings already computed with `embed` (e_cur with the
-        "cur" query, e_goal with the "goal" query, [B,E]): the controller embeds every frame once.
+        "cur" query, e_goal with the "goal" query, [B,E]; with motion_offset > 0 also e_prev, the
+        "cur" embedding of the frame motion_offset steps earlier): the controller embeds every
+        frame once.
 
         Gripper hysteresis (optional): with gripper_closed bool [B] (the last command) and
         gripper_open_threshold <= gripper_close_threshold, a closed gripper opens only when
         P(close) < gripper_open_threshold; an open one closes when P(close) > the close threshold."""
         if self.kind != "idm":
             raise ValueError(f"predict_action_from_embeddings needs the IDM, this policy is {self.kind!r}")
-        out = self.module.apply(params, e_cur, e_goal, method="from_embeddings")
+        out = self.module.apply(params, e_cur, e_goal, e_prev, method="from_embeddings")
         return _to_action(out, gripper_close_threshold, gripper_closed, gripper_open_threshold)
 
 
@@ -346,15 +381,26 @@ def build_policy(config) -> Policy:
                   head_hidden=tuple(m.head_hidden), rgb_stem=tuple(m.get("rgb_stem", ())),
                   depth_stem=tuple(m.get("depth_stem", ())))
     probe = bool(m.get("gripper_probe", False))
+    motion = check_motion_offset(m.get("motion_offset", 0))
     if m.kind == "idm":
-        module = FeedbackPolicy(**kwargs, gripper_probe=probe)
+        module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion)
     elif m.kind == "bc":
         if probe:
             raise ValueError("model.gripper_probe needs the IDM (it probes the current and goal embeddings)")
+        if motion:
+            raise ValueError("model.motion_offset needs the IDM (its heads read the motion beside the error)")
         module = BCPolicy(**kwargs, lang_dim=m.lang_dim)
     else:
         raise ValueError(f"unknown policy kind {m.kind!r}; expected 'idm' or 'bc'")
-    return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim)
+    return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim, motion_offset=motion)
+
+
+def check_motion_offset(value) -> int:
+    """model.motion_offset as an int >= 0, else a ValueError naming it."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+    if not ok:
+        raise ValueError(f"model.motion_offset must be an integer >= 0 (0 = off), got {value!r}")
+    return int(value)
 
 
 def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
