@@ -34,6 +34,9 @@ from clover_jax.configs import evaluation as eval_configs
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.control import methods as methods_lib
 from clover_jax.control.expert_assist import check_source, loop_state
+
+ASSISTED_PART = {"gripper": "gripper command", "arm": "6-D arm action", "position": "arm position (x, y, z)",
+                 "rotation": "arm rotation (roll, pitch, yaw)"}
 from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
 
 
@@ -154,7 +157,7 @@ def markdown(report: dict) -> str:
     assist = report["config"]["control"].get("expert_assist")
     if assist:
         lines += [f"Diagnostic (`control.expert_assist={assist}`): every row's "
-                  f"{'gripper command' if assist == 'gripper' else '6-D arm action'} comes from the scripted expert.\n"]
+                  f"{ASSISTED_PART.get(assist, assist)} comes from the scripted expert.\n"]
     ref = report.get("reference")
     if ref and len(rows) > 1:
         lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",

@@ -64,6 +64,17 @@ def test_arm_from_the_expert_gripper_from_the_policy():
     np.testing.assert_array_equal(action[:, 6], 1.0)
 
 
+def test_position_or_rotation_from_the_expert_the_rest_from_the_policy():
+    action, _ = _run("position")
+    np.testing.assert_array_equal(action[:, :3], -0.5)
+    np.testing.assert_allclose(action[:, 3:6], 0.3, rtol=1e-6)
+    np.testing.assert_array_equal(action[:, 6], 1.0)
+    action, _ = _run("rotation")
+    np.testing.assert_allclose(action[:, :3], 0.3, rtol=1e-6)
+    np.testing.assert_array_equal(action[:, 3:6], -0.5)
+    np.testing.assert_array_equal(action[:, 6], 1.0)
+
+
 def test_loop_state_passes_other_states_through_and_bad_sources_are_refused():
     plain = _Count(n=jnp.zeros(2))
     assert loop_state(plain) is plain

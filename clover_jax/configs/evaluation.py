@@ -81,7 +81,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # default caps it; an episode then may wait a step or two for a plan (holding still meanwhile)
     c.control.max_plans_per_step = 4
     # a diagnostic beyond the paper (clover_jax.control.expert_assist): "gripper" takes every feedback /
-    # bc row's gripper command from the scripted expert, "arm" its 6-D arm action ("": off)
+    # bc row's gripper command from the scripted expert, "arm" its 6-D arm action, "position" the
+    # arm's x, y, z, "rotation" its roll, pitch, yaw ("": off)
     c.control.expert_assist = ""
 
     c.planner = ml_collections.ConfigDict()

@@ -6,6 +6,8 @@ expert commands in the same state:
 
   source "gripper"  arm (6-D relative pose) from the controller, gripper from the expert
   source "arm"      arm from the expert, gripper from the controller
+  source "position" the arm's x, y, z from the expert, its rotation and the gripper from the controller
+  source "rotation" the arm's roll, pitch, yaw from the expert, the rest from the controller
 
 The expert runs its own waypoint program alongside the controller, started at each subtask's first
 state (`init`) and stepped on every state the episode actually visits, so its gripper command is
@@ -25,7 +27,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-SOURCES = ("gripper", "arm")
+SOURCES = ("gripper", "arm", "position", "rotation")
+# which of the 7 action channels each source takes from the expert
+EXPERT_CHANNELS = {"gripper": (6,), "arm": tuple(range(6)), "position": (0, 1, 2), "rotation": (3, 4, 5)}
 
 
 @struct.dataclass
@@ -67,8 +71,6 @@ class ExpertAssist:
     def act(self, params, cs: AssistState, states, running=None) -> tuple[jax.Array, AssistState]:
         action, loop = self.controller.act(params, cs.loop, states, running)
         expert_action, expert = jax.vmap(self.expert.act)(cs.expert, states)
-        from_expert = jnp.arange(action.shape[-1]) >= 6  # the gripper channel
-        if self.source == "arm":
-            from_expert = ~from_expert
+        from_expert = jnp.isin(jnp.arange(action.shape[-1]), jnp.asarray(EXPERT_CHANNELS[self.source]))
         action = jnp.where(from_expert, expert_action.astype(action.dtype), action)
         return action, AssistState(loop=loop, expert=expert)
