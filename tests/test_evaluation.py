@@ -341,6 +341,13 @@ def test_compare_evaluations_pairs_the_common_chains(tmp_path):
     pb.write_text(json.dumps(b))
     ce.main([str(pa), str(pb), "--out", str(tmp_path / "d.json")])
     assert json.loads((tmp_path / "d.json").read_text())["methods"]["bc"] == want
+    # across labels: A's clover_oracle against B's bc (here the same numbers), and a label B lacks
+    ce.main([str(pa), str(pb), "--pair", "clover_oracle:bc", "--out", str(tmp_path / "p.json")])
+    assert json.loads((tmp_path / "p.json").read_text())["methods"] == {"clover_oracle:bc": want}
+    with pytest.raises(ValueError, match="method 'timeout' not in report B"):
+        ce.compare(a, b, pairs=[("bc", "timeout")])
+    with pytest.raises(SystemExit):
+        ce.main([str(pa), str(pb), "--pair", "bc"])
 
 
 def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():
