@@ -78,7 +78,9 @@ def measure(batch: int, steps: int, a) -> dict:
     def policy(rgb, depth):  # the controller's per-step policy work: both queries of the frame, the heads
         p = ctrl.params["policy"]
         e_cur, e_goal = ctrl.policy.embed_both(p, *normalize_policy_frames(rgb, depth, ctrl.norm))
-        return ctrl.policy.predict_action_from_embeddings(p, e_cur, e_goal)
+        # a motion IDM's earlier embedding comes from the controller's history: no encoder work
+        e_prev = e_cur if ctrl.policy.motion_offset else None
+        return ctrl.policy.predict_action_from_embeddings(p, e_cur, e_goal, e_prev=e_prev)
 
     _, out["policy_s"] = _time(jax.jit(policy), rgb, depth)
     keys = jax.random.split(jax.random.PRNGKey(2), batch)

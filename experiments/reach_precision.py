@@ -76,6 +76,9 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     from experiments.embedding_distance import spearman
 
     check_settings(len(chain_list), lead, ahead, steps, gains)
+    if ctrl.policy.motion_offset:
+        raise ValueError("reach_precision runs the IDM without its embedding history; an IDM with "
+                         f"model.motion_offset = {ctrl.policy.motion_offset} needs one (not supported here)")
     gains = [float(g) for g in gains]
     expert = ScriptedExpert(env)
     params = ctrl.params["policy"]
