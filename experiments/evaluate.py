@@ -36,7 +36,7 @@ from clover_jax.control import methods as methods_lib
 from clover_jax.control.expert_assist import check_source, loop_state
 
 ASSISTED_PART = {"gripper": "gripper command", "arm": "6-D arm action", "position": "arm position (x, y, z)",
-                 "rotation": "arm rotation (roll, pitch, yaw)"}
+                 "rotation": "arm rotation (roll, pitch, yaw)", "yaw": "arm yaw", "roll_pitch": "arm roll and pitch"}
 from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
 
 

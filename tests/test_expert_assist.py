@@ -73,6 +73,12 @@ def test_position_or_rotation_from_the_expert_the_rest_from_the_policy():
     np.testing.assert_allclose(action[:, :3], 0.3, rtol=1e-6)
     np.testing.assert_array_equal(action[:, 3:6], -0.5)
     np.testing.assert_array_equal(action[:, 6], 1.0)
+    action, _ = _run("yaw")
+    np.testing.assert_allclose(action[:, :5], 0.3, rtol=1e-6)
+    np.testing.assert_array_equal(action[:, 5], -0.5)
+    action, _ = _run("roll_pitch")
+    np.testing.assert_array_equal(action[:, 3:5], -0.5)
+    np.testing.assert_allclose(action[:, [0, 1, 2, 5]], 0.3, rtol=1e-6)
 
 
 def test_loop_state_passes_other_states_through_and_bad_sources_are_refused():

@@ -82,7 +82,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.max_plans_per_step = 4
     # a diagnostic beyond the paper (clover_jax.control.expert_assist): "gripper" takes every feedback /
     # bc row's gripper command from the scripted expert, "arm" its 6-D arm action, "position" the
-    # arm's x, y, z, "rotation" its roll, pitch, yaw ("": off)
+    # arm's x, y, z, "rotation" its roll, pitch, yaw, "yaw" or "roll_pitch" those alone ("": off)
     c.control.expert_assist = ""
 
     c.planner = ml_collections.ConfigDict()

@@ -8,6 +8,7 @@ expert commands in the same state:
   source "arm"      arm from the expert, gripper from the controller
   source "position" the arm's x, y, z from the expert, its rotation and the gripper from the controller
   source "rotation" the arm's roll, pitch, yaw from the expert, the rest from the controller
+  source "yaw" / "roll_pitch"  those rotation channels alone from the expert
 
 The expert runs its own waypoint program alongside the controller, started at each subtask's first
 state (`init`) and stepped on every state the episode actually visits, so its gripper command is
@@ -27,9 +28,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-SOURCES = ("gripper", "arm", "position", "rotation")
+SOURCES = ("gripper", "arm", "position", "rotation", "yaw", "roll_pitch")
 # which of the 7 action channels each source takes from the expert
-EXPERT_CHANNELS = {"gripper": (6,), "arm": tuple(range(6)), "position": (0, 1, 2), "rotation": (3, 4, 5)}
+EXPERT_CHANNELS = {"gripper": (6,), "arm": tuple(range(6)), "position": (0, 1, 2), "rotation": (3, 4, 5),
+                   "yaw": (5,), "roll_pitch": (3, 4)}
 
 
 @struct.dataclass
