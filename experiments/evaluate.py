@@ -158,6 +158,10 @@ def markdown(report: dict) -> str:
     if assist:
         lines += [f"Diagnostic (`control.expert_assist={assist}`): every row's "
                   f"{ASSISTED_PART.get(assist, assist)} comes from the scripted expert.\n"]
+    gain = report["config"]["control"].get("arm_gain")
+    if gain:
+        lines += [f"Diagnostic (`control.arm_gain={tuple(gain)}`): every row's arm action (x, y, z, roll, pitch, "
+                  f"yaw) is scaled per channel by these gains, clipped to [-1, 1].\n"]
     ref = report.get("reference")
     if ref and len(rows) > 1:
         lines += [f"Paired difference in average length against `{ref}` (same chains, 95% paired bootstrap):\n",
@@ -235,13 +239,18 @@ def record_videos(env, controller, rows: list, chains: list, *, seed: int, budge
 
 def build_controller(planner_kind: str, cfg, env, *, size: int):
     """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None),
-    wrapped in `ExpertAssist` when control.expert_assist names a source (a diagnostic, off by default)."""
+    wrapped in `ExpertAssist` when control.expert_assist names a source and in `ArmGain` when
+    control.arm_gain is set (diagnostics, off by default)."""
     ctrl = _build_controller(planner_kind, cfg, env, size=size)
     if cfg.control.expert_assist:
         from clover_jax.control.expert_assist import ExpertAssist
         from clover_jax.envs.experts import ScriptedExpert
 
         ctrl = ExpertAssist(ctrl, ScriptedExpert(env), str(cfg.control.expert_assist))
+    if tuple(cfg.control.arm_gain):
+        from clover_jax.control.arm_gain import ArmGain
+
+        ctrl = ArmGain(ctrl, tuple(cfg.control.arm_gain))
     return ctrl
 
 
@@ -313,6 +322,10 @@ def check_config(cfg) -> list:
         raise ValueError("control.max_plans_per_step must be >= 0")
     if cfg.control.expert_assist:
         check_source(str(cfg.control.expert_assist))
+    if tuple(cfg.control.arm_gain):
+        from clover_jax.control.arm_gain import check_gains
+
+        check_gains(tuple(cfg.control.arm_gain))
     from clover_jax.envs.env import check_action_frame, recorded_action_space
 
     if cfg.action_frame:

@@ -23,6 +23,7 @@ merge checks that and refuses otherwise.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -126,7 +127,8 @@ def _with_defaults(report: dict) -> dict:
     (`CONTROL_BEFORE_KEY_EXISTED`)."""
     from clover_jax.configs.evaluation import CONTROL_BEFORE_KEY_EXISTED, get_config
 
-    defaults = get_config(report["config"].get("preset", "cpu")).to_dict()
+    # through JSON, as a report stores them (tuples become lists), so that filled-in keys compare equal
+    defaults = json.loads(json.dumps(get_config(report["config"].get("preset", "cpu")).to_dict()))
     cfg = {**{k: v for k, v in defaults.items() if k != "control"}, **report["config"]}
     cfg["control"] = {**defaults["control"], **CONTROL_BEFORE_KEY_EXISTED, **report["config"].get("control", {})}
     return dict(report, config=cfg)

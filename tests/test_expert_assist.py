@@ -167,3 +167,38 @@ def test_evaluate_takes_the_first_chains_of_a_chain_file_and_refuses_a_bad_one(t
     cfg.chains = 4
     with pytest.raises(ValueError, match="chain 3: "):
         check_config(cfg)
+
+
+def test_arm_gain_scales_each_arm_channel_and_passes_the_state_through():
+    from clover_jax.control.arm_gain import ArmGain
+
+    ctrl = ArmGain(_Policy(), (1, 1, 1, 1, 1, 0))
+    states = {"x": jnp.zeros((4, 2))}
+    cs = ctrl.init(ctrl.params, jnp.arange(4), states, None)
+    for _ in range(3):
+        action, cs = ctrl.act(ctrl.params, cs, states, jnp.ones(4, bool))
+    action = np.asarray(action)
+    np.testing.assert_allclose(action[:, :5], 0.3, rtol=1e-6)  # the policy's third step
+    np.testing.assert_array_equal(action[:, 5], 0.0)  # the yaw dropped
+    np.testing.assert_array_equal(action[:, 6], 1.0)  # the gripper untouched
+    assert isinstance(cs, _Count) and loop_state(cs) is cs
+    big = ArmGain(_Policy(), (5, 1, 1, 1, 1, 1))
+    a, _ = big.act(big.params, big.init(big.params, jnp.arange(4), states, None), states)
+    np.testing.assert_allclose(np.asarray(a)[:, 0], 0.5, rtol=1e-6)
+    a, _ = big.act(big.params, _Count(n=jnp.full(4, 2.0)), states)  # 0.3 x 5 clips to 1
+    np.testing.assert_array_equal(np.asarray(a)[:, 0], 1.0)
+    for bad in ((1, 1, 1), (1, 1, 1, 1, 1, float("nan"))):
+        with pytest.raises(ValueError, match="arm_gain must be 6 finite numbers"):
+            ArmGain(_Policy(), bad)
+    with pytest.raises(ValueError, match="batched controller"):
+        ArmGain(_Expert(), (1,) * 6)
+
+
+def test_evaluate_refuses_bad_arm_gains_before_compiling():
+    from clover_jax.configs.evaluation import get_config
+    from experiments.evaluate import check_config
+
+    cfg = get_config("cpu")
+    cfg.control.arm_gain = (1.0, 1.0)
+    with pytest.raises(ValueError, match="arm_gain must be 6 finite numbers"):
+        check_config(cfg)

@@ -84,6 +84,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # bc row's gripper command from the scripted expert, "arm" its 6-D arm action, "position" the
     # arm's x, y, z, "rotation" its roll, pitch, yaw, "yaw" or "roll_pitch" those alone ("": off)
     c.control.expert_assist = ""
+    # a diagnostic beyond the paper (clover_jax.control.arm_gain): 6 per-channel gains on every feedback
+    # / bc row's arm action (x, y, z, roll, pitch, yaw), e.g. (1, 1, 1, 1, 1, 0) drops the yaw; () = off
+    c.control.arm_gain = ()
 
     c.planner = ml_collections.ConfigDict()
     c.planner.ddim_steps = 5
