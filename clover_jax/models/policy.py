@@ -164,7 +164,8 @@ class FeedbackPolicy(BackboneFields):
 
     __call__(rgb_cur, depth_cur, rgb_goal, depth_goal[, rgb_prev, depth_prev]) -> dict
       (the previous frame with motion_offset > 0 only)
-      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E], e_prev [B,E] (motion_offset > 0), and e_goal_self [B,E] (the
+      action [B,6], gripper_logit [B], e_cur [B,E], e_goal [B,E], e_prev [B,E] (motion_offset > 0),
+      and e_goal_self [B,E] (the
       goal query on the current frame: the embedding of "already at the goal", used only by
       the optional distance loss; unused outputs cost nothing under jit); with gripper_probe,
       also gripper_open_cur_pred / gripper_open_goal_pred [B]: linear probes of e_cur / e_goal
