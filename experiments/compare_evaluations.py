@@ -44,28 +44,26 @@ def compare(a: dict, b: dict, methods: list[str] | None = None, pairs: list[tupl
             raise ValueError(f"the reports differ in {key} ({a['config'].get(key)!r} vs {b['config'].get(key)!r}): "
                              "their chains are not the same")
     if pairs:
-        out = {"scene": a["config"]["scene"], "chain_seed": a["config"]["chain_seed"], "methods": {}}
         for ma, mb in pairs:
             for m, rep, name in ((ma, a, "A"), (mb, b, "B")):
                 if m not in rep["methods"]:
                     raise ValueError(f"method {m!r} not in report {name} (it has {list(rep['methods'])})")
-            sa, sb = a["methods"][ma]["chain_successes"], b["methods"][mb]["chain_successes"]
-            n = min(len(sa), len(sb))
-            out["methods"][f"{ma}:{mb}"] = stats.paired_difference(sa[:n], sb[:n])
-        return out
-    common = [m for m in a["methods"] if m in b["methods"]]
-    if methods:
-        missing = [m for m in methods if m not in common]
-        if missing:
-            raise ValueError(f"method(s) {missing} not in both reports (common: {common})")
-        common = methods
-    if not common:
-        raise ValueError(f"no method in both reports (A: {list(a['methods'])}, B: {list(b['methods'])})")
+        rows = [(f"{ma}:{mb}", ma, mb) for ma, mb in pairs]
+    else:
+        common = [m for m in a["methods"] if m in b["methods"]]
+        if methods:
+            missing = [m for m in methods if m not in common]
+            if missing:
+                raise ValueError(f"method(s) {missing} not in both reports (common: {common})")
+            common = methods
+        if not common:
+            raise ValueError(f"no method in both reports (A: {list(a['methods'])}, B: {list(b['methods'])})")
+        rows = [(m, m, m) for m in common]
     out = {"scene": a["config"]["scene"], "chain_seed": a["config"]["chain_seed"], "methods": {}}
-    for m in common:
-        sa, sb = a["methods"][m]["chain_successes"], b["methods"][m]["chain_successes"]
+    for label, ma, mb in rows:
+        sa, sb = a["methods"][ma]["chain_successes"], b["methods"][mb]["chain_successes"]
         n = min(len(sa), len(sb))
-        out["methods"][m] = stats.paired_difference(sa[:n], sb[:n])
+        out["methods"][label] = stats.paired_difference(sa[:n], sb[:n])
     return out
 
 

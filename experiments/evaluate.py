@@ -33,10 +33,7 @@ import numpy as np
 from clover_jax.configs import evaluation as eval_configs
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.control import methods as methods_lib
-from clover_jax.control.expert_assist import check_source, loop_state
-
-ASSISTED_PART = {"gripper": "gripper command", "arm": "6-D arm action", "position": "arm position (x, y, z)",
-                 "rotation": "arm rotation (roll, pitch, yaw)", "yaw": "arm yaw", "roll_pitch": "arm roll and pitch"}
+from clover_jax.control.expert_assist import EXPERT_CHANNELS, check_source, loop_state
 from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
 
 
@@ -157,7 +154,7 @@ def markdown(report: dict) -> str:
     assist = report["config"]["control"].get("expert_assist")
     if assist:
         lines += [f"Diagnostic (`control.expert_assist={assist}`): every row's "
-                  f"{ASSISTED_PART.get(assist, assist)} comes from the scripted expert.\n"]
+                  f"{EXPERT_CHANNELS[assist][1] if assist in EXPERT_CHANNELS else assist} comes from the scripted expert.\n"]
     gain = report["config"]["control"].get("arm_gain")
     if gain:
         lines += [f"Diagnostic (`control.arm_gain={tuple(gain)}`): every row's arm action (x, y, z, roll, pitch, "

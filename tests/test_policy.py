@@ -7,7 +7,8 @@ import pytest
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.policy import get_config
 from clover_jax.data.synthetic import SyntheticMovingSquares
-from clover_jax.models.policy import build_policy, check_motion_offset, cosine_distance, make_policy_loss
+from clover_jax.data.loaders import check_motion_offset
+from clover_jax.models.policy import build_policy, cosine_distance, make_policy_loss
 from clover_jax.training.step import make_train_fn
 from clover_jax.training.train_state import create_train_state, make_optimizer
 

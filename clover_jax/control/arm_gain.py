@@ -37,6 +37,5 @@ class ArmGain:
 
     def act(self, params, cs, states, running=None):
         action, cs = self.controller.act(params, cs, states, running)
-        scale = jnp.asarray(self.gains + (1.0,), action.dtype)
-        arm = jnp.clip(action[:, :6] * scale[:6], -1.0, 1.0)
+        arm = jnp.clip(action[:, :6] * jnp.asarray(self.gains, action.dtype), -1.0, 1.0)
         return jnp.concatenate([arm, action[:, 6:]], axis=-1), cs

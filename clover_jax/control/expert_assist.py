@@ -28,10 +28,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-SOURCES = ("gripper", "arm", "position", "rotation", "yaw", "roll_pitch")
-# which of the 7 action channels each source takes from the expert
-EXPERT_CHANNELS = {"gripper": (6,), "arm": tuple(range(6)), "position": (0, 1, 2), "rotation": (3, 4, 5),
-                   "yaw": (5,), "roll_pitch": (3, 4)}
+# each source: (the action channels it takes from the expert, what they are in words)
+EXPERT_CHANNELS = {"gripper": ((6,), "gripper command"), "arm": (tuple(range(6)), "6-D arm action"),
+                   "position": ((0, 1, 2), "arm position (x, y, z)"),
+                   "rotation": ((3, 4, 5), "arm rotation (roll, pitch, yaw)"),
+                   "yaw": ((5,), "arm yaw"), "roll_pitch": ((3, 4), "arm roll and pitch")}
+SOURCES = tuple(EXPERT_CHANNELS)
 
 
 @struct.dataclass
@@ -73,6 +75,6 @@ class ExpertAssist:
     def act(self, params, cs: AssistState, states, running=None) -> tuple[jax.Array, AssistState]:
         action, loop = self.controller.act(params, cs.loop, states, running)
         expert_action, expert = jax.vmap(self.expert.act)(cs.expert, states)
-        from_expert = jnp.isin(jnp.arange(action.shape[-1]), jnp.asarray(EXPERT_CHANNELS[self.source]))
+        from_expert = jnp.isin(jnp.arange(action.shape[-1]), jnp.asarray(EXPERT_CHANNELS[self.source][0]))
         action = jnp.where(from_expert, expert_action.astype(action.dtype), action)
         return action, AssistState(loop=loop, expert=expert)

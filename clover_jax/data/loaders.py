@@ -565,9 +565,7 @@ class PolicyPairLoader(_IndexedLoader):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
-        if isinstance(motion_offset, bool) or int(motion_offset) != motion_offset or motion_offset < 0:
-            raise ValueError(f"motion_offset must be an integer >= 0, got {motion_offset!r}")
-        self.motion_offset = int(motion_offset)
+        self.motion_offset = check_motion_offset(motion_offset)
         if not 0.0 <= float(hold_fraction) < 1.0:
             raise ValueError(f"hold_fraction must be in [0, 1), got {hold_fraction}")
         self.k_max = int(k_max)
@@ -640,6 +638,13 @@ class PolicyPairLoader(_IndexedLoader):
             p = previous_frames(tb, t, self.motion_offset)
             out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
         return out
+
+
+def check_motion_offset(value, name: str = "motion_offset") -> int:
+    """`value` as an int >= 0 (0 = off), else a ValueError naming `name`."""
+    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0):
+        raise ValueError(f"{name} must be an integer >= 0 (0 = off), got {value!r}")
+    return int(value)
 
 
 def previous_frames(table: FrameTable, t: np.ndarray, offset: int) -> np.ndarray:

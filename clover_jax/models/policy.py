@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from clover_jax.data.loaders import check_motion_offset
 from clover_jax.models.vit import Conv3x3, MlpBlock, ViT
 
 QUERIES = ("cur", "goal")
@@ -382,7 +383,7 @@ def build_policy(config) -> Policy:
                   head_hidden=tuple(m.head_hidden), rgb_stem=tuple(m.get("rgb_stem", ())),
                   depth_stem=tuple(m.get("depth_stem", ())))
     probe = bool(m.get("gripper_probe", False))
-    motion = check_motion_offset(m.get("motion_offset", 0))
+    motion = check_motion_offset(m.get("motion_offset", 0), "model.motion_offset")
     if m.kind == "idm":
         module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion)
     elif m.kind == "bc":
@@ -395,13 +396,6 @@ def build_policy(config) -> Policy:
         raise ValueError(f"unknown policy kind {m.kind!r}; expected 'idm' or 'bc'")
     return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim, motion_offset=motion)
 
-
-def check_motion_offset(value) -> int:
-    """model.motion_offset as an int >= 0, else a ValueError naming it."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
-    if not ok:
-        raise ValueError(f"model.motion_offset must be an integer >= 0 (0 = off), got {value!r}")
-    return int(value)
 
 
 def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
