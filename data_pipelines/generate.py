@@ -47,6 +47,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0
     c.image_size = 64
+    c.supersample = 1  # rays per pixel along each axis, averaged (clover_jax.render.RGBDCamera)
     c.train_scenes = "A,B,C"
     c.val_scenes = "D"
     c.episodes_per_scene = 200  # train scenes
@@ -108,8 +109,9 @@ def _stack(xs):
 
 
 def env_config(config) -> EnvConfig:
-    """The EnvConfig the demonstrations are recorded in (camera resolution and action space)."""
-    return EnvConfig(image_size=config.image_size, action_frame=config.action_frame,
+    """The EnvConfig the demonstrations are recorded in (camera resolution and supersampling, and
+    action space)."""
+    return EnvConfig(image_size=config.image_size, supersample=int(config.supersample), action_frame=config.action_frame,
                      pos_scale=float(config.pos_scale), rot_scale=float(config.rot_scale))
 
 
@@ -163,7 +165,7 @@ def generate(config, out: str, progress: bool = True) -> dict:
             continue
         writer = RLDSWriter(out, split, height=config.image_size, width=config.image_size,
                             episodes_per_shard=config.episodes_per_shard, progress=progress,
-                            scene_signature=scene_lib.appearance_signature(),
+                            scene_signature=scene_lib.appearance_signature(int(config.supersample)),
                             action_space=env_lib.action_space(env_config(config)))
         if writer.complete:
             print(f"split {split!r} already complete in {out}")

@@ -280,3 +280,24 @@ def test_action_space_is_recorded_and_rebuilt():
         assert (cfg.action_frame, cfg.pos_scale, cfg.rot_scale, cfg.image_size) == ("tool", 0.07, 0.2, 16)
     # data written before the record: the target frame at the module's scales
     assert recorded_action_space({"dataset": {"action_space": None}}) == LEGACY_ACTION_SPACE == action_space(EnvConfig())
+
+
+def test_supersampling_is_recorded_in_the_signature_and_rebuilt():
+    from clover_jax.envs.env import EnvConfig, env_config_for
+
+    base, two = scene.appearance_signature(), scene.appearance_signature(2)
+    assert base == scene.appearance_signature(1) and two != base and len(two) == 16
+    for stats, s in (({"scene_signature": base}, 1), ({"dataset": {"scene_signature": two}}, 2), ({}, 1)):
+        assert scene.recorded_supersample(stats) == s
+        assert env_config_for(stats, image_size=16).supersample == s
+    assert env_config_for({"scene_signature": two}, supersample=1).supersample == 1  # an explicit choice wins
+    assert EnvConfig().supersample == 1
+    scene.check_appearance({"scene_signature": two}, "m")  # this scene, any supersampling
+    scene.check_appearance({"scene_signature": two}, "m", 2)
+    with pytest.raises(ValueError, match="IDM ckpt was trained on frames rendered with supersample 2, but the env "
+                                         "renders with supersample 1"):
+        scene.check_appearance({"scene_signature": two}, "IDM ckpt", 1)
+    with pytest.raises(ValueError, match="looks different"):
+        scene.recorded_supersample({"scene_signature": "0000"})
+    with pytest.raises(ValueError, match="supersample must be one of"):
+        scene.appearance_signature(5)

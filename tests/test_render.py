@@ -203,3 +203,31 @@ def test_render_batch_per_env_colours_and_model_sizes(analytic):
     rgb2, depth2 = jax.jit(lambda a, b: cam.render(a, b, use_model_sizes=True))(mm, dd)
     np.testing.assert_array_equal(np.asarray(rgb2), analytic["rgb"])
     np.testing.assert_allclose(np.asarray(depth2), analytic["depth"], atol=1e-5)
+
+
+def test_supersampled_render_is_the_box_filtered_render_at_s_times_the_resolution(analytic):
+    m, mm, dd = analytic["m"], analytic["mm"], analytic["dd"]
+    s = 2
+    cam2 = RGBDCamera.create(m, "down", H, W, supersample=s)
+    assert (cam2.height, cam2.width, cam2.camera.height) == (H, W, s * H)
+    rgb, depth = (np.asarray(x) for x in jax.jit(cam2.render)(mm, dd))
+    assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8 and depth.shape == (H, W)
+    fine = RGBDCamera.create(m, "down", s * H, s * W)
+    frgb, fdepth = (np.asarray(x) for x in jax.jit(fine.render)(mm, dd))
+    pool = lambda x: x.reshape(H, s, W, s, *x.shape[2:]).mean(axis=(1, 3))
+    np.testing.assert_allclose(depth, pool(fdepth.astype(np.float64)), rtol=1e-5, atol=1e-5)
+    # the fine render rounds each ray to uint8 before pooling, the supersampled one after: <= 1 apart
+    assert np.abs(rgb.astype(np.float64) - pool(frgb.astype(np.float64))).max() <= 1.0
+    # edges get in-between values: pixels where the box meets the floor mix both depths
+    plain = analytic["depth"]
+    assert not np.allclose(depth, plain) and np.isin(plain, depth).mean() < 1.0
+    # away from edges the two renders agree
+    same = (pool(fdepth) == fdepth[::s, ::s])
+    np.testing.assert_allclose(depth[same], plain[same], atol=1e-5)
+
+
+@pytest.mark.parametrize("s", [0, -1, 1.5, True])
+def test_bad_supersample(s):
+    m = mujoco.MjModel.from_xml_string(_ANALYTIC_XML)
+    with pytest.raises(ValueError, match="supersample must be an integer >= 1"):
+        RGBDCamera.create(m, "down", H, W, supersample=s)

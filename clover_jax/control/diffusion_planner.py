@@ -129,8 +129,10 @@ def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 
-def check_planner_matches_policy(planner: DiffusionPlanner, policy_image_size: int) -> None:
-    """A plan must feed the policy directly: same image size, else a clear error."""
+def check_planner_matches_policy(planner: DiffusionPlanner, policy_image_size: int, supersample: int = 1) -> None:
+    """A plan must feed the policy directly: same image size, and frames rendered as the env's
+    (`supersample`, the env the policy acts in) that the planner is conditioned on, else a clear error."""
     if planner.image_size != policy_image_size:
         raise ValueError(f"the planner generates {planner.image_size} px frames but the policy takes "
                          f"{policy_image_size} px: train or pick a planner at the policy's image size")
+    scene.check_appearance(planner.stats, "the planner", supersample)

@@ -117,6 +117,7 @@ class EnvConfig:
     min_block_gap: float = 0.015  # m, minimum clearance between table blocks at reset
     contact_dist: float = 0.002  # m, a contact slot with dist below this counts as touching
     image_size: int = 0  # RGB-D camera resolution (square); 0 = no images in the observations
+    supersample: int = 1  # rays per pixel along each axis, averaged (RGBDCamera.create); recorded via the scene signature
     action_frame: str = "target"  # relative actions add to the previous target pose, or to the "tool"'s current pose
     pos_scale: float = POS_SCALE  # m of target motion per unit of action[:3]
     rot_scale: float = ROT_SCALE  # rad of target rotation per unit of action[3:6]
@@ -143,8 +144,10 @@ def recorded_action_space(stats: dict | None) -> dict:
 
 
 def env_config_for(stats: dict | None, **kwargs) -> EnvConfig:
-    """An EnvConfig (other fields from kwargs) in the action space recorded in `stats`."""
+    """An EnvConfig (other fields from kwargs) in the action space recorded in `stats`, rendering
+    with the supersampling its frames were rendered with (read from the scene signature)."""
     a = recorded_action_space(stats)
+    kwargs.setdefault("supersample", scene.recorded_supersample(stats))
     return EnvConfig(action_frame=a["frame"], pos_scale=a["pos_scale"], rot_scale=a["rot_scale"], **kwargs)
 
 
@@ -173,7 +176,8 @@ class PlayTableEnv:
 
             if self.config.image_size < 0:
                 raise ValueError(f"image_size must be positive (or 0 for no camera), got {self.config.image_size}")
-            self.camera = RGBDCamera.create(self.mj_model, self.config.camera_name, self.config.image_size, self.config.image_size)
+            self.camera = RGBDCamera.create(self.mj_model, self.config.camera_name, self.config.image_size,
+                                            self.config.image_size, supersample=self.config.supersample)
 
     # ------------------------------------------------------------------ construction tables
     def _build_tables(self) -> None:

@@ -372,15 +372,10 @@ HAND_QUAT = _compute_hand_quat()
 
 
 # --- appearance signature ------------------------------------------------------------------
-@functools.lru_cache(maxsize=1)
-def appearance_signature() -> str:
-    """16 hex digits of sha256 over what the static camera sees in every scene variant: each geom's
-    type, size, pose in its body, body, colour and material colour, the bodies' poses and tree, and
-    the cameras' poses and fields of view. Physics-only settings (friction, gains, masses) do not
-    enter. A dataset records it, and every model trained on that data inherits it through its
-    checkpoint's dataset statistics, so a model trained on frames that looked different (another
-    camera, other colours, extra geoms on the hand) is refused rather than silently
-    evaluated on images it never saw (`check_appearance`)."""
+SUPERSAMPLE_FACTORS = (1, 2, 3, 4)  # the renderer's rays per pixel along each axis that signatures know
+
+
+def _geometry_signature() -> str:
     import mujoco
 
     h = hashlib.sha256()
@@ -393,6 +388,50 @@ def appearance_signature() -> str:
     return h.hexdigest()[:16]
 
 
+@functools.lru_cache(maxsize=len(SUPERSAMPLE_FACTORS))
+def appearance_signature(supersample: int = 1) -> str:
+    """16 hex digits of sha256 over what the static camera sees in every scene variant: each geom's
+    type, size, pose in its body, body, colour and material colour, the bodies' poses and tree, and
+    the cameras' poses and fields of view, and the renderer's supersampling (`supersample` > 1 is
+    mixed in; 1 gives the signature data had before supersampling existed). Physics-only settings
+    (friction, gains, masses) do not enter. A dataset records it, and every model trained on that
+    data inherits it through its checkpoint's dataset statistics, so a model trained on frames that
+    looked different (another camera, other colours, extra geoms on the hand, other supersampling)
+    is refused rather than silently evaluated on images it never saw (`check_appearance`), and an
+    env built for a checkpoint renders as its data did (`recorded_supersample`)."""
+    s = check_supersample(supersample)
+    base = _geometry_signature()
+    return base if s == 1 else hashlib.sha256(f"{base}/supersample={s}".encode()).hexdigest()[:16]
+
+
+def check_supersample(supersample) -> int:
+    if isinstance(supersample, bool) or int(supersample) != supersample or int(supersample) not in SUPERSAMPLE_FACTORS:
+        raise ValueError(f"supersample must be one of {SUPERSAMPLE_FACTORS} (rays per pixel along each axis), "
+                         f"got {supersample!r}")
+    return int(supersample)
+
+
+def recorded_supersample(dataset_stats: dict | None) -> int:
+    """The supersampling a checkpoint's (or dataset's) frames were rendered with, read from its
+    appearance signature: 1 when none is recorded. A signature of another scene is an error
+    (the same one `check_appearance` gives)."""
+    have = recorded_appearance(dataset_stats)
+    if have is None:
+        return 1
+    for s in SUPERSAMPLE_FACTORS:
+        if appearance_signature(s) == have:
+            return s
+    raise ValueError(_other_scene_message("the data", have))
+
+
+def _other_scene_message(what: str, have: str) -> str:
+    return (f"{what} was trained on frames of a scene that looks different from this env's "
+            f"(appearance signature {have}, this code renders {appearance_signature()} "
+            f"[supersample 1] or {', '.join(appearance_signature(s) for s in SUPERSAMPLE_FACTORS[1:])} "
+            f"[supersample {', '.join(map(str, SUPERSAMPLE_FACTORS[1:]))}]: another camera, other colours "
+            f"or geometry); regenerate the data with this version and retrain")
+
+
 def recorded_appearance(dataset_stats: dict | None) -> str | None:
     """The appearance signature in a checkpoint's dataset statistics (policy and planner loaders
     nest the dataset's figures under "dataset"), or None when the data predates signatures or was
@@ -401,16 +440,19 @@ def recorded_appearance(dataset_stats: dict | None) -> str | None:
     return s.get("scene_signature") or (s.get("dataset") or {}).get("scene_signature")
 
 
-def check_appearance(dataset_stats: dict | None, what: str) -> None:
+def check_appearance(dataset_stats: dict | None, what: str, supersample: int | None = None) -> None:
     """Refuse a model (`what`, for the message) whose training data was rendered from scenes that
-    look different from this code's; warn when its data records no signature."""
+    look different from this code's, or (when `supersample` is given: the env it will act in)
+    with other supersampling; warn when its data records no signature."""
     have = recorded_appearance(dataset_stats)
-    want = appearance_signature()
     if have is None:
         warnings.warn(f"{what}: its training data records no scene appearance signature (made before signatures "
                       f"existed, or not rendered from this scene); it may have seen frames that look different "
-                      f"from this env's (signature {want})", stacklevel=2)
-    elif have != want:
-        raise ValueError(f"{what} was trained on frames of a scene that looks different from this env's "
-                         f"(appearance signature {have}, this code renders {want}: another camera, other colours "
-                         f"or geometry); regenerate the data with this version and retrain")
+                      f"from this env's (signature {appearance_signature()})", stacklevel=2)
+        return
+    if have not in {appearance_signature(s) for s in SUPERSAMPLE_FACTORS}:
+        raise ValueError(_other_scene_message(what, have))
+    if supersample is not None and have != appearance_signature(supersample):
+        raise ValueError(f"{what} was trained on frames rendered with supersample {recorded_supersample(dataset_stats)}, "
+                         f"but the env renders with supersample {supersample}: build the env from that "
+                         f"checkpoint's data (env_config_for) or retrain on data rendered like the env's")

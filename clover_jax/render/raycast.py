@@ -466,14 +466,16 @@ class RGBDCamera:
     head: float = struct.field(pytree_node=False, default=0.2)
     skipped_geoms: tuple = struct.field(pytree_node=False, default=())
     culled_geoms: tuple = struct.field(pytree_node=False, default=())
+    supersample: int = struct.field(pytree_node=False, default=1)
 
     @property
     def height(self) -> int:
-        return self.camera.height
+        """Output rows (the ray grid `camera` has `supersample` times as many)."""
+        return self.camera.height // self.supersample
 
     @property
     def width(self) -> int:
-        return self.camera.width
+        return self.camera.width // self.supersample
 
     @staticmethod
     def create(
@@ -494,6 +496,7 @@ class RGBDCamera:
         static_cache: bool = True,
         tile: int = 0,
         max_per_tile: int = 8,
+        supersample: int = 1,
     ) -> "RGBDCamera":
         """Builds the renderer (numpy, once).
 
@@ -520,9 +523,18 @@ class RGBDCamera:
                 cluttered tiles; at 6-8 it was no faster than the dense cast.
             static_cache: with a world-fixed camera, precompute the hits on world-welded geoms
                 once (assumes the camera pose and those geoms are never changed in the model).
+            supersample: s >= 1 rays per pixel along each axis (s * s per pixel), averaged (a box
+                filter) into the output colour and depth. At 64 px an edge then moves the pixel
+                values it crosses gradually instead of in whole-pixel jumps, so a small rotation of
+                a thin part (the gripper's yaw) changes the image; cost grows with s * s.
         """
         width = height if width is None else width
-        cam = Camera.create(mj_model, camera, height, width)
+        if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1:
+            raise ValueError(f"supersample must be an integer >= 1 (rays per pixel along each axis), got {supersample!r}")
+        supersample = int(supersample)
+        cam = Camera.create(mj_model, camera, height, width)  # checks the resolution and the camera
+        if supersample > 1:
+            cam = Camera.create(mj_model, camera, height * supersample, width * supersample)
         ngeom = mj_model.ngeom
         rgba = effective_rgba(mj_model)
         if geom_ids is None:
@@ -580,7 +592,7 @@ class RGBDCamera:
                 jnp.asarray(data.geom_xmat[ids].reshape(-1, 3, 3), jnp.float32),
                 jnp.asarray(mj_model.geom_size[ids], jnp.float32), _index_bits(ids.size))
         tiles, tile_k = None, ()
-        ts = int(np.gcd(np.gcd(height, width), tile)) if tile > 0 else 0
+        ts = int(np.gcd(np.gcd(cam.height, cam.width), tile)) if tile > 0 else 0
         if ts > 1:
             tiles = Tiles.create(cam, ts, obb_half_extents(mj_model, ids))
             tile_k = tuple(min(b - a, int(max_per_tile)) for _, a, b in cast_slices)
@@ -596,7 +608,7 @@ class RGBDCamera:
             static_key=static_key, tiles=tiles, tile_k=tile_k,
             type_slices=tuple(cast_slices), all_slices=tuple(all_slices),
             far=float(far), ambient=float(ambient), key=float(key), head=float(head),
-            skipped_geoms=skipped, culled_geoms=culled,
+            skipped_geoms=skipped, culled_geoms=culled, supersample=supersample,
         )
 
     # ----------------------------------------------------------------------------------------
@@ -634,7 +646,8 @@ class RGBDCamera:
         return jnp.max(jnp.maximum(counts - ks, 0))
 
     def shade(self, mjx_data, t, k, origin, dirs, geom_rgba=None, geom_sizes=None):
-        """Turns a cast (see `cast`) into (rgb uint8 [H, W, 3], depth float32 [H, W])."""
+        """Turns a cast (see `cast`) into (rgb uint8 [H, W, 3], depth float32 [H, W]), averaging each
+        pixel's `supersample` x `supersample` rays."""
         sizes = self.geom_sizes if geom_sizes is None else geom_sizes
         h, w = self.camera.height, self.camera.width
         depth = t * self.camera.axis_cos
@@ -669,9 +682,14 @@ class RGBDCamera:
         # and recomputes it once per channel (measured 2.4x slower on CPU)
         lam = jax.lax.optimization_barrier(lam)
         colour = jnp.take(rgba[ids, :3], k, axis=0, mode="clip")
-        col = jnp.where(hit[:, None], colour * lam[:, None], self.background[None, :])
-        rgb = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
-        return rgb.reshape(h, w, 3), depth.reshape(h, w).astype(jnp.float32)
+        col = jnp.clip(jnp.where(hit[:, None], colour * lam[:, None], self.background[None, :]), 0.0, 1.0)
+        col, depth = col.reshape(h, w, 3), depth.reshape(h, w)
+        s = self.supersample
+        if s > 1:  # box filter: each output pixel is the mean of its s x s rays
+            col = col.reshape(h // s, s, w // s, s, 3).mean(axis=(1, 3))
+            depth = depth.reshape(h // s, s, w // s, s).mean(axis=(1, 3))
+        rgb = jnp.round(col * 255.0).astype(jnp.uint8)
+        return rgb, depth.astype(jnp.float32)
 
     def render(self, mjx_model=None, mjx_data=None, geom_rgba: jax.Array | None = None,
                use_model_sizes: bool = False):
