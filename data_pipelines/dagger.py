@@ -156,7 +156,7 @@ def collect(config, out: str, progress: bool = True) -> dict:
         raise FileNotFoundError(f"no IDM checkpoint at {config.idm_ckpt!r} (config.idm_ckpt / --idm_ckpt)")
     writer = RLDSWriter(out, "train", height=config.image_size, width=config.image_size,
                         episodes_per_shard=config.episodes_per_shard, progress=progress,
-                        scene_signature=scene_lib.appearance_signature(idm_env_config(config).supersample),
+                        scene_signature=scene_lib.appearance_signature(idm_env_config(config).appearance()),
                         action_space=action_space(idm_env_config(config)))
     if writer.complete:
         print(f"split 'train' already complete in {out}")

@@ -47,7 +47,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0
     c.image_size = 64
+    # how the frames look (clover_jax.envs.scene.Appearance), recorded through the scene signature
     c.supersample = 1  # rays per pixel along each axis, averaged (clover_jax.render.RGBDCamera)
+    c.hand_marker = False  # the hand's visual-only yaw marker
     c.train_scenes = "A,B,C"
     c.val_scenes = "D"
     c.episodes_per_scene = 200  # train scenes
@@ -111,7 +113,8 @@ def _stack(xs):
 def env_config(config) -> EnvConfig:
     """The EnvConfig the demonstrations are recorded in (camera resolution and supersampling, and
     action space)."""
-    return EnvConfig(image_size=config.image_size, supersample=int(config.supersample), action_frame=config.action_frame,
+    return EnvConfig(image_size=config.image_size, supersample=int(config.supersample),
+                     hand_marker=bool(config.hand_marker), action_frame=config.action_frame,
                      pos_scale=float(config.pos_scale), rot_scale=float(config.rot_scale))
 
 
@@ -165,7 +168,7 @@ def generate(config, out: str, progress: bool = True) -> dict:
             continue
         writer = RLDSWriter(out, split, height=config.image_size, width=config.image_size,
                             episodes_per_shard=config.episodes_per_shard, progress=progress,
-                            scene_signature=scene_lib.appearance_signature(int(config.supersample)),
+                            scene_signature=scene_lib.appearance_signature(env_config(config).appearance()),
                             action_space=env_lib.action_space(env_config(config)))
         if writer.complete:
             print(f"split {split!r} already complete in {out}")

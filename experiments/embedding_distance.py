@@ -48,6 +48,7 @@ import time
 
 import numpy as np
 
+from clover_jax.envs import scene as scene_lib
 from clover_jax.data.loaders import FrameTable, _norm_stats, normalize_policy_frames, policy_depth_norm
 from clover_jax.data.rlds_format import DatasetFormatError, open_split
 from clover_jax.training.checkpoint import CheckpointMismatchError, load_model_from_checkpoint, resolve_checkpoint_dir
@@ -372,6 +373,8 @@ def analyse(idm: str, bc: str | None, data: str, *, split: str = "validation", s
         raise CheckpointMismatchError(f"--bc {bc_loaded[3]}: image size {bc_loaded[0].image_size} differs from the "
                                       f"IDM's {size}; both must read the same frames")
     table = FrameTable.load(data, split, height=size, width=size, progress=progress)
+    for _, _, meta, d in (idm_policy, idm_params, idm_meta, idm_dir), *([bc_loaded] if bc_loaded else []):
+        scene_lib.check_frames_match(table.scene_signature, meta.get("dataset_stats"), f"checkpoint {d!r}", data)
     curves = sample_curves(table, scene=scene, offsets=offsets, num_segments=num_segments,
                            anchors_per_segment=anchors_per_segment, seed=seed)
     frames = np.unique(np.concatenate([np.arange(c["anchor"], c["goal"] + 1) for c in curves]))

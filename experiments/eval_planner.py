@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from clover_jax.envs import scene as scene_lib
 from experiments.reporting import emit_report
 
 
@@ -146,6 +147,10 @@ def main(argv=None):
         policy = (pol, pol_params, pol_meta["dataset_stats"])
 
     table = FrameTable.load(a.data, a.split, height=size, width=size)
+    for name, v in loaded.items():
+        scene_lib.check_frames_match(table.scene_signature, v[3].get("dataset_stats"), f"planner {v[0]!r}", a.data)
+    if policy:
+        scene_lib.check_frames_match(table.scene_signature, policy[2], f"--policy {a.policy!r}", a.data)
     report = {"data": os.path.abspath(a.data), "split": a.split, "num_clips": a.clips, "seed": a.seed,
               "policy": os.path.abspath(a.policy) if a.policy else None, "methods": {}, "planners": {}}
     truth = None

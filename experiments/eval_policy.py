@@ -1,7 +1,10 @@
 """Offline evaluation of a trained policy (IDM or BC) on demonstration pairs of a split.
 
-    python -m experiments.eval_policy --ckpt runs/policy --data data/clover_rlds/1.0.0 \
+    python -m experiments.eval_policy --ckpt runs/policy [--data data/clover_rlds/1.0.0] \
         --split validation --scene D [--out outputs/eval_policy/idm.json]
+
+--data defaults to the dataset the checkpoint trained on; data rendered differently from it
+(another scene version or supersampling, by the appearance signatures) is refused.
 
 Pairs: every frame t of every task segment (on --scene) that has a later frame in its segment,
 with *every* goal offset k in 1..min(k_max, frames left) (the training distribution of k is
@@ -38,6 +41,7 @@ import time
 import numpy as np
 
 from clover_jax.data.loaders import FrameTable, gripper_opening, normalize_policy_frames, previous_frames
+from clover_jax.envs import scene as scene_lib
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
 from experiments.reporting import emit_report
@@ -141,7 +145,9 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     k_max = int(cfg["data"]["k_max"])
     threshold = float(cfg["control"]["gripper_close_threshold"])
     size = int(policy.image_size)
+    data = data or cfg["data"]["path"]
     table = FrameTable.load(data, split, height=size, width=size, progress=progress)
+    scene_lib.check_frames_match(table.scene_signature, meta.get("dataset_stats"), f"--ckpt {d!r}", data)
     t, g = enumerate_pairs(table, k_max, scene)
     if max_pairs and max_pairs < len(t):
         sel = np.sort(np.random.default_rng(seed).choice(len(t), size=max_pairs, replace=False))
@@ -224,7 +230,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ckpt", default="runs/policy", help="training workdir or its checkpoints/ folder")
-    p.add_argument("--data", default="data/clover_rlds/1.0.0")
+    p.add_argument("--data", default="", help="RLDS dataset directory (default: the one the checkpoint trained on)")
     p.add_argument("--split", default="validation")
     p.add_argument("--scene", default="D", help="only episodes on this scene ('' for all)")
     p.add_argument("--batch_size", type=int, default=256)

@@ -259,7 +259,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
     if planner_kind is None:
         from clover_jax.control.bc_controller import bc_controller_from_checkpoint
 
-        return bc_controller_from_checkpoint(cfg.bc_ckpt, env.config.supersample, **grip)
+        return bc_controller_from_checkpoint(cfg.bc_ckpt, env.config.appearance(), **grip)
     from clover_jax.control.closed_loop import controller_from_checkpoint
 
     if planner_kind == "oracle":
@@ -276,13 +276,13 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
 
         planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
                                           guidance=float(cfg.planner.guidance))
-        check_planner_matches_policy(planner, size, env.config.supersample)
+        check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "
                              f"{planner.num_frames} frames")
         if planner.num_frames != c.num_subgoals:
             raise ValueError(f"control.num_subgoals must equal the planner's K = {planner.num_frames}")
-    return controller_from_checkpoint(cfg.idm_ckpt, planner, c.num_subgoals, env.config.supersample, d_s=float(c.d_s),
+    return controller_from_checkpoint(cfg.idm_ckpt, planner, c.num_subgoals, env.config.appearance(), d_s=float(c.d_s),
                                       d_r=float(c.d_r), max_plans_per_step=int(c.max_plans_per_step), **grip)
 
 

@@ -312,3 +312,10 @@ def test_probe_report_by_hand():
     assert rep["cur"]["open_closed_acc"] == 0.5 and rep["cur"]["acc_when_closed"] == 0.0
     assert rep["goal"]["mae"] == pytest.approx((0.3 + 0.3) / 2)
     assert rep["goal"]["open_closed_acc"] == 1.0 and rep["goal"]["fraction_open"] == 0.5
+
+
+def test_eval_policy_defaults_to_the_checkpoints_own_data(dataset, checkpoints):
+    from experiments.eval_policy import evaluate
+
+    rep = evaluate(checkpoints["idm"], "", split="validation", scene="D", batch_size=16, progress=False, max_pairs=8)
+    assert rep["data"] == os.path.abspath(dataset) and rep["num_pairs"] == 8

@@ -282,22 +282,56 @@ def test_action_space_is_recorded_and_rebuilt():
     assert recorded_action_space({"dataset": {"action_space": None}}) == LEGACY_ACTION_SPACE == action_space(EnvConfig())
 
 
-def test_supersampling_is_recorded_in_the_signature_and_rebuilt():
+def test_the_look_is_recorded_in_the_signature_and_rebuilt():
     from clover_jax.envs.env import EnvConfig, env_config_for
 
-    base, two = scene.appearance_signature(), scene.appearance_signature(2)
-    assert base == scene.appearance_signature(1) and two != base and len(two) == 16
-    for stats, s in (({"scene_signature": base}, 1), ({"dataset": {"scene_signature": two}}, 2), ({}, 1)):
-        assert scene.recorded_supersample(stats) == s
-        assert env_config_for(stats, image_size=16).supersample == s
-    assert env_config_for({"scene_signature": two}, supersample=1).supersample == 1  # an explicit choice wins
-    assert EnvConfig().supersample == 1
-    scene.check_appearance({"scene_signature": two}, "m")  # this scene, any supersampling
-    scene.check_appearance({"scene_signature": two}, "m", 2)
-    with pytest.raises(ValueError, match="IDM ckpt was trained on frames rendered with supersample 2, but the env "
-                                         "renders with supersample 1"):
-        scene.check_appearance({"scene_signature": two}, "IDM ckpt", 1)
+    base = scene.appearance_signature()
+    two, marker = scene.Appearance(supersample=2), scene.Appearance(hand_marker=True)
+    sig2, sigm = scene.appearance_signature(two), scene.appearance_signature(marker)
+    assert base == scene.appearance_signature(scene.Appearance(1, False)) and len({base, sig2, sigm}) == 3
+    for stats, look in (({"scene_signature": base}, scene.Appearance()), ({"dataset": {"scene_signature": sig2}}, two),
+                        ({"scene_signature": sigm}, marker), ({}, scene.Appearance())):
+        assert scene.recorded_look(stats) == look
+        assert env_config_for(stats, image_size=16).appearance() == look
+    assert env_config_for({"scene_signature": sig2}, supersample=1).supersample == 1  # an explicit choice wins
+    assert EnvConfig().appearance() == scene.Appearance()
+    scene.check_appearance({"scene_signature": sig2}, "m")  # this scene, any look
+    scene.check_appearance({"scene_signature": sigm}, "m", marker)
+    with pytest.raises(ValueError, match="IDM ckpt was trained on frames rendered with supersample 2, hand marker off, "
+                                         "but the env renders with supersample 1, hand marker on"):
+        scene.check_appearance({"scene_signature": sig2}, "IDM ckpt", scene.Appearance(1, True))
     with pytest.raises(ValueError, match="looks different"):
-        scene.recorded_supersample({"scene_signature": "0000"})
-    with pytest.raises(ValueError, match="supersample must be one of"):
-        scene.appearance_signature(5)
+        scene.recorded_look({"scene_signature": "0000"})
+    for bad in (dict(supersample=5), dict(supersample=True), dict(hand_marker=1)):
+        with pytest.raises(ValueError, match="supersample must be one of|hand_marker must be a bool"):
+            scene.Appearance(**bad)
+
+
+def test_the_hand_marker_is_visual_only():
+    """The marker adds one geom without contact bits and changes no mass, inertia or dof, so the
+    physics of an env with it is the physics without it."""
+    import mujoco
+
+    plain = mujoco.MjModel.from_xml_string(scene.build_scene_xml("A"))
+    marked = mujoco.MjModel.from_xml_string(scene.build_scene_xml("A", hand_marker=True))
+    g = marked.geom("hand_marker")
+    assert (int(g.contype[0]), int(g.conaffinity[0])) == (0, 0) and marked.ngeom == plain.ngeom + 1
+    np.testing.assert_allclose(marked.body_mass, plain.body_mass)
+    np.testing.assert_allclose(marked.body_inertia, plain.body_inertia)
+    assert (marked.nq, marked.nv, marked.nu, marked.nbody) == (plain.nq, plain.nv, plain.nu, plain.nbody)
+    d0, d1 = mujoco.MjData(plain), mujoco.MjData(marked)
+    for d, m in ((d0, plain), (d1, marked)):
+        d.ctrl[:] = 0.3 * m.actuator_ctrlrange[:, 1]
+        for _ in range(50):
+            mujoco.mj_step(m, d)
+    np.testing.assert_allclose(d1.qpos, d0.qpos, atol=1e-9)
+
+
+def test_frames_of_another_look_are_refused_for_scoring():
+    sig, sig2 = scene.appearance_signature(), scene.appearance_signature(scene.Appearance(supersample=2))
+    scene.check_frames_match(sig, {"dataset": {"scene_signature": sig}}, "m", "d")
+    scene.check_frames_match(None, {"dataset": {"scene_signature": sig}}, "m", "d")  # unknown: no check
+    scene.check_frames_match(sig2, {}, "m", "d")
+    with pytest.raises(ValueError, match=f"--ckpt x was trained on frames with appearance signature {sig}, but the "
+                                         f"data at 'data/other' was rendered with {sig2}"):
+        scene.check_frames_match(sig2, {"scene_signature": sig}, "--ckpt x", "data/other")

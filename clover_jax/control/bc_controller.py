@@ -76,13 +76,13 @@ class BCController:
         return action, cs.replace(steps=cs.steps + 1)
 
 
-def bc_controller_from_checkpoint(path: str, supersample: int | None = None, **kwargs) -> BCController:
-    """A BCController around the BC checkpoint at `path`; kwargs go to BCController. With
-    `supersample` (the env's), a checkpoint trained on frames rendered otherwise is refused."""
+def bc_controller_from_checkpoint(path: str, look: scene.Appearance | None = None, **kwargs) -> BCController:
+    """A BCController around the BC checkpoint at `path`; kwargs go to BCController. With `look`
+    (the env's `config.appearance()`), a checkpoint trained on frames that look otherwise is refused."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "BC checkpoint")
     policy, params, meta = load_model_from_checkpoint(d)
-    scene.check_appearance(meta.get("dataset_stats"), f"BC checkpoint {d!r}", supersample)
+    scene.check_appearance(meta.get("dataset_stats"), f"BC checkpoint {d!r}", look)
     kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
     return BCController(policy, params, meta.get("dataset_stats") or {}, **kwargs)

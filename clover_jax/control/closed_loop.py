@@ -371,16 +371,16 @@ def env_config_from_checkpoint(path: str, what: str = "checkpoint", **overrides)
     return env_config_for(meta.get("dataset_stats"), **fields)
 
 
-def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, supersample: int | None = None,
+def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, look: scene.Appearance | None = None,
                                **kwargs) -> FeedbackController:
     """A FeedbackController around the IDM checkpoint at `path` (a training workdir, its
-    checkpoints/ folder, or an exported model folder); kwargs go to FeedbackController. With
-    `supersample` (the env's), a checkpoint trained on frames rendered otherwise is refused."""
+    checkpoints/ folder, or an exported model folder); kwargs go to FeedbackController. With `look`
+    (the env's `config.appearance()`), a checkpoint trained on frames that look otherwise is refused."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "checkpoint")
     policy, params, meta = load_model_from_checkpoint(d)
-    scene.check_appearance(meta.get("dataset_stats"), f"IDM checkpoint {d!r}", supersample)
+    scene.check_appearance(meta.get("dataset_stats"), f"IDM checkpoint {d!r}", look)
     kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
     return FeedbackController(policy, params, meta.get("dataset_stats") or {}, planner, num_subgoals, **kwargs)
 

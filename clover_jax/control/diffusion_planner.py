@@ -58,6 +58,7 @@ class DiffusionPlanner:
     def __init__(self, planner: Any, params: Any, depth_norm: dict, *, num_steps: int = 10, guidance: float = 4.0,
                  loop: str = "unroll", sentences: Sequence[str] | None = None, encoder: Any = None):
         self.planner, self.params = planner, params
+        self.dataset_stats = dict(depth_norm or {})  # the checkpoint's, with its appearance signature
         self.norm = planner_depth_norm(depth_norm)
         if not 1 <= int(num_steps) <= planner.diffusion.T:
             raise ValueError(f"num_steps must be in [1, {planner.diffusion.T}] (the schedule's length), got {num_steps}")
@@ -129,10 +130,12 @@ def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 
-def check_planner_matches_policy(planner: DiffusionPlanner, policy_image_size: int, supersample: int = 1) -> None:
-    """A plan must feed the policy directly: same image size, and frames rendered as the env's
-    (`supersample`, the env the policy acts in) that the planner is conditioned on, else a clear error."""
+def check_planner_matches_policy(planner: DiffusionPlanner, policy_image_size: int,
+                                 look: scene.Appearance | None = None) -> None:
+    """A plan must feed the policy directly: same image size, and (with `look`, the env's
+    `config.appearance()`) trained on frames that look like the env's it is conditioned on, else a
+    clear error."""
     if planner.image_size != policy_image_size:
         raise ValueError(f"the planner generates {planner.image_size} px frames but the policy takes "
                          f"{policy_image_size} px: train or pick a planner at the policy's image size")
-    scene.check_appearance(planner.stats, "the planner", supersample)
+    scene.check_appearance(planner.dataset_stats, "the planner", look)

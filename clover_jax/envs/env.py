@@ -117,12 +117,17 @@ class EnvConfig:
     min_block_gap: float = 0.015  # m, minimum clearance between table blocks at reset
     contact_dist: float = 0.002  # m, a contact slot with dist below this counts as touching
     image_size: int = 0  # RGB-D camera resolution (square); 0 = no images in the observations
-    supersample: int = 1  # rays per pixel along each axis, averaged (RGBDCamera.create); recorded via the scene signature
+    supersample: int = 1  # rays per pixel along each axis, averaged (RGBDCamera.create)
+    hand_marker: bool = False  # the hand's visual-only yaw marker (scene.HAND_MARKER_RGBA)
     action_frame: str = "target"  # relative actions add to the previous target pose, or to the "tool"'s current pose
     pos_scale: float = POS_SCALE  # m of target motion per unit of action[:3]
     rot_scale: float = ROT_SCALE  # rad of target rotation per unit of action[3:6]
     camera_name: str = "static"
     camera: Any = None  # a prebuilt camera (render(mjx_model, mjx_data, geom_rgba) -> (rgb, depth)); overrides image_size
+
+    def appearance(self) -> scene.Appearance:
+        """How the frames look (supersampling, hand marker); recorded through the scene signature."""
+        return scene.Appearance(self.supersample, self.hand_marker)
 
 
 def action_space(config: EnvConfig) -> dict:
@@ -145,9 +150,11 @@ def recorded_action_space(stats: dict | None) -> dict:
 
 def env_config_for(stats: dict | None, **kwargs) -> EnvConfig:
     """An EnvConfig (other fields from kwargs) in the action space recorded in `stats`, rendering
-    with the supersampling its frames were rendered with (read from the scene signature)."""
+    as its frames were rendered (supersampling and hand marker, read from the scene signature)."""
     a = recorded_action_space(stats)
-    kwargs.setdefault("supersample", scene.recorded_supersample(stats))
+    look = scene.recorded_look(stats)
+    kwargs.setdefault("supersample", look.supersample)
+    kwargs.setdefault("hand_marker", look.hand_marker)
     return EnvConfig(action_frame=a["frame"], pos_scale=a["pos_scale"], rot_scale=a["rot_scale"], **kwargs)
 
 
@@ -167,7 +174,8 @@ class PlayTableEnv:
         self.variant = scene.get_scene(scene_name)
         self.scene_name = scene_name
         self.mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(
-            self.variant, max_geom_pairs=self.config.max_geom_pairs, timestep=1.0 / (30.0 * self.config.n_substeps)))
+            self.variant, max_geom_pairs=self.config.max_geom_pairs, timestep=1.0 / (30.0 * self.config.n_substeps),
+            hand_marker=self.config.appearance().hand_marker))
         self.mjx_model = mjx.put_model(self.mj_model)
         self._build_tables()
         self.camera = self.config.camera

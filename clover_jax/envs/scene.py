@@ -87,6 +87,11 @@ BULB_ON_RGBA = (1.00, 0.95, 0.20, 1.0)
 # low resolution; the fingers' colour makes the opening visible.
 HAND_RGBA = (0.10, 0.80, 0.85, 1.0)
 FINGER_RGBA = (1.00, 0.60, 0.05, 1.0)
+# Optional yaw marker (Appearance.hand_marker): a visual-only bar across the hand's bar (along the
+# hand's x), so that from the high static camera the hand reads as a cross whose arms stick out
+# past the wrist at every yaw; without it the wrist's capsules hide most of the hand from above.
+HAND_MARKER_RGBA = (0.55, 0.95, 0.10, 1.0)
+HAND_MARKER_HALF = (0.11, 0.012, 0.006)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,8 +154,9 @@ def _rot_x_quat(alpha: float) -> np.ndarray:
     return np.array([np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0])
 
 
-def _arm_xml(hand_quat: np.ndarray) -> str:
-    """Nested bodies link1..link7 (one hinge about each body's z), then hand, fingers, tcp site."""
+def _arm_xml(hand_quat: np.ndarray, hand_marker: bool = False) -> str:
+    """Nested bodies link1..link7 (one hinge about each body's z), then hand, fingers, tcp site;
+    with `hand_marker` a visual-only bar across the hand (HAND_MARKER_RGBA)."""
     white = (0.92, 0.92, 0.92, 1.0)
     dark = (0.25, 0.25, 0.28, 1.0)
     parts = []
@@ -182,6 +188,7 @@ def _arm_xml(hand_quat: np.ndarray) -> str:
         f'<body name="hand" pos="0 0 {PANDA_FLANGE}" quat="{_fmt(hand_quat)}" gravcomp="1">'
         '<inertial pos="0 0 0.04" mass="0.7" diaginertia="0.003 0.003 0.003"/>'
         + _box("hand_geom", (0, 0, 0.045), (0.025, 0.1, 0.028), HAND_RGBA)
+        + (_box("hand_marker", (0, 0, 0.02), HAND_MARKER_HALF, HAND_MARKER_RGBA) if hand_marker else "")
         + f'<site name="tcp" pos="0 0 {PANDA_TCP}" size="0.005"/>'
         + f'<body name="finger_left" pos="0 0 0" gravcomp="1">'
         '<inertial pos="0 0 0.1" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>'
@@ -310,8 +317,9 @@ def _camera_xml(pos=None, target=None, fovy=None) -> str:
 
 
 def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | None = None,
-                    max_geom_pairs: int = -1, timestep: float = 1.0 / 240.0) -> str:
-    """MJCF text of the whole scene for a variant (A, B, C or D).
+                    max_geom_pairs: int = -1, timestep: float = 1.0 / 240.0, hand_marker: bool = False) -> str:
+    """MJCF text of the whole scene for a variant (A, B, C or D); `hand_marker` adds the
+    visual-only yaw marker to the hand (no contact, no mass: the physics is unchanged).
 
     max_geom_pairs > 0 turns on MJX's broad phase: per collision function only the that many
     nearest geom pairs get a narrow phase and contact slots (native MuJoCo ignores it)."""
@@ -342,7 +350,7 @@ def build_scene_xml(variant: str | SceneVariant = "A", hand_quat: np.ndarray | N
     {_camera_xml()}
     <body name="robot_base" pos="{_fmt(ROBOT_BASE)}" quat="{_fmt(base_quat)}">
       <geom type="cylinder" pos="0 0 -0.2" size="0.08 0.2" rgba="0.3 0.3 0.32 1" contype="0" conaffinity="0"/>
-      {_arm_xml(hand_quat)}
+      {_arm_xml(hand_quat, hand_marker)}
     </body>
     {_world_xml(v)}
   </worldbody>
@@ -375,12 +383,36 @@ HAND_QUAT = _compute_hand_quat()
 SUPERSAMPLE_FACTORS = (1, 2, 3, 4)  # the renderer's rays per pixel along each axis that signatures know
 
 
-def _geometry_signature() -> str:
+@dataclasses.dataclass(frozen=True)
+class Appearance:
+    """The options that change what the static camera's frames look like beyond the scene itself:
+    the renderer's supersampling (rays per pixel along each axis, averaged) and the hand's yaw
+    marker. The defaults are the look of all data made before these options existed."""
+
+    supersample: int = 1
+    hand_marker: bool = False
+
+    def __post_init__(self):
+        s = self.supersample
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or int(s) not in SUPERSAMPLE_FACTORS:
+            raise ValueError(f"supersample must be one of {SUPERSAMPLE_FACTORS} (rays per pixel along each axis), "
+                             f"got {s!r}")
+        if not isinstance(self.hand_marker, (bool, np.bool_)):
+            raise ValueError(f"hand_marker must be a bool, got {self.hand_marker!r}")
+
+    def describe(self) -> str:
+        return f"supersample {self.supersample}, hand marker {'on' if self.hand_marker else 'off'}"
+
+
+APPEARANCES = tuple(Appearance(s, m) for m in (False, True) for s in SUPERSAMPLE_FACTORS)
+
+
+def _geometry_signature(hand_marker: bool) -> str:
     import mujoco
 
     h = hashlib.sha256()
     for name in sorted(SCENES):
-        m = mujoco.MjModel.from_xml_string(build_scene_xml(name))
+        m = mujoco.MjModel.from_xml_string(build_scene_xml(name, hand_marker=hand_marker))
         for arr in (m.geom_type, m.geom_size, m.geom_pos, m.geom_quat, m.geom_bodyid, m.geom_rgba, m.geom_matid,
                     m.mat_rgba, m.body_pos, m.body_quat, m.body_parentid, m.cam_pos, m.cam_quat, m.cam_fovy):
             a = np.asarray(arr)
@@ -388,47 +420,40 @@ def _geometry_signature() -> str:
     return h.hexdigest()[:16]
 
 
-@functools.lru_cache(maxsize=len(SUPERSAMPLE_FACTORS))
-def appearance_signature(supersample: int = 1) -> str:
+@functools.lru_cache(maxsize=len(APPEARANCES))
+def appearance_signature(look: Appearance = Appearance()) -> str:
     """16 hex digits of sha256 over what the static camera sees in every scene variant: each geom's
     type, size, pose in its body, body, colour and material colour, the bodies' poses and tree, and
-    the cameras' poses and fields of view, and the renderer's supersampling (`supersample` > 1 is
-    mixed in; 1 gives the signature data had before supersampling existed). Physics-only settings
-    (friction, gains, masses) do not enter. A dataset records it, and every model trained on that
-    data inherits it through its checkpoint's dataset statistics, so a model trained on frames that
-    looked different (another camera, other colours, extra geoms on the hand, other supersampling)
-    is refused rather than silently evaluated on images it never saw (`check_appearance`), and an
-    env built for a checkpoint renders as its data did (`recorded_supersample`)."""
-    s = check_supersample(supersample)
-    base = _geometry_signature()
+    the cameras' poses and fields of view, with the hand marker as `look` says; supersampling
+    above 1 is mixed in (the default look gives the signature data had before these options).
+    Physics-only settings (friction, gains, masses) do not enter. A dataset records it, and every
+    model trained on that data inherits it through its checkpoint's dataset statistics, so a
+    model trained on frames that looked different (another camera, other colours, extra geoms on
+    the hand, other supersampling) is refused rather than silently evaluated on images it never
+    saw (`check_appearance`), and an env built for a checkpoint renders as its data did
+    (`recorded_look`)."""
+    base = _geometry_signature(bool(look.hand_marker))
+    s = look.supersample
     return base if s == 1 else hashlib.sha256(f"{base}/supersample={s}".encode()).hexdigest()[:16]
 
 
-def check_supersample(supersample) -> int:
-    if isinstance(supersample, bool) or int(supersample) != supersample or int(supersample) not in SUPERSAMPLE_FACTORS:
-        raise ValueError(f"supersample must be one of {SUPERSAMPLE_FACTORS} (rays per pixel along each axis), "
-                         f"got {supersample!r}")
-    return int(supersample)
-
-
-def recorded_supersample(dataset_stats: dict | None) -> int:
-    """The supersampling a checkpoint's (or dataset's) frames were rendered with, read from its
-    appearance signature: 1 when none is recorded. A signature of another scene is an error
-    (the same one `check_appearance` gives)."""
+def recorded_look(dataset_stats: dict | None) -> Appearance:
+    """The Appearance a checkpoint's (or dataset's) frames were rendered with, read from its
+    appearance signature: the default look when none is recorded. A signature of another scene is
+    an error (the one `check_appearance` gives)."""
     have = recorded_appearance(dataset_stats)
     if have is None:
-        return 1
-    for s in SUPERSAMPLE_FACTORS:
-        if appearance_signature(s) == have:
-            return s
+        return Appearance()
+    for look in APPEARANCES:
+        if appearance_signature(look) == have:
+            return look
     raise ValueError(_other_scene_message("the data", have))
 
 
 def _other_scene_message(what: str, have: str) -> str:
+    known = "; ".join(f"{appearance_signature(look)} [{look.describe()}]" for look in APPEARANCES)
     return (f"{what} was trained on frames of a scene that looks different from this env's "
-            f"(appearance signature {have}, this code renders {appearance_signature()} "
-            f"[supersample 1] or {', '.join(appearance_signature(s) for s in SUPERSAMPLE_FACTORS[1:])} "
-            f"[supersample {', '.join(map(str, SUPERSAMPLE_FACTORS[1:]))}]: another camera, other colours "
+            f"(appearance signature {have}; this code renders {known}: another camera, other colours "
             f"or geometry); regenerate the data with this version and retrain")
 
 
@@ -440,19 +465,31 @@ def recorded_appearance(dataset_stats: dict | None) -> str | None:
     return s.get("scene_signature") or (s.get("dataset") or {}).get("scene_signature")
 
 
-def check_appearance(dataset_stats: dict | None, what: str, supersample: int | None = None) -> None:
+def check_appearance(dataset_stats: dict | None, what: str, look: Appearance | None = None) -> None:
     """Refuse a model (`what`, for the message) whose training data was rendered from scenes that
-    look different from this code's, or (when `supersample` is given: the env it will act in)
-    with other supersampling; warn when its data records no signature."""
+    look different from this code's, or (when `look` is given: the env it will act in) with
+    another Appearance; warn when its data records no signature."""
     have = recorded_appearance(dataset_stats)
     if have is None:
         warnings.warn(f"{what}: its training data records no scene appearance signature (made before signatures "
                       f"existed, or not rendered from this scene); it may have seen frames that look different "
                       f"from this env's (signature {appearance_signature()})", stacklevel=2)
         return
-    if have not in {appearance_signature(s) for s in SUPERSAMPLE_FACTORS}:
+    trained = recorded_look(dataset_stats) if have in {appearance_signature(lk) for lk in APPEARANCES} else None
+    if trained is None:
         raise ValueError(_other_scene_message(what, have))
-    if supersample is not None and have != appearance_signature(supersample):
-        raise ValueError(f"{what} was trained on frames rendered with supersample {recorded_supersample(dataset_stats)}, "
-                         f"but the env renders with supersample {supersample}: build the env from that "
-                         f"checkpoint's data (env_config_for) or retrain on data rendered like the env's")
+    if look is not None and trained != look:
+        raise ValueError(f"{what} was trained on frames rendered with {trained.describe()}, but the env renders "
+                         f"with {look.describe()}: build the env from that checkpoint's data (env_config_for) or "
+                         f"retrain on data rendered like the env's")
+
+
+def check_frames_match(data_signature: str | None, dataset_stats: dict | None, what: str, data: str) -> None:
+    """Refuse to score a model (`what`) on frames (the dataset at `data`, signature
+    `data_signature`) that were rendered differently from its training data (another scene
+    version or supersampling). Either signature unknown: no check."""
+    have = recorded_appearance(dataset_stats)
+    if data_signature and have and data_signature != have:
+        raise ValueError(f"{what} was trained on frames with appearance signature {have}, but the data at {data!r} "
+                         f"was rendered with {data_signature} (another scene version or supersampling): pass "
+                         f"the dataset it was trained on")
