@@ -4,7 +4,7 @@ sin 2 yaw) (the hand's bar looks the same after a half turn), fit on the frames 
 the task segments and scored (R^2) on the second. The heads see e_goal - e_cur, so a turn shows in the
 difference only as far as each embedding encodes the yaw it was taken at.
 
-    python docs/results/supersample/embedding_pose_probe.py CKPT [DATA]   (prints JSON)
+    python docs/results/supersample/embedding_pose_probe.py CKPT [DATA [QUERY]]   (prints JSON; QUERY cur | goal)
 """
 import json
 import sys
@@ -19,10 +19,11 @@ from experiments.embedding_distance import depth_normalisation
 
 ckpt = sys.argv[1]
 policy, params, meta = load_model_from_checkpoint(resolve_checkpoint_dir(ckpt, "ckpt"))
-data = sys.argv[2] if len(sys.argv) > 2 else meta["config"]["data"]["path"]
+data = sys.argv[2] if len(sys.argv) > 2 and sys.argv[2] else meta["config"]["data"]["path"]
 table = FrameTable.load(data, "validation", height=policy.image_size, width=policy.image_size, progress=False)
 norm = depth_normalisation(meta, table)
-embed = jax.jit(lambda r, d: policy.embed(params, r, d, "cur"))
+query = sys.argv[3] if len(sys.argv) > 3 else "cur"
+embed = jax.jit(lambda r, d: policy.embed(params, r, d, query))
 n, bs = table.num_frames, 512
 emb = []
 for i in range(0, n, bs):
@@ -35,7 +36,7 @@ ro = table.robot_obs.astype(np.float64)
 targets = {"x": ro[:, 0], "y": ro[:, 1], "z": ro[:, 2], "cos2yaw": np.cos(2 * ro[:, 5]), "sin2yaw": np.sin(2 * ro[:, 5])}
 train = np.arange(n) < table.seg_start[len(table.seg_start) // 2]  # frames of the first half of the segments
 x = np.c_[emb, np.ones(n)]
-rep = {"checkpoint": ckpt, "data": data, "frames": int(n), "embedding_dim": int(emb.shape[1]), "r2": {}}
+rep = {"checkpoint": ckpt, "data": data, "query": query, "frames": int(n), "embedding_dim": int(emb.shape[1]), "r2": {}}
 for name, y in targets.items():
     a = x[train]
     w = np.linalg.solve(a.T @ a + 1e-3 * np.eye(a.shape[1]), a.T @ y[train])
