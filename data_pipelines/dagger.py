@@ -154,10 +154,11 @@ def collect(config, out: str, progress: bool = True) -> dict:
                          f"{config.policy_steps_max}")
     if not os.path.isdir(config.idm_ckpt):
         raise FileNotFoundError(f"no IDM checkpoint at {config.idm_ckpt!r} (config.idm_ckpt / --idm_ckpt)")
+    env_cfg = idm_env_config(config)  # reads the checkpoint's metadata
     writer = RLDSWriter(out, "train", height=config.image_size, width=config.image_size,
                         episodes_per_shard=config.episodes_per_shard, progress=progress,
-                        scene_signature=scene_lib.appearance_signature(idm_env_config(config).appearance()),
-                        action_space=action_space(idm_env_config(config)))
+                        scene_signature=scene_lib.appearance_signature(env_cfg.appearance()),
+                        action_space=action_space(env_cfg))
     if writer.complete:
         print(f"split 'train' already complete in {out}")
         return {}

@@ -111,8 +111,7 @@ def _stack(xs):
 
 
 def env_config(config) -> EnvConfig:
-    """The EnvConfig the demonstrations are recorded in (camera resolution and supersampling, and
-    action space)."""
+    """The EnvConfig the demonstrations are recorded in (camera resolution, look and action space)."""
     return EnvConfig(image_size=config.image_size, supersample=int(config.supersample),
                      hand_marker=bool(config.hand_marker), action_frame=config.action_frame,
                      pos_scale=float(config.pos_scale), rot_scale=float(config.rot_scale))
@@ -160,6 +159,7 @@ def scene_episodes(config, scene: str, scene_index: int, split: str, n: int, sta
 def generate(config, out: str, progress: bool = True) -> dict:
     """Write the train and validation splits into `out`; returns the generation statistics."""
     summary = {}
+    env_cfg = env_config(config)
     for split, scenes, n in (("train", config.train_scenes, config.episodes_per_scene),
                              ("validation", config.val_scenes, config.val_episodes_per_scene)):
         scenes = [s for s in scenes.split(",") if s]
@@ -168,8 +168,8 @@ def generate(config, out: str, progress: bool = True) -> dict:
             continue
         writer = RLDSWriter(out, split, height=config.image_size, width=config.image_size,
                             episodes_per_shard=config.episodes_per_shard, progress=progress,
-                            scene_signature=scene_lib.appearance_signature(env_config(config).appearance()),
-                            action_space=env_lib.action_space(env_config(config)))
+                            scene_signature=scene_lib.appearance_signature(env_cfg.appearance()),
+                            action_space=env_lib.action_space(env_cfg))
         if writer.complete:
             print(f"split {split!r} already complete in {out}")
             continue

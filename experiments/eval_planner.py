@@ -147,8 +147,8 @@ def main(argv=None):
         policy = (pol, pol_params, pol_meta["dataset_stats"])
 
     table = FrameTable.load(a.data, a.split, height=size, width=size)
-    for name, v in loaded.items():
-        scene_lib.check_frames_match(table.scene_signature, v[3].get("dataset_stats"), f"planner {v[0]!r}", a.data)
+    for d, _, _, meta in loaded.values():
+        scene_lib.check_frames_match(table.scene_signature, meta.get("dataset_stats"), f"planner {d!r}", a.data)
     if policy:
         scene_lib.check_frames_match(table.scene_signature, policy[2], f"--policy {a.policy!r}", a.data)
     report = {"data": os.path.abspath(a.data), "split": a.split, "num_clips": a.clips, "seed": a.seed,

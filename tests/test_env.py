@@ -335,3 +335,18 @@ def test_frames_of_another_look_are_refused_for_scoring():
     with pytest.raises(ValueError, match=f"--ckpt x was trained on frames with appearance signature {sig}, but the "
                                          f"data at 'data/other' was rendered with {sig2}"):
         scene.check_frames_match(sig2, {"scene_signature": sig}, "--ckpt x", "data/other")
+
+
+def test_a_planner_of_another_look_is_refused_beside_the_env():
+    from types import SimpleNamespace
+
+    from clover_jax.control.diffusion_planner import check_planner_matches_policy
+
+    two = scene.Appearance(supersample=2)
+    planner = SimpleNamespace(image_size=16, dataset_stats={"dataset": {"scene_signature": scene.appearance_signature(two)}})
+    check_planner_matches_policy(planner, 16, two)
+    check_planner_matches_policy(planner, 16)  # no env look given: only the image size is checked
+    with pytest.raises(ValueError, match="the planner was trained on frames rendered with supersample 2"):
+        check_planner_matches_policy(planner, 16, scene.Appearance())
+    with pytest.raises(ValueError, match="the planner generates 16 px frames but the policy takes 32 px"):
+        check_planner_matches_policy(planner, 32, two)

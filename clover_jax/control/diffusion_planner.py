@@ -138,4 +138,5 @@ def check_planner_matches_policy(planner: DiffusionPlanner, policy_image_size: i
     if planner.image_size != policy_image_size:
         raise ValueError(f"the planner generates {planner.image_size} px frames but the policy takes "
                          f"{policy_image_size} px: train or pick a planner at the policy's image size")
-    scene.check_appearance(planner.dataset_stats, "the planner", look)
+    if look is not None:  # planner_from_checkpoint already checked the scene itself
+        scene.check_appearance(planner.dataset_stats, "the planner", look)

@@ -173,9 +173,10 @@ class PlayTableEnv:
         check_action_frame(self.config.action_frame)
         self.variant = scene.get_scene(scene_name)
         self.scene_name = scene_name
+        look = self.config.appearance()  # checks supersample and hand_marker
         self.mj_model = mujoco.MjModel.from_xml_string(scene.build_scene_xml(
             self.variant, max_geom_pairs=self.config.max_geom_pairs, timestep=1.0 / (30.0 * self.config.n_substeps),
-            hand_marker=self.config.appearance().hand_marker))
+            hand_marker=look.hand_marker))
         self.mjx_model = mjx.put_model(self.mj_model)
         self._build_tables()
         self.camera = self.config.camera
@@ -185,7 +186,7 @@ class PlayTableEnv:
             if self.config.image_size < 0:
                 raise ValueError(f"image_size must be positive (or 0 for no camera), got {self.config.image_size}")
             self.camera = RGBDCamera.create(self.mj_model, self.config.camera_name, self.config.image_size,
-                                            self.config.image_size, supersample=self.config.supersample)
+                                            self.config.image_size, supersample=look.supersample)
 
     # ------------------------------------------------------------------ construction tables
     def _build_tables(self) -> None:

@@ -444,10 +444,15 @@ def recorded_look(dataset_stats: dict | None) -> Appearance:
     have = recorded_appearance(dataset_stats)
     if have is None:
         return Appearance()
-    for look in APPEARANCES:
-        if appearance_signature(look) == have:
-            return look
-    raise ValueError(_other_scene_message("the data", have))
+    look = _look_of(have)
+    if look is None:
+        raise ValueError(_other_scene_message("the data", have))
+    return look
+
+
+def _look_of(signature: str) -> Appearance | None:
+    """The Appearance of this code's scenes whose signature is `signature`, or None."""
+    return next((look for look in APPEARANCES if appearance_signature(look) == signature), None)
 
 
 def _other_scene_message(what: str, have: str) -> str:
@@ -475,7 +480,7 @@ def check_appearance(dataset_stats: dict | None, what: str, look: Appearance | N
                       f"existed, or not rendered from this scene); it may have seen frames that look different "
                       f"from this env's (signature {appearance_signature()})", stacklevel=2)
         return
-    trained = recorded_look(dataset_stats) if have in {appearance_signature(lk) for lk in APPEARANCES} else None
+    trained = _look_of(have)
     if trained is None:
         raise ValueError(_other_scene_message(what, have))
     if look is not None and trained != look:
