@@ -28,6 +28,11 @@ Figures (JSON on stdout and in --out):
                       error on the recorded opening (0 closed .. 1 open) of the current and the
                       goal frame, and how often "opening > 0.5" is right, overall and for
                       frames whose recorded opening is above / below 0.5
+  pose_probe          (IDMs trained with the tool-pose probe only) the probes' held-out R^2 per
+                      target dim (clover_jax.data.loaders.tool_pose_target: x, y, z, half-turn
+                      yaw, cos 2 yaw, sin 2 yaw) for the current and the goal frame, and the
+                      goal probe's yaw-change error: |(probe(goal) - probe(cur)) - true change|
+                      of the half-turn yaw, rad, against predicting no change
   baselines           the same MSE for predicting 0 and for predicting the train split's mean
                       action, and the majority-class gripper accuracy, to read the figures against
 """
@@ -40,7 +45,8 @@ import time
 
 import numpy as np
 
-from clover_jax.data.loaders import FrameTable, gripper_opening, normalize_policy_frames, previous_frames
+from clover_jax.data.loaders import (POSE_YAW, POSE_YAW_SCALE, FrameTable, gripper_opening, normalize_policy_frames,
+                                     previous_frames, tool_pose_target)
 from clover_jax.envs import scene as scene_lib
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
@@ -130,6 +136,26 @@ def probe_report(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_w: np.nda
     return out
 
 
+POSE_DIM_NAMES = ("x", "y", "z", "yaw_half_turn", "cos2yaw", "sin2yaw")
+
+
+def pose_probe_report(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_pose: np.ndarray) -> dict:
+    """The tool-pose probes against the recorded pose; pred_pose [2, N, POSE_TARGET_DIM] (current, goal)."""
+    out = {}
+    truths = []
+    for j, (name, frames) in enumerate((("cur", t), ("goal", g))):
+        true = tool_pose_target(table.robot_obs[frames])
+        truths.append(true)
+        ss_res = np.sum((pred_pose[j] - true) ** 2, axis=0)
+        ss_tot = np.sum((true - true.mean(0)) ** 2, axis=0)
+        out[f"r2_{name}"] = {nm: float(1.0 - r / max(tt, 1e-12)) for nm, r, tt in zip(POSE_DIM_NAMES, ss_res, ss_tot)}
+    turn = np.angle(np.exp(2j * (truths[1][:, POSE_YAW] - truths[0][:, POSE_YAW]) * POSE_YAW_SCALE)) / 2.0
+    probed = (pred_pose[1, :, POSE_YAW] - pred_pose[0, :, POSE_YAW]) * POSE_YAW_SCALE
+    out["yaw_change_mae_rad"] = float(np.mean(np.abs(probed - turn)))
+    out["yaw_change_mae_rad_if_zero"] = float(np.mean(np.abs(turn)))
+    return out
+
+
 def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | None = "D", batch_size: int = 256,
              use_ema: bool = True, progress: bool = True, max_pairs: int = 0, seed: int = 0) -> dict:
     import jax
@@ -155,18 +181,21 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     norm = depth_normalisation(meta, table)
 
     probe = bool(getattr(policy.module, "gripper_probe", False))
+    pose_probe = bool(getattr(policy.module, "pose_probe", False))
 
     @jax.jit
     def predict(p, batch):
         out = policy.apply(p, batch)
         widths = (out["gripper_open_cur_pred"], out["gripper_open_goal_pred"]) if probe else ()
-        return out["action"], out["gripper_logit"], widths
+        poses = (out["tool_pose_cur_pred"], out["tool_pose_goal_pred"]) if pose_probe else ()
+        return out["action"], out["gripper_logit"], widths, poses
 
     n = len(t)
     bs = min(batch_size, n)
     pred_a = np.empty((n, 6), np.float32)
     pred_l = np.empty((n,), np.float32)
     pred_w = np.empty((2, n), np.float32)
+    pred_pose = np.empty((2, n, 6), np.float32) if pose_probe else None
     starts = range(0, n, bs)
     if progress:
         from tqdm import tqdm
@@ -186,11 +215,13 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
                 batch["rgb_prev"], batch["depth_prev"] = normalize_policy_frames(table.rgb[pv], table.depth[pv], norm)
         else:
             batch["lang_emb"] = table.sentence_emb[table.seg_sentence[table.frame_seg[t[idx_p]]]]
-        a, lg, w = predict(params, jax.tree.map(jnp.asarray, batch))
+        a, lg, w, ps = predict(params, jax.tree.map(jnp.asarray, batch))
         pred_a[idx] = np.asarray(a)[:len(idx)]
         pred_l[idx] = np.asarray(lg)[:len(idx)]
         for j, wj in enumerate(w):
             pred_w[j, idx] = np.asarray(wj)[:len(idx)]
+        for j, pj in enumerate(ps):
+            pred_pose[j, idx] = np.asarray(pj)[:len(idx)]
     if not (np.all(np.isfinite(pred_a)) and np.all(np.isfinite(pred_l))):
         raise FloatingPointError(f"{d}: the policy produced non-finite outputs on {split} pairs")
 
@@ -217,6 +248,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
         **({"gripper_probe": probe_report(table, t, g, pred_w)} if probe else {}),
+        **({"pose_probe": pose_probe_report(table, t, g, pred_pose)} if pose_probe else {}),
         "baselines": {
             "zero_action_mse": float((target[:, :6] ** 2).mean()),
             "train_mean_action_mse": float(((target[:, :6] - mean_a) ** 2).mean()),

@@ -18,7 +18,8 @@ import pytest
 
 tfds = pytest.importorskip("tensorflow_datasets")
 
-from clover_jax.data.loaders import FrameTable, PlannerClipLoader, PolicyPairLoader, dataset_statistics  # noqa: E402
+from clover_jax.data.loaders import (FrameTable, PlannerClipLoader, PolicyPairLoader, dataset_statistics,  # noqa: E402
+                                     tool_pose_target)
 from clover_jax.data.rlds_format import DatasetFormatError, open_split  # noqa: E402
 from data_pipelines.rlds_dataset import EpisodeError, RLDSWriter, write_split  # noqa: E402
 from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episode, synthetic_episodes  # noqa: E402
@@ -154,7 +155,8 @@ def test_policy_pairs(table):
         assert b[k].shape == (7, H, W, 1) and b[k].dtype == np.float32
     assert b["action"].shape == (7, 7) and b["lang_emb"].shape == (7, 384)
     assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb", "goal_steps",
-                      "gripper_open_cur", "gripper_open_goal"}
+                      "gripper_open_cur", "gripper_open_goal", "tool_pose_cur", "tool_pose_goal"}
+    assert b["tool_pose_cur"].shape == (7, 6) and b["tool_pose_cur"].dtype == np.float32
     assert b["goal_steps"].shape == (7,) and b["goal_steps"].dtype == np.float32
     assert table.robot_obs.shape == (table.num_frames, 15) and table.robot_obs.dtype == np.float32
     s = ld.statistics()
@@ -174,11 +176,26 @@ def test_policy_pairs(table):
         for key, frame in (("gripper_open_cur", t), ("gripper_open_goal", t + k)):  # width / 8 cm, clipped
             np.testing.assert_allclose(bb[key], np.clip(table.robot_obs[frame, 6] / 0.08, 0, 1), rtol=1e-6)
             assert bb[key].dtype == np.float32 and bb[key].min() >= 0 and bb[key].max() <= 1
+        np.testing.assert_array_equal(bb["tool_pose_goal"], tool_pose_target(table.robot_obs[t + k]))
     ks = np.concatenate([ld.goal_offsets(*ld.sample_ids(s)) for s in range(40)])
     assert set(ks.tolist()) == {1, 2, 3, 4, 5}
     b2 = PolicyPairLoader(table, 7, seed=3).batch_at(0)
     for k in b:
         np.testing.assert_array_equal(b[k], b2[k])
+
+
+def test_tool_pose_target_by_hand():
+    from clover_jax.envs.env import HOME_TCP
+
+    ro = np.zeros((4, 15), np.float32)
+    ro[:, 0:3] = HOME_TCP + np.array([[0.0, 0, 0], [0.1, 0, 0], [0, -0.05, 0.02], [0, 0, 0]])
+    ro[:, 5] = [0.0, 0.25, np.pi - 0.25, -np.pi / 2 - 0.1]  # a half turn apart looks the same: pi - 0.25 -> -0.25
+    got = tool_pose_target(ro)
+    assert got.shape == (4, 6) and got.dtype == np.float32
+    np.testing.assert_allclose(got[:, :3], [[0, 0, 0], [1, 0, 0], [0, -0.5, 0.2], [0, 0, 0]], atol=1e-5)
+    np.testing.assert_allclose(got[:, 3], np.array([0.0, 0.25, -0.25, np.pi / 2 - 0.1]) / 0.5, atol=1e-5)
+    np.testing.assert_allclose(got[:, 4], np.cos(2 * ro[:, 5]), atol=1e-6)
+    np.testing.assert_allclose(got[:, 5], np.sin(2 * ro[:, 5]), atol=1e-6)
 
 
 def test_motion_pairs_add_the_frame_d_steps_earlier_clamped_to_the_segment_start(table):

@@ -45,8 +45,8 @@ def dataset(tmp_path_factory):
 def _train(dataset, workdir, kind, probe=False):
     c = get_config("tiny")
     c.model.kind = kind
-    c.model.gripper_probe = probe
-    c.loss.gripper_probe_weight = 0.5 if probe else 0.0
+    c.model.gripper_probe = c.model.pose_probe = probe
+    c.loss.gripper_probe_weight = c.loss.pose_probe_weight = 0.5 if probe else 0.0
     c.data.path = dataset
     c.train.update(dict(num_steps=4, steps_per_call=2, batch_size=8, log_every=2, eval_every=4, eval_batches=1,
                         ckpt_every=4))
@@ -284,7 +284,7 @@ def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsy
     with open(out) as f:
         rep = json.load(f)
     assert json.loads(capsys.readouterr().out) == rep and rep["kind"] == "idm" and rep["num_pairs"] > 0
-    assert "gripper_probe" not in rep
+    assert "gripper_probe" not in rep and "pose_probe" not in rep
 
 
 def test_eval_policy_reports_the_probes_of_a_probe_trained_idm(dataset, tmp_path):
@@ -293,10 +293,34 @@ def test_eval_policy_reports_the_probes_of_a_probe_trained_idm(dataset, tmp_path
 
     ckpt = _train(dataset, str(tmp_path / "probe"), "idm", probe=True)
     with open(os.path.join(ckpt, "metrics.jsonl")) as f:
-        assert any("probe_loss" in json.loads(line) for line in f)
+        lines = [json.loads(line) for line in f]
+    assert any("probe_loss" in m for m in lines) and any("pose_probe_loss" in m for m in lines)
     rep = evaluate(ckpt, dataset, split="validation", scene="D", batch_size=16, progress=False)
     pr = rep["gripper_probe"]
     assert set(pr) == {"cur", "goal"} and 0 <= pr["goal"]["open_closed_acc"] <= 1 and pr["cur"]["mae"] >= 0
+    pp = rep["pose_probe"]
+    assert set(pp["r2_goal"]) == {"x", "y", "z", "yaw_half_turn", "cos2yaw", "sin2yaw"}
+    assert all(np.isfinite(v) for v in pp["r2_cur"].values()) and pp["yaw_change_mae_rad_if_zero"] >= 0
+
+
+def test_pose_probe_report_by_hand():
+    from experiments.eval_policy import pose_probe_report
+
+    from clover_jax.data.loaders import tool_pose_target
+
+    robot = np.zeros((4, 15), np.float32)
+    robot[:, 0] = [0.0, 0.1, 0.2, 0.3]
+    robot[:, 5] = [0.0, 0.2, 0.1, 0.4]
+    table = SimpleNamespace(robot_obs=robot)
+    t, g = np.array([0, 2]), np.array([1, 3])
+    exact = np.stack([tool_pose_target(robot[t]), tool_pose_target(robot[g])])
+    rep = pose_probe_report(table, t, g, exact)
+    assert rep["r2_cur"]["x"] == pytest.approx(1.0) and rep["r2_goal"]["yaw_half_turn"] == pytest.approx(1.0)
+    assert rep["yaw_change_mae_rad"] == pytest.approx(0.0, abs=1e-6)
+    assert rep["yaw_change_mae_rad_if_zero"] == pytest.approx(0.25, abs=1e-6)  # turns of 0.2 and 0.3 rad
+    off = exact.copy()
+    off[1, :, 3] += 0.2  # the goal probe's yaw 0.1 rad too high: the change is off by 0.1 rad
+    assert pose_probe_report(table, t, g, off)["yaw_change_mae_rad"] == pytest.approx(0.1, abs=1e-6)
 
 
 def test_probe_report_by_hand():

@@ -272,6 +272,48 @@ def test_gripper_probe_loss_matches_its_definition_and_needs_its_switches(idm):
         build_policy(bc_config)
 
 
+def test_pose_probe_loss_matches_its_definition_and_needs_its_switches(idm):
+    config = get_config("tiny")
+    config.model.pose_probe = True
+    config.loss.pose_probe_weight = 0.25
+    policy = build_policy(config)
+    params = policy.init(jax.random.PRNGKey(1))
+    batch = dict(idm[3].batch_at(2))
+    b = batch["action"].shape[0]
+    rng = np.random.default_rng(0)
+    batch["tool_pose_cur"] = rng.normal(size=(b, 6)).astype(np.float32)
+    batch["tool_pose_goal"] = rng.normal(size=(b, 6)).astype(np.float32)
+    loss_fn = make_policy_loss(policy, config.loss)
+    loss, m = loss_fn(params, batch, None)
+    out = policy.apply(params, batch)
+    assert out["tool_pose_cur_pred"].shape == (b, 6) and out["tool_pose_goal_pred"].shape == (b, 6)
+    err_goal = np.asarray(out["tool_pose_goal_pred"]) - batch["tool_pose_goal"]
+    expect = np.mean((np.asarray(out["tool_pose_cur_pred"]) - batch["tool_pose_cur"]) ** 2) + np.mean(err_goal ** 2)
+    np.testing.assert_allclose(m["pose_probe_loss"], expect, rtol=1e-5)
+    np.testing.assert_allclose(m["pose_probe_yaw_mae"], np.mean(np.abs(err_goal[:, 3])) * 0.5, rtol=1e-5)
+    off = config.loss.copy_and_resolve_references()
+    off.pose_probe_weight = 0.0
+    base, base_m = make_policy_loss(policy, off)(params, batch, None)
+    assert "pose_probe_loss" not in base_m
+    np.testing.assert_allclose(loss, base + 0.25 * expect, rtol=1e-5)
+    grads = jax.grad(lambda p: loss_fn(p, batch, None)[1]["pose_probe_loss"])(params)
+    enc = jax.tree_util.tree_leaves(grads["params"]["encoder"])
+    assert max(float(jnp.max(jnp.abs(g))) for g in enc) > 0
+    assert "pose_probe_cur" not in idm[2]["params"]
+    with pytest.raises(ValueError, match="tool_pose_cur"):
+        loss_fn(params, {k: v for k, v in batch.items() if not k.startswith("tool_pose")}, None)
+    with pytest.raises(ValueError, match="model.pose_probe"):
+        make_policy_loss(idm[1], config.loss)
+    bad = config.loss.copy_and_resolve_references()
+    bad.pose_probe_weight = -1.0
+    with pytest.raises(ValueError, match="pose_probe_weight"):
+        make_policy_loss(policy, bad)
+    bc_config = get_config("tiny")
+    bc_config.model.kind, bc_config.model.pose_probe = "bc", True
+    with pytest.raises(ValueError, match="pose_probe needs the IDM"):
+        build_policy(bc_config)
+
+
 @pytest.fixture(scope="module")
 def motion_idm():
     config = get_config("tiny")

@@ -13,6 +13,7 @@ Sections:
   loss    action loss ("huber" | "mse"), Huber delta, gripper BCE weight, and the optional
           distance-calibration loss (distance_weight, distance_per_step; off by default), and
           the optional gripper-state probe loss (gripper_probe_weight with model.gripper_probe)
+          and tool-pose probe loss (pose_probe_weight with model.pose_probe)
   optim   AdamW with linear warm-up, step decay x decay_factor at decay_at * num_steps, clipping
   ema     EMA of params: decay, update every `every` steps, warm-up
   train   steps, batch size, steps per jit call (lax.scan), logging/eval/checkpoint intervals
@@ -56,6 +57,10 @@ def _base() -> ml_collections.ConfigDict:
     # IDM only, beyond the paper: the heads also read e_cur - e_prev, e_prev the "cur" embedding of
     # the frame this many steps earlier (clamped to the subtask's first frame); 0 = off
     c.model.motion_offset = 0
+    # IDM only, beyond the paper: linear probes of e_cur / e_goal onto the frame's tool pose
+    # (position and half-turn yaw, clover_jax.data.loaders.tool_pose_target), trained with
+    # loss.pose_probe_weight (training-only target)
+    c.model.pose_probe = False
 
     c.loss = ml_collections.ConfigDict()
     c.loss.action_loss = "huber"
@@ -66,6 +71,7 @@ def _base() -> ml_collections.ConfigDict:
     c.loss.distance_weight = 0.0
     c.loss.distance_per_step = 0.02
     c.loss.gripper_probe_weight = 0.0  # > 0 needs model.gripper_probe (0 = off, the paper's recipe)
+    c.loss.pose_probe_weight = 0.0  # > 0 needs model.pose_probe (0 = off, the paper's recipe)
 
     c.optim = ml_collections.ConfigDict()
     c.optim.lr = 3e-4

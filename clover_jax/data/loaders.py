@@ -633,7 +633,9 @@ class PolicyPairLoader(_IndexedLoader):
                "action": action, "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
                "goal_steps": k.astype(np.float32),
                "gripper_open_cur": gripper_opening(tb.robot_obs[t]),
-               "gripper_open_goal": gripper_opening(tb.robot_obs[g])}
+               "gripper_open_goal": gripper_opening(tb.robot_obs[g]),
+               "tool_pose_cur": tool_pose_target(tb.robot_obs[t]),
+               "tool_pose_goal": tool_pose_target(tb.robot_obs[g])}
         if self.motion_offset:
             p = previous_frames(tb, t, self.motion_offset)
             out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
@@ -650,6 +652,32 @@ def check_motion_offset(value, name: str = "motion_offset") -> int:
 def previous_frames(table: FrameTable, t: np.ndarray, offset: int) -> np.ndarray:
     """Frame indices max(t - offset, first frame of t's segment) [P] for frames t [P]."""
     return np.maximum(t - int(offset), table.seg_start[table.frame_seg[t]])
+
+
+# tool_pose_target's layout and units
+POSE_TARGET_DIM = 6
+POSE_POS_SCALE = 0.1  # m per unit
+POSE_YAW = 3  # index of the half-turn yaw
+POSE_YAW_SCALE = 0.5  # rad per unit
+
+
+def tool_pose_target(robot_obs: np.ndarray) -> np.ndarray:
+    """robot_obs [..., 15] -> the tool pose as a probe target [..., POSE_TARGET_DIM] float32:
+    (x, y, z) - HOME_TCP in units of POSE_POS_SCALE; the yaw wrapped to a half turn (-pi/2, pi/2]
+    in units of POSE_YAW_SCALE; cos 2 yaw and sin 2 yaw.
+
+    Yaw is taken modulo a half turn because the two-finger hand looks the same after one. The
+    wrapped yaw is linear in small turns, so differences of probed embeddings carry the turn
+    itself, and cos/sin 2 yaw keep the code continuous where the wrap jumps.
+    """
+    from clover_jax.envs.env import HOME_TCP
+
+    ro = np.asarray(robot_obs, np.float64)
+    yaw = ro[..., TCP_EULER][..., 2]
+    half = np.angle(np.exp(2j * yaw)) / 2.0  # (-pi/2, pi/2]
+    pos = (ro[..., TCP_POS] - HOME_TCP) / POSE_POS_SCALE
+    return np.concatenate([pos, (half / POSE_YAW_SCALE)[..., None], np.cos(2 * yaw)[..., None],
+                           np.sin(2 * yaw)[..., None]], axis=-1).astype(np.float32)
 
 
 def gripper_opening(robot_obs: np.ndarray) -> np.ndarray:

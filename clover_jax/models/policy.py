@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from clover_jax.data.loaders import check_motion_offset
+from clover_jax.data.loaders import POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, check_motion_offset
 from clover_jax.models.vit import Conv3x3, MlpBlock, ViT
 
 QUERIES = ("cur", "goal")
@@ -171,7 +171,11 @@ class FeedbackPolicy(BackboneFields):
       the optional distance loss; unused outputs cost nothing under jit); with gripper_probe,
       also gripper_open_cur_pred / gripper_open_goal_pred [B]: linear probes of e_cur / e_goal
       regressed onto the recorded gripper opening (training-only auxiliary target: it makes the
-      embeddings carry the finger state, which the action heads never read directly)
+      embeddings carry the finger state, which the action heads never read directly); with
+      pose_probe, also tool_pose_cur_pred / tool_pose_goal_pred [B, POSE_TARGET_DIM]: linear
+      probes of e_cur / e_goal regressed onto the frame's tool pose (clover_jax.data.loaders.
+      tool_pose_target; training only: a linear code of the pose in each embedding makes the
+      error e_goal - e_cur carry the pose change, yaw included, linearly)
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
     embed_both(rgb, depth) -> (cur [B,E], goal [B,E]) from one backbone pass
     """
@@ -179,6 +183,7 @@ class FeedbackPolicy(BackboneFields):
     head_hidden: tuple
     gripper_probe: bool = False
     motion_offset: int = 0
+    pose_probe: bool = False
 
     def setup(self):
         self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=2)
@@ -186,6 +191,9 @@ class FeedbackPolicy(BackboneFields):
         if self.gripper_probe:
             self.probe_cur = nn.Dense(1)
             self.probe_goal = nn.Dense(1)
+        if self.pose_probe:
+            self.pose_probe_cur = nn.Dense(POSE_TARGET_DIM)
+            self.pose_probe_goal = nn.Dense(POSE_TARGET_DIM)
 
     def _check(self, rgb, depth, suffix=""):
         _check_image("rgb" + suffix, rgb, self.image_size, 3)
@@ -231,6 +239,9 @@ class FeedbackPolicy(BackboneFields):
         if self.gripper_probe:
             out["gripper_open_cur_pred"] = self.probe_cur(e_cur)[:, 0]
             out["gripper_open_goal_pred"] = self.probe_goal(e_goal)[:, 0]
+        if self.pose_probe:
+            out["tool_pose_cur_pred"] = self.pose_probe_cur(e_cur)
+            out["tool_pose_goal_pred"] = self.pose_probe_goal(e_goal)
         return out
 
     def _head_input(self, e_cur, e_goal, e_prev):
@@ -383,12 +394,14 @@ def build_policy(config) -> Policy:
                   head_hidden=tuple(m.head_hidden), rgb_stem=tuple(m.get("rgb_stem", ())),
                   depth_stem=tuple(m.get("depth_stem", ())))
     probe = bool(m.get("gripper_probe", False))
+    pose_probe = bool(m.get("pose_probe", False))
     motion = check_motion_offset(m.get("motion_offset", 0), "model.motion_offset")
     if m.kind == "idm":
-        module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion)
+        module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion, pose_probe=pose_probe)
     elif m.kind == "bc":
-        if probe:
-            raise ValueError("model.gripper_probe needs the IDM (it probes the current and goal embeddings)")
+        if probe or pose_probe:
+            name = "gripper_probe" if probe else "pose_probe"
+            raise ValueError(f"model.{name} needs the IDM (it probes the current and goal embeddings)")
         if motion:
             raise ValueError("model.motion_offset needs the IDM (its heads read the motion beside the error)")
         module = BCPolicy(**kwargs, lang_dim=m.lang_dim)
@@ -396,6 +409,15 @@ def build_policy(config) -> Policy:
         raise ValueError(f"unknown policy kind {m.kind!r}; expected 'idm' or 'bc'")
     return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim, motion_offset=motion)
 
+
+
+def _probe_errors(out: dict, batch: dict, key: str, weight_name: str, what: str) -> tuple:
+    """(probe(e_cur) - batch[key_cur], probe(e_goal) - batch[key_goal]) for the probe outputs
+    out[key_cur_pred] / out[key_goal_pred]; a clear error when the batch lacks the targets."""
+    missing = [k for k in (f"{key}_cur", f"{key}_goal") if k not in batch]
+    if missing:
+        raise ValueError(f"{weight_name} > 0 needs batch keys {missing} ({what}); this data source does not provide them")
+    return out[f"{key}_cur_pred"] - batch[f"{key}_cur"], out[f"{key}_goal_pred"] - batch[f"{key}_goal"]
 
 
 def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
@@ -407,7 +429,13 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     loss = Huber(delta) (or MSE) on action[:, :6]  +  gripper_weight * BCE-with-logits, where the
     gripper target is 1 when batch["action"][:, 6] > 0 (open)
       +  distance_weight * distance loss (IDM only; 0 = off, the paper's recipe)
-      +  gripper_probe_weight * gripper-state probe loss (IDM with model.gripper_probe; 0 = off).
+      +  gripper_probe_weight * gripper-state probe loss (IDM with model.gripper_probe; 0 = off)
+      +  pose_probe_weight * tool-pose probe loss (IDM with model.pose_probe; 0 = off).
+
+    The tool-pose probe loss (beyond the paper; training only): MSE, averaged over the
+    POSE_TARGET_DIM dims, of the linear probes of e_cur and e_goal against the tool pose of the
+    current and goal frames (batch["tool_pose_cur"], ["tool_pose_goal"], [B, POSE_TARGET_DIM],
+    clover_jax.data.loaders.tool_pose_target).
 
     The gripper-state probe loss (beyond the paper; training only, no proprioception at test
     time): MSE of the linear probes of e_cur and e_goal against the recorded gripper opening of
@@ -421,7 +449,9 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     means "less than one step away". Metrics (scalars): loss, action_loss, gripper_bce,
     action_mse, gripper_acc, and with the distance loss distance_loss, distance_err_steps (mean
     |d_k / distance_per_step - k|), and with the probe loss probe_loss, probe_mae_goal (mean
-    |predicted - recorded| opening of the goal frame, 0..1).
+    |predicted - recorded| opening of the goal frame, 0..1), and with the pose probe loss
+    pose_probe_loss and pose_probe_yaw_mae (mean |predicted - true| half-turn yaw of the goal
+    frame, rad).
     """
     kind = loss_config.action_loss
     if kind not in ("huber", "mse"):
@@ -439,6 +469,11 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
         raise ValueError(f"loss.gripper_probe_weight must be a finite number >= 0, got {w_probe}")
     if w_probe > 0 and not getattr(policy.module, "gripper_probe", False):
         raise ValueError("loss.gripper_probe_weight > 0 needs model.gripper_probe = True (the IDM's probes)")
+    w_pose = float(loss_config.get("pose_probe_weight", 0.0))
+    if not (w_pose >= 0.0 and np.isfinite(w_pose)):
+        raise ValueError(f"loss.pose_probe_weight must be a finite number >= 0, got {w_pose}")
+    if w_pose > 0 and not getattr(policy.module, "pose_probe", False):
+        raise ValueError("loss.pose_probe_weight > 0 needs model.pose_probe = True (the IDM's pose probes)")
     if w_dist > 0 and policy.kind != "idm":
         raise ValueError(f"loss.distance_weight > 0 needs the IDM (current and goal embeddings); "
                          f"this policy is {policy.kind!r}")
@@ -479,16 +514,18 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             metrics["distance_loss"] = d_loss
             metrics["distance_err_steps"] = jnp.mean(jnp.abs(d_k - steps))
         if w_probe > 0:
-            missing = [k for k in ("gripper_open_cur", "gripper_open_goal") if k not in batch]
-            if missing:
-                raise ValueError(f"loss.gripper_probe_weight > 0 needs batch keys {missing} (the recorded "
-                                 "gripper opening); this data source does not provide them")
-            err_cur = out["gripper_open_cur_pred"] - batch["gripper_open_cur"]
-            err_goal = out["gripper_open_goal_pred"] - batch["gripper_open_goal"]
+            err_cur, err_goal = _probe_errors(out, batch, "gripper_open", "loss.gripper_probe_weight",
+                                              "the recorded gripper opening")
             p_loss = jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2)
             loss = loss + w_probe * p_loss
             metrics["probe_loss"] = p_loss
             metrics["probe_mae_goal"] = jnp.mean(jnp.abs(err_goal))
+        if w_pose > 0:
+            err_cur, err_goal = _probe_errors(out, batch, "tool_pose", "loss.pose_probe_weight", "the recorded tool pose")
+            pose_loss = jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2)
+            loss = loss + w_pose * pose_loss
+            metrics["pose_probe_loss"] = pose_loss
+            metrics["pose_probe_yaw_mae"] = jnp.mean(jnp.abs(err_goal[:, POSE_YAW])) * POSE_YAW_SCALE
         metrics["loss"] = loss
         return loss, metrics
 
