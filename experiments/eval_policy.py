@@ -29,10 +29,10 @@ Figures (JSON on stdout and in --out):
                       goal frame, and how often "opening > 0.5" is right, overall and for
                       frames whose recorded opening is above / below 0.5
   pose_probe          (IDMs trained with the tool-pose probe only) the probes' held-out R^2 per
-                      target dim (clover_jax.data.loaders.tool_pose_target: x, y, z, half-turn
-                      yaw, cos 2 yaw, sin 2 yaw) for the current and the goal frame, and the
-                      goal probe's yaw-change error: |(probe(goal) - probe(cur)) - true change|
-                      of the half-turn yaw, rad, against predicting no change
+                      target dim (clover_jax.data.loaders.tool_pose_target: x, y, z, yaw,
+                      cos 2 yaw, sin 2 yaw) for the current and the goal frame, and the probes'
+                      yaw-change error: |(probe(goal) - probe(cur)) - true change| of the yaw,
+                      rad, against predicting no change
   baselines           the same MSE for predicting 0 and for predicting the train split's mean
                       action, and the majority-class gripper accuracy, to read the figures against
 """
@@ -136,7 +136,7 @@ def probe_report(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_w: np.nda
     return out
 
 
-POSE_DIM_NAMES = ("x", "y", "z", "yaw_half_turn", "cos2yaw", "sin2yaw")
+POSE_DIM_NAMES = ("x", "y", "z", "yaw", "cos2yaw", "sin2yaw")
 
 
 def pose_probe_report(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_pose: np.ndarray) -> dict:
@@ -149,7 +149,7 @@ def pose_probe_report(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_pose
         ss_res = np.sum((pred_pose[j] - true) ** 2, axis=0)
         ss_tot = np.sum((true - true.mean(0)) ** 2, axis=0)
         out[f"r2_{name}"] = {nm: float(1.0 - r / max(tt, 1e-12)) for nm, r, tt in zip(POSE_DIM_NAMES, ss_res, ss_tot)}
-    turn = np.angle(np.exp(2j * (truths[1][:, POSE_YAW] - truths[0][:, POSE_YAW]) * POSE_YAW_SCALE)) / 2.0
+    turn = np.angle(np.exp(1j * (truths[1][:, POSE_YAW] - truths[0][:, POSE_YAW]) * POSE_YAW_SCALE))
     probed = (pred_pose[1, :, POSE_YAW] - pred_pose[0, :, POSE_YAW]) * POSE_YAW_SCALE
     out["yaw_change_mae_rad"] = float(np.mean(np.abs(probed - turn)))
     out["yaw_change_mae_rad_if_zero"] = float(np.mean(np.abs(turn)))

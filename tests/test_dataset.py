@@ -189,11 +189,11 @@ def test_tool_pose_target_by_hand():
 
     ro = np.zeros((4, 15), np.float32)
     ro[:, 0:3] = HOME_TCP + np.array([[0.0, 0, 0], [0.1, 0, 0], [0, -0.05, 0.02], [0, 0, 0]])
-    ro[:, 5] = [0.0, 0.25, np.pi - 0.25, -np.pi / 2 - 0.1]  # a half turn apart looks the same: pi - 0.25 -> -0.25
+    ro[:, 5] = [0.0, 0.25, np.pi - 0.25, np.pi + 0.1]  # the last wraps to -pi + 0.1
     got = tool_pose_target(ro)
     assert got.shape == (4, 6) and got.dtype == np.float32
     np.testing.assert_allclose(got[:, :3], [[0, 0, 0], [1, 0, 0], [0, -0.5, 0.2], [0, 0, 0]], atol=1e-5)
-    np.testing.assert_allclose(got[:, 3], np.array([0.0, 0.25, -0.25, np.pi / 2 - 0.1]) / 0.5, atol=1e-5)
+    np.testing.assert_allclose(got[:, 3], np.array([0.0, 0.25, np.pi - 0.25, -np.pi + 0.1]) / 0.5, atol=1e-5)
     np.testing.assert_allclose(got[:, 4], np.cos(2 * ro[:, 5]), atol=1e-6)
     np.testing.assert_allclose(got[:, 5], np.sin(2 * ro[:, 5]), atol=1e-6)
 

@@ -299,7 +299,7 @@ def test_eval_policy_reports_the_probes_of_a_probe_trained_idm(dataset, tmp_path
     pr = rep["gripper_probe"]
     assert set(pr) == {"cur", "goal"} and 0 <= pr["goal"]["open_closed_acc"] <= 1 and pr["cur"]["mae"] >= 0
     pp = rep["pose_probe"]
-    assert set(pp["r2_goal"]) == {"x", "y", "z", "yaw_half_turn", "cos2yaw", "sin2yaw"}
+    assert set(pp["r2_goal"]) == {"x", "y", "z", "yaw", "cos2yaw", "sin2yaw"}
     assert all(np.isfinite(v) for v in pp["r2_cur"].values()) and pp["yaw_change_mae_rad_if_zero"] >= 0
 
 
@@ -315,7 +315,7 @@ def test_pose_probe_report_by_hand():
     t, g = np.array([0, 2]), np.array([1, 3])
     exact = np.stack([tool_pose_target(robot[t]), tool_pose_target(robot[g])])
     rep = pose_probe_report(table, t, g, exact)
-    assert rep["r2_cur"]["x"] == pytest.approx(1.0) and rep["r2_goal"]["yaw_half_turn"] == pytest.approx(1.0)
+    assert rep["r2_cur"]["x"] == pytest.approx(1.0) and rep["r2_goal"]["yaw"] == pytest.approx(1.0)
     assert rep["yaw_change_mae_rad"] == pytest.approx(0.0, abs=1e-6)
     assert rep["yaw_change_mae_rad_if_zero"] == pytest.approx(0.25, abs=1e-6)  # turns of 0.2 and 0.3 rad
     off = exact.copy()

@@ -657,26 +657,26 @@ def previous_frames(table: FrameTable, t: np.ndarray, offset: int) -> np.ndarray
 # tool_pose_target's layout and units
 POSE_TARGET_DIM = 6
 POSE_POS_SCALE = 0.1  # m per unit
-POSE_YAW = 3  # index of the half-turn yaw
+POSE_YAW = 3  # index of the yaw
 POSE_YAW_SCALE = 0.5  # rad per unit
 
 
 def tool_pose_target(robot_obs: np.ndarray) -> np.ndarray:
     """robot_obs [..., 15] -> the tool pose as a probe target [..., POSE_TARGET_DIM] float32:
-    (x, y, z) - HOME_TCP in units of POSE_POS_SCALE; the yaw wrapped to a half turn (-pi/2, pi/2]
-    in units of POSE_YAW_SCALE; cos 2 yaw and sin 2 yaw.
+    (x, y, z) - HOME_TCP in units of POSE_POS_SCALE; the yaw in (-pi, pi] (0 at the home pose) in
+    units of POSE_YAW_SCALE; cos 2 yaw and sin 2 yaw.
 
-    Yaw is taken modulo a half turn because the two-finger hand looks the same after one. The
-    wrapped yaw is linear in small turns, so differences of probed embeddings carry the turn
-    itself, and cos/sin 2 yaw keep the code continuous where the wrap jumps.
+    The yaw itself is linear in turns, so differences of probed embeddings carry the turn and its
+    direction (the expert's tool stays within about +-120 deg of home, far from the wrap at
+    +-180 deg). The two-finger hand looks nearly the same after a half turn; cos / sin 2 yaw code
+    what the pixels show without that ambiguity.
     """
     from clover_jax.envs.env import HOME_TCP
 
     ro = np.asarray(robot_obs, np.float64)
-    yaw = ro[..., TCP_EULER][..., 2]
-    half = np.angle(np.exp(2j * yaw)) / 2.0  # (-pi/2, pi/2]
+    yaw = np.angle(np.exp(1j * ro[..., TCP_EULER][..., 2]))
     pos = (ro[..., TCP_POS] - HOME_TCP) / POSE_POS_SCALE
-    return np.concatenate([pos, (half / POSE_YAW_SCALE)[..., None], np.cos(2 * yaw)[..., None],
+    return np.concatenate([pos, (yaw / POSE_YAW_SCALE)[..., None], np.cos(2 * yaw)[..., None],
                            np.sin(2 * yaw)[..., None]], axis=-1).astype(np.float32)
 
 

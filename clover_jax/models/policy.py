@@ -450,8 +450,8 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     action_mse, gripper_acc, and with the distance loss distance_loss, distance_err_steps (mean
     |d_k / distance_per_step - k|), and with the probe loss probe_loss, probe_mae_goal (mean
     |predicted - recorded| opening of the goal frame, 0..1), and with the pose probe loss
-    pose_probe_loss and pose_probe_yaw_mae (mean |predicted - true| half-turn yaw of the goal
-    frame, rad).
+    pose_probe_loss and pose_probe_yaw_mae (mean |predicted - true| yaw of the goal frame,
+    rad).
     """
     kind = loss_config.action_loss
     if kind not in ("huber", "mse"):
