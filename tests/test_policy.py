@@ -299,7 +299,12 @@ def test_pose_probe_loss_matches_its_definition_and_needs_its_switches(idm):
     grads = jax.grad(lambda p: loss_fn(p, batch, None)[1]["pose_probe_loss"])(params)
     enc = jax.tree_util.tree_leaves(grads["params"]["encoder"])
     assert max(float(jnp.max(jnp.abs(g))) for g in enc) > 0
-    assert "pose_probe_cur" not in idm[2]["params"]
+    # one read-out serves both queries
+    assert set(params["params"]["pose_readout"]) == {"kernel", "bias"}
+    np.testing.assert_allclose(out["tool_pose_goal_pred"] - out["tool_pose_cur_pred"],
+                               (out["e_goal"] - out["e_cur"]) @ params["params"]["pose_readout"]["kernel"],
+                               rtol=1e-4, atol=1e-5)
+    assert "pose_readout" not in idm[2]["params"]
     with pytest.raises(ValueError, match="tool_pose_cur"):
         loss_fn(params, {k: v for k, v in batch.items() if not k.startswith("tool_pose")}, None)
     with pytest.raises(ValueError, match="model.pose_probe"):

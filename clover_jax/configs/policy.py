@@ -57,7 +57,7 @@ def _base() -> ml_collections.ConfigDict:
     # IDM only, beyond the paper: the heads also read e_cur - e_prev, e_prev the "cur" embedding of
     # the frame this many steps earlier (clamped to the subtask's first frame); 0 = off
     c.model.motion_offset = 0
-    # IDM only, beyond the paper: linear probes of e_cur / e_goal onto the frame's tool pose
+    # IDM only, beyond the paper: one linear read-out of e_cur and e_goal onto the frame's tool pose
     # (position and yaw, clover_jax.data.loaders.tool_pose_target), trained with
     # loss.pose_probe_weight (training-only target)
     c.model.pose_probe = False

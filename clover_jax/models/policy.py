@@ -172,10 +172,10 @@ class FeedbackPolicy(BackboneFields):
       also gripper_open_cur_pred / gripper_open_goal_pred [B]: linear probes of e_cur / e_goal
       regressed onto the recorded gripper opening (training-only auxiliary target: it makes the
       embeddings carry the finger state, which the action heads never read directly); with
-      pose_probe, also tool_pose_cur_pred / tool_pose_goal_pred [B, POSE_TARGET_DIM]: linear
-      probes of e_cur / e_goal regressed onto the frame's tool pose (clover_jax.data.loaders.
-      tool_pose_target; training only: a linear code of the pose in each embedding makes the
-      error e_goal - e_cur carry the pose change, yaw included, linearly)
+      pose_probe, also tool_pose_cur_pred / tool_pose_goal_pred [B, POSE_TARGET_DIM]: one linear
+      read-out, shared by e_cur and e_goal, regressed onto the frame's tool pose (clover_jax.data.
+      loaders.tool_pose_target; training only: the same read-out of the error e_goal - e_cur is
+      then the pose change, yaw included)
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
     embed_both(rgb, depth) -> (cur [B,E], goal [B,E]) from one backbone pass
     """
@@ -192,8 +192,9 @@ class FeedbackPolicy(BackboneFields):
             self.probe_cur = nn.Dense(1)
             self.probe_goal = nn.Dense(1)
         if self.pose_probe:
-            self.pose_probe_cur = nn.Dense(POSE_TARGET_DIM)
-            self.pose_probe_goal = nn.Dense(POSE_TARGET_DIM)
+            # one read-out for both queries: then probe(e_goal - e_cur) = pose change, linearly,
+            # and the queries are not pulled apart (separate gripper probes did that)
+            self.pose_readout = nn.Dense(POSE_TARGET_DIM)
 
     def _check(self, rgb, depth, suffix=""):
         _check_image("rgb" + suffix, rgb, self.image_size, 3)
@@ -240,8 +241,8 @@ class FeedbackPolicy(BackboneFields):
             out["gripper_open_cur_pred"] = self.probe_cur(e_cur)[:, 0]
             out["gripper_open_goal_pred"] = self.probe_goal(e_goal)[:, 0]
         if self.pose_probe:
-            out["tool_pose_cur_pred"] = self.pose_probe_cur(e_cur)
-            out["tool_pose_goal_pred"] = self.pose_probe_goal(e_goal)
+            out["tool_pose_cur_pred"] = self.pose_readout(e_cur)
+            out["tool_pose_goal_pred"] = self.pose_readout(e_goal)
         return out
 
     def _head_input(self, e_cur, e_goal, e_prev):
