@@ -45,8 +45,8 @@ import time
 
 import numpy as np
 
-from clover_jax.data.loaders import (POSE_YAW, POSE_YAW_SCALE, FrameTable, gripper_opening, normalize_policy_frames,
-                                     previous_frames, tool_pose_target)
+from clover_jax.data.loaders import (POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, FrameTable, gripper_opening,
+                                     normalize_policy_frames, previous_frames, tool_pose_target)
 from clover_jax.envs import scene as scene_lib
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
@@ -195,7 +195,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     pred_a = np.empty((n, 6), np.float32)
     pred_l = np.empty((n,), np.float32)
     pred_w = np.empty((2, n), np.float32)
-    pred_pose = np.empty((2, n, 6), np.float32) if pose_probe else None
+    pred_pose = np.empty((2, n, POSE_TARGET_DIM), np.float32) if pose_probe else None
     starts = range(0, n, bs)
     if progress:
         from tqdm import tqdm

@@ -230,14 +230,20 @@ def test_distance_loss_matches_its_definition_and_trains_the_distance(idm):
         make_policy_loss(policy, bad)
 
 
-def test_gripper_probe_loss_matches_its_definition_and_needs_its_switches(idm):
+def _probe_policy(idm, switch: str, weight: float):
+    """(config, policy, params, batch, batch size) for the tiny IDM with model.<switch> on and
+    loss.<switch>_weight = weight, on the idm fixture's step-2 batch."""
     config = get_config("tiny")
-    config.model.gripper_probe = True
-    config.loss.gripper_probe_weight = 0.5
+    config.model[switch] = True
+    config.loss[f"{switch}_weight"] = weight
     policy = build_policy(config)
     params = policy.init(jax.random.PRNGKey(1))
     batch = dict(idm[3].batch_at(2))
-    b = batch["action"].shape[0]
+    return config, policy, params, batch, batch["action"].shape[0]
+
+
+def test_gripper_probe_loss_matches_its_definition_and_needs_its_switches(idm):
+    config, policy, params, batch, b = _probe_policy(idm, "gripper_probe", 0.5)
     batch["gripper_open_cur"] = np.linspace(0, 1, b, dtype=np.float32)
     batch["gripper_open_goal"] = np.linspace(1, 0, b, dtype=np.float32)
     loss_fn = make_policy_loss(policy, config.loss)
@@ -273,13 +279,7 @@ def test_gripper_probe_loss_matches_its_definition_and_needs_its_switches(idm):
 
 
 def test_pose_probe_loss_matches_its_definition_and_needs_its_switches(idm):
-    config = get_config("tiny")
-    config.model.pose_probe = True
-    config.loss.pose_probe_weight = 0.25
-    policy = build_policy(config)
-    params = policy.init(jax.random.PRNGKey(1))
-    batch = dict(idm[3].batch_at(2))
-    b = batch["action"].shape[0]
+    config, policy, params, batch, b = _probe_policy(idm, "pose_probe", 0.25)
     rng = np.random.default_rng(0)
     batch["tool_pose_cur"] = rng.normal(size=(b, 6)).astype(np.float32)
     batch["tool_pose_goal"] = rng.normal(size=(b, 6)).astype(np.float32)

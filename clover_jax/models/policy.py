@@ -412,13 +412,24 @@ def build_policy(config) -> Policy:
 
 
 
-def _probe_errors(out: dict, batch: dict, key: str, weight_name: str, what: str) -> tuple:
-    """(probe(e_cur) - batch[key_cur], probe(e_goal) - batch[key_goal]) for the probe outputs
-    out[key_cur_pred] / out[key_goal_pred]; a clear error when the batch lacks the targets."""
+def _loss_weight(loss_config, key: str) -> float:
+    """loss_config[key] (0.0 when absent) as a float, else a ValueError unless finite and >= 0."""
+    w = float(loss_config.get(key, 0.0))
+    if not (w >= 0.0 and np.isfinite(w)):
+        raise ValueError(f"loss.{key} must be a finite number >= 0, got {w}")
+    return w
+
+
+def _probe_loss(out: dict, batch: dict, key: str, weight_name: str, what: str) -> tuple:
+    """(mean sq. error of the current frame's probe + the same of the goal frame's, the goal
+    frame's errors) for the probe outputs out[key_cur_pred] / out[key_goal_pred] against
+    batch[key_cur] / batch[key_goal]; a clear error when the batch lacks the targets."""
     missing = [k for k in (f"{key}_cur", f"{key}_goal") if k not in batch]
     if missing:
         raise ValueError(f"{weight_name} > 0 needs batch keys {missing} ({what}); this data source does not provide them")
-    return out[f"{key}_cur_pred"] - batch[f"{key}_cur"], out[f"{key}_goal_pred"] - batch[f"{key}_goal"]
+    err_cur = out[f"{key}_cur_pred"] - batch[f"{key}_cur"]
+    err_goal = out[f"{key}_goal_pred"] - batch[f"{key}_goal"]
+    return jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2), err_goal
 
 
 def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
@@ -434,7 +445,7 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
       +  pose_probe_weight * tool-pose probe loss (IDM with model.pose_probe; 0 = off).
 
     The tool-pose probe loss (beyond the paper; training only): MSE, averaged over the
-    POSE_TARGET_DIM dims, of the linear probes of e_cur and e_goal against the tool pose of the
+    POSE_TARGET_DIM dims, of the one linear read-out shared by e_cur and e_goal against the tool pose of the
     current and goal frames (batch["tool_pose_cur"], ["tool_pose_goal"], [B, POSE_TARGET_DIM],
     clover_jax.data.loaders.tool_pose_target).
 
@@ -459,20 +470,14 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
         raise ValueError(f"loss.action_loss must be 'huber' or 'mse', got {kind!r}")
     delta = float(loss_config.huber_delta)
     w_grip = float(loss_config.gripper_weight)
-    w_dist = float(loss_config.get("distance_weight", 0.0))
+    w_dist = _loss_weight(loss_config, "distance_weight")
     per_step = float(loss_config.get("distance_per_step", 0.02))
-    if not (w_dist >= 0.0 and np.isfinite(w_dist)):
-        raise ValueError(f"loss.distance_weight must be a finite number >= 0, got {w_dist}")
     if w_dist > 0 and not (per_step > 0.0 and np.isfinite(per_step)):
         raise ValueError(f"loss.distance_per_step must be a finite number > 0, got {per_step}")
-    w_probe = float(loss_config.get("gripper_probe_weight", 0.0))
-    if not (w_probe >= 0.0 and np.isfinite(w_probe)):
-        raise ValueError(f"loss.gripper_probe_weight must be a finite number >= 0, got {w_probe}")
+    w_probe = _loss_weight(loss_config, "gripper_probe_weight")
     if w_probe > 0 and not getattr(policy.module, "gripper_probe", False):
         raise ValueError("loss.gripper_probe_weight > 0 needs model.gripper_probe = True (the IDM's probes)")
-    w_pose = float(loss_config.get("pose_probe_weight", 0.0))
-    if not (w_pose >= 0.0 and np.isfinite(w_pose)):
-        raise ValueError(f"loss.pose_probe_weight must be a finite number >= 0, got {w_pose}")
+    w_pose = _loss_weight(loss_config, "pose_probe_weight")
     if w_pose > 0 and not getattr(policy.module, "pose_probe", False):
         raise ValueError("loss.pose_probe_weight > 0 needs model.pose_probe = True (the IDM's pose probes)")
     if w_dist > 0 and policy.kind != "idm":
@@ -515,15 +520,13 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             metrics["distance_loss"] = d_loss
             metrics["distance_err_steps"] = jnp.mean(jnp.abs(d_k - steps))
         if w_probe > 0:
-            err_cur, err_goal = _probe_errors(out, batch, "gripper_open", "loss.gripper_probe_weight",
-                                              "the recorded gripper opening")
-            p_loss = jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2)
+            p_loss, err_goal = _probe_loss(out, batch, "gripper_open", "loss.gripper_probe_weight",
+                                           "the recorded gripper opening")
             loss = loss + w_probe * p_loss
             metrics["probe_loss"] = p_loss
             metrics["probe_mae_goal"] = jnp.mean(jnp.abs(err_goal))
         if w_pose > 0:
-            err_cur, err_goal = _probe_errors(out, batch, "tool_pose", "loss.pose_probe_weight", "the recorded tool pose")
-            pose_loss = jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2)
+            pose_loss, err_goal = _probe_loss(out, batch, "tool_pose", "loss.pose_probe_weight", "the recorded tool pose")
             loss = loss + w_pose * pose_loss
             metrics["pose_probe_loss"] = pose_loss
             metrics["pose_probe_yaw_mae"] = jnp.mean(jnp.abs(err_goal[:, POSE_YAW])) * POSE_YAW_SCALE
