@@ -277,6 +277,51 @@ def test_relative_d_s_scales_with_each_subgoals_own_step(idm):
     np.testing.assert_array_equal(ls1.index, [1, 0, int(want_abs)])
 
 
+class SecondIsNowPlanner(FakePlanner):
+    """Random sub-goals, except sub-goal 1, which is the current frame."""
+
+    def plan(self, params, task_ids, states, rng):
+        plan = super().plan(params, task_ids, states, rng)
+        return {"rgb": plan["rgb"].at[:, 1].set(states.obs["rgb"]),
+                "depth": plan["depth"].at[:, 1].set(states.obs["depth"])}
+
+
+def test_advance_on_pass_moves_on_once_the_next_subgoal_is_nearer(idm):
+    """With the goal query, sub-goal 1 (the current frame) is at distance 0 and sub-goal 0 (random) is
+    not: the pass test advances at once, the threshold test (D_S -1) never; a minimum dwell of 2
+    delays the pass by a step; the last sub-goal, with no next one, passes within half the plan's last step."""
+    from clover_jax.models.policy import cosine_distance
+
+    policy, params = idm
+    ctrl = FeedbackController(policy, params, NORM, SecondIsNowPlanner(), K, reach_query="goal")
+    st = fake_states(1)
+    act = jax.jit(partial(ctrl.act, ctrl.params))
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3), d_s=-1.0, d_r=10.0,
+                   advance_on_pass=jnp.asarray([True, True, False]), min_dwell=jnp.asarray([1, 2, 1]))
+    _, ls1 = act(ls, st)
+    assert np.all(np.asarray(ls1.distance) > 1e-3)  # the random sub-goal 0 is not reached by D_S
+    np.testing.assert_array_equal(ls1.index, [1, 0, 0])
+    _, ls2 = act(ls1, st)
+    np.testing.assert_array_equal(ls2.index, [1, 1, 0])  # on sub-goal 1 itself: the random 2 is farther
+    _, e_goal = _embeddings(ctrl, st.obs["rgb"], st.obs["depth"])
+    # row 0 measured sub-goal 1 (itself) at this step, rows 1 and 2 still sub-goal 0
+    np.testing.assert_allclose(ls2.distance, cosine_distance(e_goal, ls2.plan_emb[np.arange(B), [1, 0, 0]]), atol=1e-6)
+    last = ls2.replace(index=jnp.full((B,), K - 1, jnp.int32), steps_on_subgoal=jnp.full((B,), 5, jnp.int32))
+    _, ls3 = act(last, st)
+    half = np.asarray(ls3.distance) < 0.5 * np.asarray(ls2.step_dist[:, K - 1])
+    assert 0 < half.sum() < B, half  # these random frames give both cases
+    np.testing.assert_array_equal(ls3.index, np.where(half & [True, True, False], K, K - 1))
+    from clover_jax.control.methods import reach_settings
+    from clover_jax.configs.evaluation import get_config as eval_config
+
+    with pytest.raises(ValueError, match="does not combine"):
+        FeedbackController(policy, params, NORM, ToolCopyPlanner(), K, reach_query="tool", advance_on_pass=True)
+    tool = eval_config("cpu").control
+    tool.reach_query, tool.advance_on_pass = "tool", True
+    with pytest.raises(ValueError, match="does not combine"):
+        reach_settings(tool)
+
+
 def test_min_dwell_holds_each_subgoal_for_that_many_steps(ctrl):
     st = fake_states(1)
     # D < 3 always: row 0 advances every step, row 1 every 3rd, row 2 every 2nd

@@ -131,10 +131,14 @@ def test_methods_are_controller_settings():
     np.testing.assert_array_equal(s["reach_mode"], [1, 0, 0, 1])
     np.testing.assert_array_equal(s["d_s_relative"], [True, False, False, True])
     np.testing.assert_array_equal(s["min_dwell"], [1, 1, 1, 1])
+    np.testing.assert_array_equal(s["advance_on_pass"], [False] * 4)
     assert methods_lib.describe_reach(eval_config("cpu").control.to_dict()) == ""  # the paper's test
-    c.min_dwell = 3
+    c.min_dwell, c.advance_on_pass = 3, True
+    s = methods_lib.row_settings(methods_lib.expand_methods(["clover_oracle", "open_loop"], c), 1)
+    np.testing.assert_array_equal(s["advance_on_pass"], [True, False, False])  # open loop dt 3, dt 5: no D_S
     assert methods_lib.describe_reach(c.to_dict()) == ("Reach test (beyond the paper): reach query `goal`, D_S relative "
-                                                       "to each sub-goal's step, minimum dwell 3 steps")
+                                                       "to each sub-goal's step, advance once nearer the next "
+                                                       "sub-goal, minimum dwell 3 steps")
 
 
 def test_bad_method_settings_are_clear_errors():

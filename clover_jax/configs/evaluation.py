@@ -66,6 +66,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # each sub-goal's own step D(g(O_k-1), g(O_k)) (clover_jax.control.closed_loop)
     c.control.reach_query = "cur"
     c.control.d_s_relative = False
+    # advance_on_pass: a sub-goal also counts as reached once the current frame is nearer the next one
+    c.control.advance_on_pass = False
     c.control.min_dwell = 1  # D_S may advance a sub-goal only after this many steps on it (1: off)
     c.control.timeout = 10  # the "timeout" method: the official release's sub-goal timeout (steps)
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)

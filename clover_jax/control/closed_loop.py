@@ -13,8 +13,14 @@ Every control step, for a batch of B episodes at once:
      (0 when the frame equals the sub-goal; the paper's pair of queries has a floor above 0), and
      d_s_relative makes D_S a fraction of the sub-goal's own step, D(g(O_k-1), g(O_k)) with the
      goal query (O_-1: the frame the plan was made from), so a sub-goal that changes little
-     needs a proportionally closer match. min_dwell m (1: off) lets D_S advance only once m steps
-     were spent on the sub-goal. reach_query "tool" (a diagnostic, oracle planner only) replaces
+     needs a proportionally closer match. advance_on_pass also counts sub-goal k < K - 1 as
+     reached once the current frame is nearer sub-goal k + 1 than sub-goal k (D(now, O_k+1) <
+     D(now, O_k), the same query as the D_S test): a policy that trails its sub-goals with an offset
+     it never closes still advances as it makes progress along the plan. The last sub-goal has no
+     next one: it counts as passed within half the plan's last step, D(now, O_K-1) < D(O_K-2,
+     O_K-1) / 2 (where the comparison with a next sub-goal one equal step further would flip).
+     min_dwell m (1: off) lets D_S (and the pass test) advance only
+     once m steps were spent on the sub-goal. reach_query "tool" (a diagnostic, oracle planner only) replaces
      the embedding distance by the oracle's, in metres: |tool position now - the expert's at the
      sub-goal| + |gripper opening now - the expert's| (the plan's "tool_state"), D_S then in metres.
      It tells what a reach test that sees the robot's true state would give this policy.
@@ -53,8 +59,9 @@ class LoopState:
     plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
     thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
-    reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool, min_dwell
-    int32: the reach-test switches (module docstring); plan_tool float32 [B,K,4]: the sub-goals' tool
+    reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool,
+    advance_on_pass bool, min_dwell int32: the reach-test switches (module docstring); plan_tool
+    float32 [B,K,4]: the sub-goals' tool
     states (`tool_state`; zeros unless the planner gives them);
     step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
     distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
@@ -82,6 +89,7 @@ class LoopState:
     timeout: jax.Array
     reach_mode: jax.Array
     d_s_relative: jax.Array
+    advance_on_pass: jax.Array
     min_dwell: jax.Array
     step_dist: jax.Array
     distance: jax.Array
@@ -127,7 +135,7 @@ class FeedbackController:
                  d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
-                 d_s_relative: bool = False, min_dwell: int = 1):
+                 d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -154,6 +162,7 @@ class FeedbackController:
         self.gives_tool_state = bool(getattr(planner, "gives_tool_state", False))
         self.reach_mode = reach_query_code(reach_query, self.gives_tool_state)
         self.d_s_relative = check_reach_combination(reach_query, d_s_relative)
+        self.advance_on_pass = check_pass_combination(reach_query, advance_on_pass)
         self.min_dwell = check_min_dwell(min_dwell)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
 
@@ -187,10 +196,10 @@ class FeedbackController:
 
     # ------------------------------------------------------------------ protocol
     def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
-             reach_mode=None, d_s_relative=None, min_dwell=None) -> LoopState:
+             reach_mode=None, d_s_relative=None, advance_on_pass=None, min_dwell=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
-        reach_mode (int: `reach_query_code`) / d_s_relative (bool) / min_dwell: scalars or [B]
-        arrays (default: the controller's), so one batch can hold several settings. rng: one key
+        reach_mode (int: `reach_query_code`) / d_s_relative (bool) / advance_on_pass (bool) /
+        min_dwell: scalars or [B] arrays (default: the controller's), so one batch can hold several settings. rng: one key
         (split into B episode keys) or per-episode keys [B, 2]. A concrete reach_mode "tool" with a
         planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
@@ -211,6 +220,7 @@ class FeedbackController:
             reach_mode=jnp.broadcast_to(jnp.asarray(self.reach_mode if reach_mode is None else
                                                     self._check_reach_mode(reach_mode), jnp.int32), (b,)),
             d_s_relative=flag(d_s_relative, self.d_s_relative),
+            advance_on_pass=flag(advance_on_pass, self.advance_on_pass),
             min_dwell=jnp.broadcast_to(jnp.asarray(self.min_dwell if min_dwell is None else min_dwell, jnp.int32), (b,)),
             step_dist=jnp.zeros((b, self.K), jnp.float32),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
@@ -290,7 +300,10 @@ class FeedbackController:
         b = rgb.shape[0]
         rows = jnp.arange(b)
         idx = jnp.minimum(ls.index, self.K - 1)
-        d = cosine_distance(jnp.where((ls.reach_mode == REACH_GOAL)[:, None], e_now_goal, e_cur), ls.plan_emb[rows, idx])
+        e_test = jnp.where((ls.reach_mode == REACH_GOAL)[:, None], e_now_goal, e_cur)
+        d = cosine_distance(e_test, ls.plan_emb[rows, idx])
+        d_next = cosine_distance(e_test, ls.plan_emb[rows, jnp.minimum(idx + 1, self.K - 1)])
+        passed = ls.advance_on_pass & jnp.where(idx + 1 < self.K, d_next < d, d < 0.5 * ls.step_dist[rows, idx])
         if self.gives_tool_state:  # the oracle's reach test (a diagnostic): metres to the sub-goal's tool state
             gap = tool_state(states.obs["robot_obs"]) - ls.plan_tool[rows, idx]
             d = jnp.where(ls.reach_mode == REACH_TOOL, jnp.linalg.norm(gap[:, :3], axis=-1) + jnp.abs(gap[:, 3]), d)
@@ -298,7 +311,7 @@ class FeedbackController:
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
         has_plan = ls.num_plans > 0
         spent_now = ls.steps_on_subgoal + 1
-        reached = (d < threshold) & (spent_now >= ls.min_dwell)
+        reached = ((d < threshold) | passed) & (spent_now >= ls.min_dwell)
         advance = has_plan & (reached | ((ls.timeout > 0) & (spent_now >= ls.timeout)))
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
@@ -350,6 +363,13 @@ def check_reach_combination(reach_query: str, d_s_relative) -> bool:
     if reach_query == "tool" and bool(d_s_relative):
         raise ValueError("d_s_relative scales D_S by an embedding step; it does not combine with reach_query 'tool'")
     return bool(d_s_relative)
+
+
+def check_pass_combination(reach_query: str, advance_on_pass) -> bool:
+    """advance_on_pass as a bool; it compares embedding distances, so not with reach_query "tool"."""
+    if reach_query == "tool" and bool(advance_on_pass):
+        raise ValueError("advance_on_pass compares embedding distances; it does not combine with reach_query 'tool'")
+    return bool(advance_on_pass)
 
 
 def check_min_dwell(min_dwell) -> int:

@@ -13,7 +13,8 @@ Every method but `bc` is a FeedbackController whose D_S / D_R / timeout are per-
 of its loop state, so all rows that share a planner run as one batch of (chain, method) pairs
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
-switches control.reach_query / control.d_s_relative / control.min_dwell (`reach_settings`;
+switches control.reach_query / control.d_s_relative / control.advance_on_pass / control.min_dwell
+(`reach_settings`;
 clover_jax.control.closed_loop; off by default, beyond the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
@@ -23,7 +24,8 @@ import math
 
 import numpy as np
 
-from clover_jax.control.closed_loop import check_min_dwell, check_reach_combination, reach_query_code
+from clover_jax.control.closed_loop import (check_min_dwell, check_pass_combination, check_reach_combination,
+                                            reach_query_code)
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -42,6 +44,7 @@ class MethodRow:
     timeout: int = 0
     reach_query: str = "cur"
     d_s_relative: bool = False
+    advance_on_pass: bool = False
     min_dwell: int = 1
 
 
@@ -67,11 +70,12 @@ def parse_methods(text: str) -> list[str]:
 
 def reach_settings(control) -> dict:
     """The reach-test switches of the `control` config section as MethodRow fields
-    (reach_query, d_s_relative, min_dwell); bad values are a ValueError."""
+    (reach_query, d_s_relative, advance_on_pass, min_dwell); bad values are a ValueError."""
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
-                 min_dwell=check_min_dwell(control.min_dwell))
+                 advance_on_pass=bool(control.advance_on_pass), min_dwell=check_min_dwell(control.min_dwell))
     reach_query_code(reach["reach_query"])
     check_reach_combination(reach["reach_query"], reach["d_s_relative"])
+    check_pass_combination(reach["reach_query"], reach["advance_on_pass"])
     return reach
 
 
@@ -82,6 +86,8 @@ def describe_reach(control: dict) -> str:
         parts.append(f"reach query `{control['reach_query']}`")
     if control.get("d_s_relative"):
         parts.append("D_S relative to each sub-goal's step")
+    if control.get("advance_on_pass"):
+        parts.append("advance once nearer the next sub-goal")
     if control.get("min_dwell", 1) > 1:
         parts.append(f"minimum dwell {control['min_dwell']} steps")
     return "Reach test (beyond the paper): " + ", ".join(parts) if parts else ""
@@ -126,11 +132,12 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
 def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray]:
     """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
     episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N],
-    "reach_mode": int32 [R*N] (closed_loop.reach_query_code), "d_s_relative": bool [R*N], "min_dwell":
-    int32 [R*N]} (FeedbackController.init's arguments)."""
+    "reach_mode": int32 [R*N] (closed_loop.reach_query_code), "d_s_relative", "advance_on_pass": bool
+    [R*N], "min_dwell": int32 [R*N]} (FeedbackController.init's arguments)."""
     rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
     return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
             "timeout": rep([r.timeout for r in rows], np.int32),
             "reach_mode": rep([reach_query_code(r.reach_query) for r in rows], np.int32),
             "d_s_relative": rep([r.d_s_relative for r in rows], bool),
+            "advance_on_pass": rep([r.advance_on_pass for r in rows], bool),
             "min_dwell": rep([r.min_dwell for r in rows], np.int32)}
