@@ -19,10 +19,10 @@ Every control step, for a batch of B episodes at once:
      it never closes still advances as it makes progress along the plan. The last sub-goal has no
      next one: it counts as passed within half the plan's last step, D(now, O_K-1) < D(O_K-2,
      O_K-1) / 2 (where the comparison with a next sub-goal one equal step further would flip).
-     min_dwell m (1: off) lets D_S (and the pass test) advance only
-     once m steps were spent on the sub-goal. reach_query "tool" (a diagnostic, oracle planner only) replaces
-     the embedding distance by the oracle's, in metres: |tool position now - the expert's at the
-     sub-goal| + |gripper opening now - the expert's| (the plan's "tool_state"), D_S then in metres.
+     min_dwell m (1: off) lets D_S (and the pass test) advance only once m steps were spent on the
+     sub-goal. reach_query "tool" (a diagnostic, oracle planner only) replaces the embedding distance
+     by the oracle's, in metres: |tool position now - the expert's at the sub-goal| + |gripper
+     opening now - the expert's| (the plan's "tool_state"), D_S then in metres.
      It tells what a reach test that sees the robot's true state would give this policy.
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
@@ -199,8 +199,8 @@ class FeedbackController:
              reach_mode=None, d_s_relative=None, advance_on_pass=None, min_dwell=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
         reach_mode (int: `reach_query_code`) / d_s_relative (bool) / advance_on_pass (bool) /
-        min_dwell: scalars or [B] arrays (default: the controller's), so one batch can hold several settings. rng: one key
-        (split into B episode keys) or per-episode keys [B, 2]. A concrete reach_mode "tool" with a
+        min_dwell: scalars or [B] arrays (default: the controller's), so one batch can hold several
+        settings. rng: one key (split into B episode keys) or per-episode keys [B, 2]. A concrete reach_mode "tool" with a
         planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
         b, s = rgb.shape[0], self.policy.image_size
