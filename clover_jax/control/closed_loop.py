@@ -61,8 +61,7 @@ class LoopState:
     thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
     reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool,
     advance_on_pass bool, min_dwell int32: the reach-test switches (module docstring); plan_tool
-    float32 [B,K,4]: the sub-goals' tool
-    states (`tool_state`; zeros unless the planner gives them);
+    float32 [B,K,4]: the sub-goals' tool states (`tool_state`; zeros unless the planner gives them);
     step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
     distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
@@ -161,8 +160,8 @@ class FeedbackController:
         self.max_plans_per_step = int(max_plans_per_step)
         self.gives_tool_state = bool(getattr(planner, "gives_tool_state", False))
         self.reach_mode = reach_query_code(reach_query, self.gives_tool_state)
-        self.d_s_relative = check_reach_combination(reach_query, d_s_relative)
-        self.advance_on_pass = check_pass_combination(reach_query, advance_on_pass)
+        self.d_s_relative = check_reach_combination(reach_query, "d_s_relative", d_s_relative)
+        self.advance_on_pass = check_reach_combination(reach_query, "advance_on_pass", advance_on_pass)
         self.min_dwell = check_min_dwell(min_dwell)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
 
@@ -200,8 +199,8 @@ class FeedbackController:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
         reach_mode (int: `reach_query_code`) / d_s_relative (bool) / advance_on_pass (bool) /
         min_dwell: scalars or [B] arrays (default: the controller's), so one batch can hold several
-        settings. rng: one key (split into B episode keys) or per-episode keys [B, 2]. A concrete reach_mode "tool" with a
-        planner that gives no tool positions is a ValueError."""
+        settings. rng: one key (split into B episode keys) or per-episode keys [B, 2]. A concrete
+        reach_mode "tool" with a planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
         b, s = rgb.shape[0], self.policy.image_size
         e = jax.eval_shape(lambda: self.embed(params["policy"], rgb[:1], states.obs["depth"][:1], "goal")).shape[-1]
@@ -358,18 +357,18 @@ def reach_query_code(reach_query: str, gives_tool_state: bool = True) -> int:
     return REACH_QUERIES.index(reach_query)
 
 
-def check_reach_combination(reach_query: str, d_s_relative) -> bool:
-    """d_s_relative as a bool; with reach_query "tool" (D_S in metres) it must be off."""
-    if reach_query == "tool" and bool(d_s_relative):
-        raise ValueError("d_s_relative scales D_S by an embedding step; it does not combine with reach_query 'tool'")
-    return bool(d_s_relative)
+# the reach-test switches that act on embedding distances, and why each does not combine with
+# reach_query "tool" (D_S in metres)
+EMBEDDING_ONLY_SWITCHES = {"d_s_relative": "scales D_S by an embedding step",
+                           "advance_on_pass": "compares embedding distances"}
 
 
-def check_pass_combination(reach_query: str, advance_on_pass) -> bool:
-    """advance_on_pass as a bool; it compares embedding distances, so not with reach_query "tool"."""
-    if reach_query == "tool" and bool(advance_on_pass):
-        raise ValueError("advance_on_pass compares embedding distances; it does not combine with reach_query 'tool'")
-    return bool(advance_on_pass)
+def check_reach_combination(reach_query: str, switch: str, value) -> bool:
+    """The embedding-only reach switch `switch` (EMBEDDING_ONLY_SWITCHES) as a bool; with
+    reach_query "tool" it must be off."""
+    if reach_query == "tool" and bool(value):
+        raise ValueError(f"{switch} {EMBEDDING_ONLY_SWITCHES[switch]}; it does not combine with reach_query 'tool'")
+    return bool(value)
 
 
 def check_min_dwell(min_dwell) -> int:

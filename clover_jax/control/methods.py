@@ -14,8 +14,8 @@ of its loop state, so all rows that share a planner run as one batch of (chain, 
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
 switches control.reach_query / control.d_s_relative / control.advance_on_pass / control.min_dwell
-(`reach_settings`;
-clover_jax.control.closed_loop; off by default, beyond the paper) apply to every row that uses D_S.
+(`reach_settings`; clover_jax.control.closed_loop; off by default, beyond the paper) apply to every
+row that uses D_S.
 """
 from __future__ import annotations
 
@@ -24,8 +24,7 @@ import math
 
 import numpy as np
 
-from clover_jax.control.closed_loop import (check_min_dwell, check_pass_combination, check_reach_combination,
-                                            reach_query_code)
+from clover_jax.control.closed_loop import check_min_dwell, check_reach_combination, reach_query_code
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -74,8 +73,8 @@ def reach_settings(control) -> dict:
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
                  advance_on_pass=bool(control.advance_on_pass), min_dwell=check_min_dwell(control.min_dwell))
     reach_query_code(reach["reach_query"])
-    check_reach_combination(reach["reach_query"], reach["d_s_relative"])
-    check_pass_combination(reach["reach_query"], reach["advance_on_pass"])
+    for switch in ("d_s_relative", "advance_on_pass"):
+        check_reach_combination(reach["reach_query"], switch, reach[switch])
     return reach
 
 

@@ -31,7 +31,7 @@ from experiments.embedding_distance import (cosine_distance_np, depth_normalisat
                                             segment_episodes)
 
 
-def replay(emb_cur, emb_goal, frames_of, t0, end, rule, *, d_s, stride, k, speed, dwell=1):
+def replay(emb_cur, emb_goal, frames_of, t0, end, rule, *, d_s, stride, k, speed):
     """Lags (frame now - sub-goal frame) of each advance of one plan made at t0 in a segment
     ending at `end` (exclusive); emb_* indexed through frames_of (global frame -> row)."""
     goals = np.minimum(t0 + stride * (np.arange(k) + 1), end - 1)
@@ -103,7 +103,7 @@ def main():
             lags, reached = [], []
             for t0, e in plans:
                 lg, idx = replay(embs[a.query], embs["goal"], frames_of, t0, e, rule, d_s=a.d_s, stride=stride, k=k,
-                                 speed=speed, dwell=3)
+                                 speed=speed)
                 lags += lg
                 reached.append(idx)
             lags = np.asarray(lags)
