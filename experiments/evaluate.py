@@ -121,6 +121,7 @@ def row_report(row, result: dict, chains: list, *, chain_seed: int | None, check
     extra = {"method": row.method, "d_s": row.d_s, "d_r": row.d_r if np.isfinite(row.d_r) else "off",
              "subgoal_timeout": row.timeout, "reach_query": row.reach_query, "d_s_relative": row.d_s_relative,
              "advance_on_pass": row.advance_on_pass, "min_dwell": row.min_dwell,
+             "gripper_settle": row.gripper_settle,
              "subtasks_run": result["subtasks"],
              "chain_successes": [int(x) for x in result["num_successes"]]}
     if row.planner is not None:

@@ -336,6 +336,40 @@ def test_min_dwell_holds_each_subgoal_for_that_many_steps(ctrl):
     np.testing.assert_array_equal(np.stack(idx)[:4, 0], [1, 2, 3, 4])
 
 
+def test_gripper_settle_holds_the_reach_test_after_a_gripper_command_change(idm):
+    """The controller always commands "close" (threshold 0). Rows 0 and 1 start open, so their first
+    action is a change; row 2 starts closed. D < 3 always: row 1 (settle 2) waits two steps after the
+    change, row 0 (settle 0) and row 2 (no change) advance every step; the timeout still applies."""
+    from clover_jax.envs import layout
+
+    policy, params = idm
+    ctrl = FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_close_threshold=0.0)
+    st = fake_states(1)
+    robot = np.zeros((B, 15), np.float32)
+    robot[:, layout.GRIPPER_ACTION] = [1.0, 1.0, -1.0]
+    st = FakeStates(obs={**st.obs, "robot_obs": jnp.asarray(robot)})
+    act = jax.jit(partial(ctrl.act, ctrl.params))
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3), d_s=3.0, d_r=10.0,
+                   gripper_settle=jnp.asarray([0, 2, 2]))
+    idx, grip = [], []
+    for _ in range(4):
+        a, ls = act(ls, st)
+        idx.append(np.asarray(ls.index))
+        grip.append(np.asarray(a[:, 6]))
+    np.testing.assert_array_equal(np.stack(grip), -1.0)
+    np.testing.assert_array_equal(np.stack(idx)[:, 0], [1, 2, 3, 4])
+    np.testing.assert_array_equal(np.stack(idx)[:, 1], [1, 1, 1, 2])
+    np.testing.assert_array_equal(np.stack(idx)[:, 2], [1, 2, 3, 4])
+    # the sub-goal timeout is not held: with timeout 1 row 1 advances every step
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3), d_s=-1.0, d_r=10.0,
+                   timeout=1, gripper_settle=jnp.asarray([0, 2, 2]))
+    for i in range(3):
+        _, ls = act(ls, st)
+    np.testing.assert_array_equal(ls.index, [3, 3, 3])
+    with pytest.raises(ValueError, match="gripper_settle must be >= 0"):
+        FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_settle=-1)
+
+
 def test_bad_inputs_are_clear_errors(idm):
     policy, params = idm
     with pytest.raises(ValueError, match="num_subgoals"):

@@ -133,12 +133,15 @@ def test_methods_are_controller_settings():
     np.testing.assert_array_equal(s["min_dwell"], [1, 1, 1, 1])
     np.testing.assert_array_equal(s["advance_on_pass"], [False] * 4)
     assert methods_lib.describe_reach(eval_config("cpu").control.to_dict()) == ""  # the paper's test
-    c.min_dwell, c.advance_on_pass = 3, True
+    np.testing.assert_array_equal(s["gripper_settle"], [0] * 4)
+    c.min_dwell, c.advance_on_pass, c.gripper_settle = 3, True, 10
     s = methods_lib.row_settings(methods_lib.expand_methods(["clover_oracle", "open_loop"], c), 1)
     np.testing.assert_array_equal(s["advance_on_pass"], [True, False, False])  # open loop dt 3, dt 5: no D_S
+    np.testing.assert_array_equal(s["gripper_settle"], [10, 0, 0])
     assert methods_lib.describe_reach(c.to_dict()) == ("Reach test (beyond the paper): reach query `goal`, D_S relative "
                                                        "to each sub-goal's step, advance once nearer the next "
-                                                       "sub-goal, minimum dwell 3 steps")
+                                                       "sub-goal, minimum dwell 3 steps, no reach test within 10 "
+                                                       "steps of a gripper command change")
 
 
 def test_bad_method_settings_are_clear_errors():
@@ -149,7 +152,8 @@ def test_bad_method_settings_are_clear_errors():
         methods_lib.parse_methods("bc,bc")
     for key, value, match in (("d_s", float("nan"), "d_s"), ("d_r", -1.0, "d_r"), ("open_loop_dt", (0,), "open_loop_dt"),
                               ("ablation_planner", "dream", "ablation_planner"), ("timeout", 0, "timeout"),
-                              ("reach_query", "pixels", "reach_query"), ("min_dwell", 0, "min_dwell")):
+                              ("reach_query", "pixels", "reach_query"), ("min_dwell", 0, "min_dwell"),
+                              ("gripper_settle", -2, "gripper_settle")):
         bad = eval_config("cpu").control
         bad[key] = value
         with pytest.raises(ValueError, match=match):

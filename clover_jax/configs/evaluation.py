@@ -69,6 +69,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # advance_on_pass: a sub-goal also counts as reached once the current frame is nearer the next one
     c.control.advance_on_pass = False
     c.control.min_dwell = 1  # D_S may advance a sub-goal only after this many steps on it (1: off)
+    # no reach test (D_S, pass test) within this many steps of a change of the controller's gripper
+    # command (0: off): the fingers need steps to close, which the embedding barely sees
+    c.control.gripper_settle = 0
     c.control.timeout = 10  # the "timeout" method: the official release's sub-goal timeout (steps)
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     # the oracle planner's program memory (beyond the paper; clover_jax.control.oracle_planner): each

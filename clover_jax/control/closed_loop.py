@@ -20,7 +20,10 @@ Every control step, for a batch of B episodes at once:
      next one: it counts as passed within half the plan's last step, D(now, O_K-1) < D(O_K-2,
      O_K-1) / 2 (where the comparison with a next sub-goal one equal step further would flip).
      min_dwell m (1: off) lets D_S (and the pass test) advance only once m steps were spent on the
-     sub-goal. reach_query "tool" (a diagnostic, oracle planner only) replaces the embedding distance
+     sub-goal. gripper_settle n (0: off) holds the reach test for n steps after every change of the
+     controller's own gripper command: the fingers take steps to close or open, a change the
+     embedding barely sees, and a sub-goal past a grasp would otherwise be handed over before the
+     grasp has closed (the sub-goal timeout still applies). reach_query "tool" (a diagnostic, oracle planner only) replaces the embedding distance
      by the oracle's, in metres: |tool position now - the expert's at the sub-goal| + |gripper
      opening now - the expert's| (the plan's "tool_state"), D_S then in metres.
      It tells what a reach test that sees the robot's true state would give this policy.
@@ -60,7 +63,10 @@ class LoopState:
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
     thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
     reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool,
-    advance_on_pass bool, min_dwell int32: the reach-test switches (module docstring); plan_tool
+    advance_on_pass bool, min_dwell int32, gripper_settle int32: the reach-test switches (module
+    docstring); grip_cmd float32: the controller's own last gripper command (+1 open / -1 close; at
+    init the env's robot_obs record of the last executed one, else +1); since_grip_change int32:
+    steps since that command last changed (GRIP_NEVER_CHANGED at init); plan_tool
     float32 [B,K,4]: the sub-goals' tool states (`tool_state`; zeros unless the planner gives them);
     step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
     distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
@@ -90,6 +96,9 @@ class LoopState:
     d_s_relative: jax.Array
     advance_on_pass: jax.Array
     min_dwell: jax.Array
+    gripper_settle: jax.Array
+    grip_cmd: jax.Array
+    since_grip_change: jax.Array
     step_dist: jax.Array
     distance: jax.Array
     plan_consistency: jax.Array
@@ -104,6 +113,7 @@ class LoopState:
 
 
 SUBGOAL_HIST_BINS = 41  # bin i: left after i steps (bin 0 unused), bin 40: after >= 40
+GRIP_NEVER_CHANGED = 1 << 20  # since_grip_change at init: no change seen, nothing to settle
 
 
 def _where(mask, new, old):
@@ -134,7 +144,8 @@ class FeedbackController:
                  d_s: float = 0.02, d_r: float = 1.0, subgoal_timeout: int = 0,
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
-                 d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1):
+                 d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
+                 gripper_settle: int = 0):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -163,6 +174,7 @@ class FeedbackController:
         self.d_s_relative = check_reach_combination(reach_query, "d_s_relative", d_s_relative)
         self.advance_on_pass = check_reach_combination(reach_query, "advance_on_pass", advance_on_pass)
         self.min_dwell = check_min_dwell(min_dwell)
+        self.gripper_settle = check_gripper_settle(gripper_settle)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
 
     def _check_reach_mode(self, reach_mode):
@@ -195,10 +207,11 @@ class FeedbackController:
 
     # ------------------------------------------------------------------ protocol
     def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
-             reach_mode=None, d_s_relative=None, advance_on_pass=None, min_dwell=None) -> LoopState:
+             reach_mode=None, d_s_relative=None, advance_on_pass=None, min_dwell=None,
+             gripper_settle=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
         reach_mode (int: `reach_query_code`) / d_s_relative (bool) / advance_on_pass (bool) /
-        min_dwell: scalars or [B] arrays (default: the controller's), so one batch can hold several
+        min_dwell / gripper_settle: scalars or [B] arrays (default: the controller's), so one batch can hold several
         settings. rng: one key (split into B episode keys) or per-episode keys [B, 2]. A concrete
         reach_mode "tool" with a planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
@@ -221,6 +234,11 @@ class FeedbackController:
             d_s_relative=flag(d_s_relative, self.d_s_relative),
             advance_on_pass=flag(advance_on_pass, self.advance_on_pass),
             min_dwell=jnp.broadcast_to(jnp.asarray(self.min_dwell if min_dwell is None else min_dwell, jnp.int32), (b,)),
+            gripper_settle=jnp.broadcast_to(jnp.asarray(self.gripper_settle if gripper_settle is None
+                                                        else gripper_settle, jnp.int32), (b,)),
+            grip_cmd=(states.obs["robot_obs"][:, layout.GRIPPER_ACTION].astype(jnp.float32)
+                      if "robot_obs" in states.obs else jnp.ones((b,), jnp.float32)),
+            since_grip_change=jnp.full((b,), GRIP_NEVER_CHANGED, jnp.int32),
             step_dist=jnp.zeros((b, self.K), jnp.float32),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
             num_plans=zi, num_unreachable=zi, num_transitions=zi,
@@ -310,7 +328,8 @@ class FeedbackController:
         # a row still waiting for its first plan of the subtask (max_plans_per_step < B) holds still
         has_plan = ls.num_plans > 0
         spent_now = ls.steps_on_subgoal + 1
-        reached = ((d < threshold) | passed) & (spent_now >= ls.min_dwell)
+        settled = ls.since_grip_change >= ls.gripper_settle
+        reached = ((d < threshold) | passed) & (spent_now >= ls.min_dwell) & settled
         advance = has_plan & (reached | ((ls.timeout > 0) & (spent_now >= ls.timeout)))
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
@@ -327,9 +346,12 @@ class FeedbackController:
                                                             self.gripper_open_threshold, e_prev=e_prev)
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)
+        grip_changed = (action[:, 6] < 0) != (ls.grip_cmd < 0)  # its own commands: blind to expert_assist
+        since_grip = jnp.where(grip_changed, 0, jnp.minimum(ls.since_grip_change + 1, GRIP_NEVER_CHANGED))
         spent = jnp.minimum(ls.steps_on_subgoal + 1, SUBGOAL_HIST_BINS - 1)
         on_subgoal = jnp.where(advance, 0, ls.steps_on_subgoal + has_plan.astype(jnp.int32))
         ls = ls.replace(index=index, steps_on_subgoal=on_subgoal, distance=d, motion_hist=motion_hist,
+                        grip_cmd=action[:, 6].astype(jnp.float32), since_grip_change=since_grip,
                         motion_fresh=jnp.zeros_like(ls.motion_fresh),
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32),
                         subgoal_steps=ls.subgoal_steps.at[rows, spent].add(advance.astype(jnp.int32)))
@@ -376,6 +398,13 @@ def check_min_dwell(min_dwell) -> int:
     if int(min_dwell) < 1:
         raise ValueError(f"min_dwell must be >= 1 (1: off, D_S may fire at the first step), got {min_dwell}")
     return int(min_dwell)
+
+
+def check_gripper_settle(gripper_settle) -> int:
+    """The gripper settle time as an int >= 0 (0: off)."""
+    if int(gripper_settle) < 0:
+        raise ValueError(f"gripper_settle must be >= 0 steps (0: off), got {gripper_settle}")
+    return int(gripper_settle)
 
 
 def env_config_from_checkpoint(path: str, what: str = "checkpoint", **overrides):
