@@ -9,10 +9,9 @@ Every (chain, D_S, D_R) triple is one episode of a single batch through one comp
 and the grid's episodes share their chains and reset states. `sweep.method` names the planner:
 clover_oracle (oracle sub-goals, the default) or clover (the diffusion planner); D_R = inf is
 "no replanning". The reach test (control.reach_query, control.d_s_relative, control.advance_on_pass,
-control.min_dwell) is the same for the whole grid. Writes `<out>/sweep.json` (every grid point's
-report: SR_i, average length with 95% bootstrap interval, per-task success, failure modes,
-controller figures), `<out>/sweep.md`
-and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% intervals).
+control.min_dwell, control.gripper_settle) is the same for the whole grid. Writes
+`<out>/sweep.json` (every grid point's report: SR_i, average length with 95% bootstrap interval,
+per-task success, failure modes, controller figures), `<out>/sweep.md` and `<out>/sweep.png` (average length against D_S, one line per D_R, 95% intervals).
 
     python -m experiments.sweep_thresholds --merge A/sweep.json B/evaluation.json --out outputs/sweep
 

@@ -23,9 +23,10 @@ Every control step, for a batch of B episodes at once:
      sub-goal. gripper_settle n (0: off) holds the reach test for n steps after every change of the
      controller's own gripper command: the fingers take steps to close or open, a change the
      embedding barely sees, and a sub-goal past a grasp would otherwise be handed over before the
-     grasp has closed (the sub-goal timeout still applies). reach_query "tool" (a diagnostic, oracle planner only) replaces the embedding distance
-     by the oracle's, in metres: |tool position now - the expert's at the sub-goal| + |gripper
-     opening now - the expert's| (the plan's "tool_state"), D_S then in metres.
+     grasp has closed (the sub-goal timeout still applies). reach_query "tool" (a diagnostic,
+     oracle planner only) replaces the embedding distance by the oracle's, in metres: |tool
+     position now - the expert's at the sub-goal| + |gripper opening now - the expert's| (the
+     plan's "tool_state"), D_S then in metres.
      It tells what a reach test that sees the robot's true state would give this policy.
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).

@@ -14,8 +14,8 @@ of its loop state, so all rows that share a planner run as one batch of (chain, 
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
 switches control.reach_query / control.d_s_relative / control.advance_on_pass / control.min_dwell /
-control.gripper_settle (`reach_settings`; clover_jax.control.closed_loop; off by default, beyond the paper) apply to every
-row that uses D_S.
+control.gripper_settle (`reach_settings`; clover_jax.control.closed_loop; off by default, beyond
+the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ def reach_settings(control) -> dict:
     (reach_query, d_s_relative, advance_on_pass, min_dwell, gripper_settle); bad values are a ValueError."""
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
                  advance_on_pass=bool(control.advance_on_pass), min_dwell=check_min_dwell(control.min_dwell),
-                 gripper_settle=check_gripper_settle(control.get("gripper_settle", 0)))
+                 gripper_settle=check_gripper_settle(control.gripper_settle))
     reach_query_code(reach["reach_query"])
     for switch in ("d_s_relative", "advance_on_pass"):
         check_reach_combination(reach["reach_query"], switch, reach[switch])
