@@ -220,13 +220,15 @@ def _locked(path: str):
 
 def write_tfds_metadata(path: str, height: int, width: int, lang_dim: int = LANG_DIM,
                         description: str = "", scene_signature: str | None = None,
-                        action_space: dict | None = None) -> None:
+                        action_space: dict | None = None, pair_goal: str | None = None) -> None:
     """(Re)write dataset_info.json, features.json, metadata.json for every split's completed shards.
 
     scene_signature: `clover_jax.envs.scene.appearance_signature()` of the scenes the frames were
     rendered from (None: not rendered from them, e.g. synthetic test data; the key is left out).
     action_space: `clover_jax.envs.env.action_space(config)` of the env the actions were taken in
     (None: left out; readers then assume the legacy target frame).
+    pair_goal: how the policy loader pairs frames with goals (None: left out, frame t with t + k;
+    "last_frame": every frame with its episode's last frame, e.g. data_pipelines.held_goal_dagger's).
 
     Call under the directory lock. Files are produced in a staging folder and renamed into place
     (dataset_info.json last), so a reader sees either the old or the new metadata.
@@ -255,7 +257,8 @@ def write_tfds_metadata(path: str, height: int, width: int, lang_dim: int = LANG
         metadata=tfds.core.MetadataDict(height=int(height), width=int(width), lang_dim=int(lang_dim),
                                         format_version=FORMAT_VERSION,
                                         **({"scene_signature": scene_signature} if scene_signature else {}),
-                                        **({"action_space": dict(action_space)} if action_space else {})),
+                                        **({"action_space": dict(action_space)} if action_space else {}),
+                                        **({"pair_goal": pair_goal} if pair_goal else {})),
         split_dict=splits_lib.SplitDict(split_infos), disable_shuffling=True)
     info.set_file_format("array_record")
     stage = os.path.join(path, f".meta-tmp-{os.getpid()}")
@@ -284,11 +287,18 @@ class RLDSWriter:
             of another signature cannot join the directory or resume it.
         action_space: the env's action space (`clover_jax.envs.env.action_space`), recorded the
             same way and guarded the same way.
+        pair_goal: None, or "last_frame" (clover_jax.data.rlds_format.PAIR_GOALS): every frame's
+            policy goal is its episode's last frame; recorded and guarded the same way.
     """
 
     def __init__(self, path: str, split: str, *, height: int, width: int, episodes_per_shard: int = 64,
                  encoder: Any = None, progress: bool = True, description: str = "",
-                 scene_signature: str | None = None, action_space: dict | None = None):
+                 scene_signature: str | None = None, action_space: dict | None = None,
+                 pair_goal: str | None = None):
+        from clover_jax.data.rlds_format import PAIR_GOALS
+
+        if pair_goal is not None and pair_goal not in PAIR_GOALS:
+            raise ValueError(f"pair_goal must be None or one of {PAIR_GOALS}, got {pair_goal!r}")
         if not split or not split.replace("_", "").isalnum():
             raise ValueError(f"split name must be alphanumeric/underscore, got {split!r}")
         if episodes_per_shard < 1:
@@ -311,6 +321,9 @@ class RLDSWriter:
         self.action_space = dict(action_space) if action_space else None
         if self.action_space:
             self.config["action_space"] = self.action_space
+        self.pair_goal = pair_goal
+        if self.pair_goal:
+            self.config["pair_goal"] = self.pair_goal
         with _locked(self.path):
             self._check_other_splits()
             prog = read_json(progress_path(self.path, split))
@@ -337,6 +350,9 @@ class RLDSWriter:
         if meta and meta.get("action_space") != self.action_space:
             raise DatasetFormatError(f"{self.path!r} holds actions in the action space {meta.get('action_space')}; "
                                      f"cannot add split {self.split!r} with actions in {self.action_space}")
+        if meta and meta.get("pair_goal") != self.pair_goal:
+            raise DatasetFormatError(f"{self.path!r} pairs frames with goals as {meta.get('pair_goal') or 'frame t + k'}; "
+                                     f"cannot add split {self.split!r} paired as {self.pair_goal or 'frame t + k'}")
 
     def _verify_shards(self):
         for s in self._prog["shards"]:
@@ -390,7 +406,8 @@ class RLDSWriter:
             self._prog["shards"].append(entry)
             write_json_atomic(progress_path(self.path, self.split), self._prog)
             write_tfds_metadata(self.path, self.height, self.width, description=self.description,
-                                scene_signature=self.scene_signature, action_space=self.action_space)
+                                scene_signature=self.scene_signature, action_space=self.action_space,
+                                pair_goal=self.pair_goal)
 
     def write(self, episodes: Iterable[dict], total: int | None = None) -> dict:
         """Write all `episodes` (fixed order) and mark the split complete; returns a summary dict.
@@ -449,7 +466,8 @@ class RLDSWriter:
                 self._prog["complete"] = True
                 write_json_atomic(progress_path(self.path, self.split), self._prog)
                 write_tfds_metadata(self.path, self.height, self.width, description=self.description,
-                                    scene_signature=self.scene_signature, action_space=self.action_space)
+                                    scene_signature=self.scene_signature, action_space=self.action_space,
+                                pair_goal=self.pair_goal)
         finally:
             if bar is not None:
                 bar.close()
@@ -463,8 +481,9 @@ class RLDSWriter:
 def write_split(path: str, split: str, episodes: Iterable[dict], *, height: int, width: int,
                 episodes_per_shard: int = 64, encoder: Any = None, progress: bool = True,
                 total: int | None = None, scene_signature: str | None = None,
-                action_space: dict | None = None) -> dict:
+                action_space: dict | None = None, pair_goal: str | None = None) -> dict:
     """Convenience: RLDSWriter(...).write(episodes); resumes when `path` holds a partial split."""
     w = RLDSWriter(path, split, height=height, width=width, episodes_per_shard=episodes_per_shard,
-                   encoder=encoder, progress=progress, scene_signature=scene_signature, action_space=action_space)
+                   encoder=encoder, progress=progress, scene_signature=scene_signature, action_space=action_space,
+                   pair_goal=pair_goal)
     return w.write(episodes, total=total)

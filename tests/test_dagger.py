@@ -63,3 +63,41 @@ def test_dagger_collects_expert_finishes_from_policy_states(tmp_path):
         assert all(e.startswith("dagger-A-") for e in table.episode_ids)
         assert table.num_frames == stats["expert_steps"] and len(table.seg_start) == len(table.episode_ids)
     assert dagger.collect(config, out, progress=False) == {}  # complete: nothing to redo
+
+
+def test_held_goal_label_commands_the_goal_tool_pose():
+    """data_pipelines.held_goal_dagger's label: the action that moves the commanded pose (target
+    frame) or the tool (tool frame) onto the goal frame's tool pose, clipped, angles wrapped; the
+    gripper label is the goal's last gripper command."""
+    from data_pipelines.held_goal_dagger import held_goal_label
+
+    ro = np.zeros((2, 15), np.float32)
+    ro[:, 0:3] = [[0.10, 0.0, 0.5], [0.0, 0.0, 0.5]]
+    ro[:, 3:6] = [[0.0, 0.0, 3.13], [0.0, 0.0, 0.0]]
+    goal = np.zeros((2, 15), np.float32)
+    goal[:, 0:3] = [[0.11, 0.0, 0.5], [0.0, 0.5, 0.5]]
+    goal[:, 3:6] = [[0.0, 0.0, -3.13], [0.0, 0.0, 0.02]]
+    goal[:, 14] = [1.0, -1.0]
+    info = {"target_pos": jnp.asarray(ro[:, 0:3]) + jnp.asarray([[0.005, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+            "target_euler": jnp.asarray(ro[:, 3:6])}
+    a = np.asarray(held_goal_label(info, jnp.asarray(ro), jnp.asarray(goal), "target", 0.02, 0.05))
+    np.testing.assert_allclose(a[0, :3], [0.25, 0.0, 0.0], atol=1e-5)  # 1 cm to go from a target 0.5 cm ahead
+    np.testing.assert_allclose(a[0, 5], (2 * np.pi - 6.26) / 0.05, atol=1e-3)  # the short way across +-pi
+    np.testing.assert_allclose(a[1, :6], [0.0, 1.0, 0.0, 0.0, 0.0, 0.4], atol=1e-5)  # clipped to 1
+    np.testing.assert_array_equal(a[:, 6], [1.0, -1.0])
+    t = np.asarray(held_goal_label(info, jnp.asarray(ro), jnp.asarray(goal), "tool", 0.02, 0.05))
+    np.testing.assert_allclose(t[0, :3], [0.5, 0.0, 0.0], atol=1e-5)  # from the tool itself
+    with pytest.raises(ValueError, match="unknown action frame"):
+        held_goal_label(info, jnp.asarray(ro), jnp.asarray(goal), "world", 0.02, 0.05)
+
+
+def test_held_goal_config_errors_are_clear():
+    from data_pipelines.held_goal_dagger import check_config, get_config
+
+    c = get_config("tiny")
+    check_config(c)
+    for key, bad in (("idm_steps", 0), ("rounds", 0), ("ahead_max", 0), ("action_noise", -0.1)):
+        c2 = get_config("tiny")
+        c2[key] = bad
+        with pytest.raises(ValueError, match=key):
+            check_config(c2)

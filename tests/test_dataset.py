@@ -453,3 +453,41 @@ def test_concatenated_tables_and_the_mixture_loader(dataset, table, tmp_path):
     assert src.statistics()["dataset"]["fingerprint"] == table.fingerprint == dataset_statistics(table)["fingerprint"]
     assert src.norm["depth_mean"] == stats_before["depth_mean"]
     assert policy_data_source(c, "eval").table.split == "validation"
+
+
+def test_held_goal_pairs_take_the_episode_last_frame_as_goal(table, tmp_path):
+    """A dataset recorded with pair_goal "last_frame" (data_pipelines.held_goal_dagger) pairs every
+    frame with its episode's last frame and keeps the recorded label; mixed with demonstrations,
+    `held_goal_repeat` lists its anchors that many times per epoch, and the planner refuses it."""
+    path = str(tmp_path / "held")
+    _write(path, "train", n=2, pair_goal="last_frame")
+    with open(os.path.join(path, "metadata.json")) as f:
+        assert json.load(f)["pair_goal"] == "last_frame"
+    held = FrameTable.load(path, "train", height=H, width=W)
+    assert held.goal_last.all() and not table.goal_last.any()
+    mix = FrameTable.concatenate([table, held])
+    np.testing.assert_array_equal(mix.goal_last, np.r_[np.zeros(len(table.seg_start), bool),
+                                                       np.ones(len(held.seg_start), bool)])
+    ld = PolicyPairLoader(mix, 64, seed=2, k_max=3, hold_fraction=0.3, held_goal_repeat=3)
+    pairs = lambda tb: int(np.sum(tb.seg_end - tb.seg_start - 1))  # frames with a later frame in their segment
+    assert ld.statistics()["held_goal_pairs"] == 3 * pairs(held) and int((~ld.held).sum()) == pairs(table)
+    seen_held = 0
+    for step in range(int(np.ceil(ld.steps_per_epoch))):
+        rows, ep = ld.sample_ids(step)
+        t = ld.anchors[rows]
+        h = ld.held[rows]
+        b = ld.batch_at(step)
+        last = mix.seg_end[mix.frame_seg[t]] - 1
+        np.testing.assert_array_equal(b["goal_steps"][h], (last - t)[h])  # the episode's last frame, never a hold pair
+        np.testing.assert_array_equal(b["action"][h], mix.action[t[h]])
+        assert b["goal_steps"][~h].max() <= 3
+        seen_held += int(h.sum())
+    assert seen_held >= 3 * pairs(held) - 64  # listed three times per epoch (the last batch may wrap)
+    with pytest.raises(ValueError, match="held_goal_repeat must be an integer >= 1"):
+        PolicyPairLoader(mix, 8, held_goal_repeat=0)
+    with pytest.raises(DatasetFormatError, match="held goal"):
+        PlannerClipLoader(held, 2, encoder=HashEncoder())
+    with pytest.raises(ValueError, match="pair_goal must be None or one of"):
+        RLDSWriter(str(tmp_path / "bad"), "train", height=H, width=W, pair_goal="first_frame")
+    with pytest.raises(DatasetFormatError, match="pairs frames with goals as last_frame"):
+        RLDSWriter(path, "validation", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder())

@@ -116,6 +116,9 @@ def _base() -> ml_collections.ConfigDict:
     # further training datasets appended to data.path's train split, comma-separated (e.g. the
     # expert-relabelled on-policy data of data_pipelines.dagger; beyond the paper; "" = none)
     c.data.extra_train_paths = ""
+    # times each held-goal pair (a dataset with pair_goal "last_frame", data_pipelines.held_goal_dagger)
+    # is drawn per epoch relative to a demonstration pair
+    c.data.held_goal_repeat = 1
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

@@ -30,6 +30,10 @@ wrapped euler difference / rot_scale, clipped to [-1, 1], instead of the expert'
 (which points at its waypoint, beyond the goal frame). With `motion_offset` d > 0 (beyond the
 paper's recipe; the IDM's model.motion_offset) a pair also holds the frame max(t - d, s), s the
 segment's first frame: the controller starts every subtask with an empty history the same way.
+A segment of a dataset whose metadata records pair_goal "last_frame" (data_pipelines.held_goal_dagger)
+pairs every frame with the segment's last frame instead, with its recorded (already relabelled)
+action; `held_goal_repeat` r lists those anchors r times per epoch. No hold pair and no goal
+relabelling applies to them.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -53,7 +57,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from clover_jax.data.rlds_format import ROBOT_OBS_DIM, DatasetFormatError, open_split, read_json, write_json_atomic
+from clover_jax.data.rlds_format import (PAIR_GOALS, ROBOT_OBS_DIM, DatasetFormatError, open_split, read_json,
+                                         write_json_atomic)
 from clover_jax.envs.layout import GRIPPER_MAX_WIDTH, GRIPPER_WIDTH, TCP_EULER, TCP_POS
 
 STATS_VERSION = 3
@@ -91,6 +96,9 @@ class FrameTable:
         None for data that predates it or was not rendered from the scenes)
     action_space: the env action space the actions were taken in (metadata.json; None for data
         that predates it: the legacy target frame, clover_jax.envs.env.LEGACY_ACTION_SPACE)
+    seg_goal_last bool [G] (None: all False): the segment's policy pairs take its last frame as
+        every frame's goal (metadata "pair_goal" = "last_frame", data_pipelines.held_goal_dagger)
+        instead of frame t + k
     """
 
     path: str
@@ -113,6 +121,14 @@ class FrameTable:
     fingerprint: str
     scene_signature: str | None = None
     action_space: dict | None = None
+    seg_goal_last: np.ndarray | None = None
+
+    @property
+    def goal_last(self) -> np.ndarray:
+        """seg_goal_last as a bool array [G] (all False when unset)."""
+        if self.seg_goal_last is None:
+            return np.zeros(len(self.seg_start), bool)
+        return np.asarray(self.seg_goal_last, bool)
 
     @property
     def num_frames(self) -> int:
@@ -123,6 +139,9 @@ class FrameTable:
              require_complete: bool = True, progress: bool = False) -> "FrameTable":
         """Decode split `split` of the dataset in `path` (errors: see rlds_format.open_split)."""
         source, meta = open_split(path, split, height=height, width=width, require_complete=require_complete)
+        pair_goal = meta.get("pair_goal")
+        if pair_goal is not None and pair_goal not in PAIR_GOALS:
+            raise DatasetFormatError(f"{path!r} records pair_goal {pair_goal!r}; this reader knows {PAIR_GOALS}")
         prog = meta["splits"][split]
         H, W = int(meta["height"]), int(meta["width"])
         n_eps = len(source)
@@ -176,7 +195,8 @@ class FrameTable:
                    robot_obs=robot_obs, frame_seg=frame_seg, seg_start=np.asarray(seg_start, np.int64), seg_end=np.asarray(seg_end, np.int64),
                    seg_sentence=np.asarray(seg_sentence, np.int32), seg_task=seg_task, sentences=list(sentences),
                    sentence_emb=np.stack(emb), episode_ids=ids, episode_scene=scenes, fingerprint=fp,
-                   scene_signature=meta.get("scene_signature"), action_space=meta.get("action_space"))
+                   scene_signature=meta.get("scene_signature"), action_space=meta.get("action_space"),
+                   seg_goal_last=np.full(len(seg_start), pair_goal == "last_frame") if pair_goal else None)
 
     @classmethod
     def concatenate(cls, tables: list["FrameTable"]) -> "FrameTable":
@@ -226,7 +246,9 @@ class FrameTable:
                    sentences=list(sentences), sentence_emb=np.stack(emb),
                    episode_ids=sum((list(tb.episode_ids) for tb in tables), []),
                    episode_scene=sum((list(tb.episode_scene) for tb in tables), []), fingerprint=fp,
-                   scene_signature=first.scene_signature, action_space=first.action_space)
+                   scene_signature=first.scene_signature, action_space=first.action_space,
+                   seg_goal_last=(np.concatenate([tb.goal_last for tb in tables])
+                                  if any(tb.seg_goal_last is not None for tb in tables) else None))
 
 
 def compute_statistics(table: FrameTable) -> dict:
@@ -505,6 +527,9 @@ class PlannerClipLoader(_IndexedLoader):
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, num_frames: int = 8, stride: int = 5,
                  encoder: Any = None, stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4):
         super().__init__(table, batch_size, seed, prefetch)
+        if table.goal_last.any():
+            raise DatasetFormatError(f"{table.path!r} pairs frames with a held goal (pair_goal 'last_frame'): "
+                                     "its episodes are policy relabelling data, not videos for the planner")
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
         self.num_frames, self.stride = int(num_frames), int(stride)
@@ -561,7 +586,7 @@ class PolicyPairLoader(_IndexedLoader):
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
                  extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
-                 motion_offset: int = 0):
+                 motion_offset: int = 0, held_goal_repeat: int = 1):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
@@ -577,8 +602,16 @@ class PolicyPairLoader(_IndexedLoader):
                 raise ValueError(f"goal_relabel needs tool-frame data (actions relative to the tool's pose); {table.path!r} "
                                  f"records the action space {space or 'none (the legacy target frame)'}")
             self._scales = (float(space["pos_scale"]), float(space["rot_scale"]))
+        if isinstance(held_goal_repeat, bool) or int(held_goal_repeat) != held_goal_repeat or held_goal_repeat < 1:
+            raise ValueError(f"held_goal_repeat must be an integer >= 1, got {held_goal_repeat!r}")
+        self.held_goal_repeat = int(held_goal_repeat)
         last = table.seg_end[table.frame_seg] - 1
-        self.anchors = np.nonzero(np.arange(table.num_frames) < last)[0].astype(np.int64)
+        anchors = np.nonzero(np.arange(table.num_frames) < last)[0].astype(np.int64)
+        held = table.goal_last[table.frame_seg[anchors]]
+        if self.held_goal_repeat > 1 and held.any():
+            anchors = np.concatenate([anchors[~held]] + [anchors[held]] * self.held_goal_repeat)
+        self.anchors = anchors
+        self.held = table.goal_last[table.frame_seg[self.anchors]]  # goal = the segment's last frame
         self.room = np.minimum(last[self.anchors] - self.anchors, self.k_max)  # k in [1, room]
         if self.num_anchors == 0:
             raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment has two frames")
@@ -592,6 +625,7 @@ class PolicyPairLoader(_IndexedLoader):
                 "extra_paths": list(self.extra_paths),
                 **self.norm, "k_max": self.k_max, "hold_fraction": self.hold_fraction,
                 "goal_relabel": self.goal_relabel, "motion_offset": self.motion_offset,
+                "held_goal_repeat": self.held_goal_repeat, "held_goal_pairs": int(self.held.sum()),
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -604,14 +638,19 @@ class PolicyPairLoader(_IndexedLoader):
         return u
 
     def goal_offsets(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
-        """k per sample: uniform in [1, room], a pure function of (seed, epoch, anchor row)."""
-        return 1 + np.floor(self._uniform(rows, epochs, 1) * self.room[rows]).astype(np.int64)
+        """k per sample: uniform in [1, room], a pure function of (seed, epoch, anchor row); for a
+        held-goal anchor the offset to its segment's last frame."""
+        k = 1 + np.floor(self._uniform(rows, epochs, 1) * self.room[rows]).astype(np.int64)
+        if self.held.any():
+            t = self.anchors[rows]
+            k = np.where(self.held[rows], self.table.seg_end[self.table.frame_seg[t]] - 1 - t, k)
+        return k
 
     def hold_mask(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
         """bool per sample: a hold pair (goal = current, arm label 0), with probability hold_fraction."""
         if self.hold_fraction == 0.0:
             return np.zeros(len(rows), bool)
-        return self._uniform(rows, epochs, 2) < self.hold_fraction
+        return (self._uniform(rows, epochs, 2) < self.hold_fraction) & ~self.held[rows]
 
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]
@@ -620,12 +659,13 @@ class PolicyPairLoader(_IndexedLoader):
         g = t + k
         tb = self.table
         action = tb.action[t].copy()
-        if self.goal_relabel:
+        if self.goal_relabel:  # held-goal pairs keep their recorded labels (already relabelled)
             pos_scale, rot_scale = self._scales
             ro = tb.robot_obs
             d_euler = np.angle(np.exp(1j * (ro[g, TCP_EULER] - ro[t, TCP_EULER])))  # wrapped to (-pi, pi]
-            action[:, :3] = np.clip((ro[g, TCP_POS] - ro[t, TCP_POS]) / pos_scale, -1.0, 1.0)
-            action[:, 3:6] = np.clip(d_euler / rot_scale, -1.0, 1.0)
+            keep = self.held[rows][:, None]
+            action[:, :3] = np.where(keep, action[:, :3], np.clip((ro[g, TCP_POS] - ro[t, TCP_POS]) / pos_scale, -1.0, 1.0))
+            action[:, 3:6] = np.where(keep, action[:, 3:6], np.clip(d_euler / rot_scale, -1.0, 1.0))
         action[hold, :6] = 0.0
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
@@ -706,4 +746,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
                             extra_paths=extra if ds_split == "train" else (),
                             hold_fraction=float(config.data.get("hold_fraction", 0.0)),
                             goal_relabel=bool(config.data.get("goal_relabel", False)),
+                            held_goal_repeat=int(config.data.get("held_goal_repeat", 1)),
                             motion_offset=int(config.model.get("motion_offset", 0)))

@@ -62,6 +62,8 @@ ROBOT_OBS_DIM = 15
 SCENE_OBS_DIM = 24
 ACTION_DIM = 7
 SCENES = ("A", "B", "C", "D")
+# metadata "pair_goal": how the policy loader pairs frames with goals (absent: frame t with t + k)
+PAIR_GOALS = ("last_frame",)  # every frame with its episode's last frame
 
 
 class DatasetFormatError(ValueError):
