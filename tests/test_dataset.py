@@ -483,6 +483,22 @@ def test_held_goal_pairs_take_the_episode_last_frame_as_goal(table, tmp_path):
         assert b["goal_steps"][~h].max() <= 3
         seen_held += int(h.sum())
     assert seen_held >= 3 * pairs(held) - 64  # listed three times per epoch (the last batch may wrap)
+    # held_goal_gain: the arm label from the frames' tool poses (legacy action space: 0.02 m, 0.05 rad)
+    lg = PolicyPairLoader(mix, 64, seed=2, k_max=3, held_goal_gain=0.5)
+    rows, ep = lg.sample_ids(0)
+    t, h = lg.anchors[rows], lg.held[rows]
+    g = t + lg.goal_offsets(rows, ep)
+    b = lg.batch_at(0)
+    ro = mix.robot_obs
+    np.testing.assert_allclose(b["action"][h, :3], np.clip(0.5 * (ro[g[h], 0:3] - ro[t[h], 0:3]) / 0.02, -1, 1),
+                               rtol=1e-5, atol=1e-6)
+    d = np.angle(np.exp(1j * (ro[g[h], 3:6] - ro[t[h], 3:6])))
+    np.testing.assert_allclose(b["action"][h, 3:6], np.clip(0.5 * d / 0.05, -1, 1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(b["action"][h, 6], mix.action[t[h], 6])
+    np.testing.assert_array_equal(b["action"][~h], mix.action[t[~h]])  # demonstrations keep theirs
+    assert h.any() and lg.statistics()["held_goal_gain"] == 0.5
+    with pytest.raises(ValueError, match="held_goal_gain must be in"):
+        PolicyPairLoader(mix, 8, held_goal_gain=1.5)
     with pytest.raises(ValueError, match="held_goal_repeat must be an integer >= 1"):
         PolicyPairLoader(mix, 8, held_goal_repeat=0)
     with pytest.raises(DatasetFormatError, match="held goal"):

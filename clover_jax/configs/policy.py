@@ -119,6 +119,9 @@ def _base() -> ml_collections.ConfigDict:
     # times each held-goal pair (a dataset with pair_goal "last_frame", data_pipelines.held_goal_dagger)
     # is drawn per epoch relative to a demonstration pair
     c.data.held_goal_repeat = 1
+    # > 0: held-goal arm labels g * (goal tool pose - current tool pose) / action scale instead of the
+    # recorded ones (which count from the env's commanded target, unseen in the frames); 0 = recorded
+    c.data.held_goal_gain = 0.0
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

@@ -33,7 +33,10 @@ segment's first frame: the controller starts every subtask with an empty history
 A segment of a dataset whose metadata records pair_goal "last_frame" (data_pipelines.held_goal_dagger)
 pairs every frame with the segment's last frame instead, with its recorded (already relabelled)
 action; `held_goal_repeat` r lists those anchors r times per epoch. No hold pair and no goal
-relabelling applies to them.
+relabelling applies to them. With `held_goal_gain` g > 0 their arm label is recomputed from what
+the frames show instead: g * (the goal's tool pose - the current tool pose) / the action scales
+(the angle wrapped), clipped to [-1, 1]; the recorded label counts from the env's commanded
+target, which the frames do not show.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -586,7 +589,7 @@ class PolicyPairLoader(_IndexedLoader):
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
                  extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
-                 motion_offset: int = 0, held_goal_repeat: int = 1):
+                 motion_offset: int = 0, held_goal_repeat: int = 1, held_goal_gain: float = 0.0):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
@@ -601,10 +604,17 @@ class PolicyPairLoader(_IndexedLoader):
             if space.get("frame") != "tool":
                 raise ValueError(f"goal_relabel needs tool-frame data (actions relative to the tool's pose); {table.path!r} "
                                  f"records the action space {space or 'none (the legacy target frame)'}")
-            self._scales = (float(space["pos_scale"]), float(space["rot_scale"]))
         if isinstance(held_goal_repeat, bool) or int(held_goal_repeat) != held_goal_repeat or held_goal_repeat < 1:
             raise ValueError(f"held_goal_repeat must be an integer >= 1, got {held_goal_repeat!r}")
         self.held_goal_repeat = int(held_goal_repeat)
+        if not (np.isfinite(held_goal_gain) and 0.0 <= float(held_goal_gain) <= 1.0):
+            raise ValueError(f"held_goal_gain must be in [0, 1] (0: the recorded labels), got {held_goal_gain!r}")
+        self.held_goal_gain = float(held_goal_gain)
+        if self.held_goal_gain or self.goal_relabel:
+            from clover_jax.envs.env import recorded_action_space
+
+            space = recorded_action_space({"action_space": table.action_space})
+            self._scales = (float(space["pos_scale"]), float(space["rot_scale"]))
         last = table.seg_end[table.frame_seg] - 1
         anchors = np.nonzero(np.arange(table.num_frames) < last)[0].astype(np.int64)
         held = table.goal_last[table.frame_seg[anchors]]
@@ -626,6 +636,7 @@ class PolicyPairLoader(_IndexedLoader):
                 **self.norm, "k_max": self.k_max, "hold_fraction": self.hold_fraction,
                 "goal_relabel": self.goal_relabel, "motion_offset": self.motion_offset,
                 "held_goal_repeat": self.held_goal_repeat, "held_goal_pairs": int(self.held.sum()),
+                "held_goal_gain": self.held_goal_gain,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -666,6 +677,13 @@ class PolicyPairLoader(_IndexedLoader):
             keep = self.held[rows][:, None]
             action[:, :3] = np.where(keep, action[:, :3], np.clip((ro[g, TCP_POS] - ro[t, TCP_POS]) / pos_scale, -1.0, 1.0))
             action[:, 3:6] = np.where(keep, action[:, 3:6], np.clip(d_euler / rot_scale, -1.0, 1.0))
+        if self.held_goal_gain:
+            pos_scale, rot_scale = self._scales
+            ro, h = tb.robot_obs, self.held[rows]
+            d_euler = np.angle(np.exp(1j * (ro[g, TCP_EULER] - ro[t, TCP_EULER])))
+            g_ = self.held_goal_gain
+            action[h, :3] = np.clip(g_ * (ro[g[h], TCP_POS] - ro[t[h], TCP_POS]) / pos_scale, -1.0, 1.0)
+            action[h, 3:6] = np.clip(g_ * d_euler[h] / rot_scale, -1.0, 1.0)
         action[hold, :6] = 0.0
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
@@ -747,4 +765,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
                             hold_fraction=float(config.data.get("hold_fraction", 0.0)),
                             goal_relabel=bool(config.data.get("goal_relabel", False)),
                             held_goal_repeat=int(config.data.get("held_goal_repeat", 1)),
+                            held_goal_gain=float(config.data.get("held_goal_gain", 0.0)),
                             motion_offset=int(config.model.get("motion_offset", 0)))
