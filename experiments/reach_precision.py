@@ -72,6 +72,7 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     from clover_jax.envs.env import InitialCondition
     from clover_jax.envs.experts import ScriptedExpert
     from clover_jax.envs.rollout import rollout_subtask
+    from clover_jax.envs.rotations import wrap_angle
     from clover_jax.models.policy import cosine_distance
     from experiments.embedding_distance import spearman
 
@@ -87,6 +88,8 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     cond = jax.tree.map(lambda *x: jnp.stack(x), *conds)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(chain_seed), i))(jnp.arange(len(conds)))
     tcp_of = lambda st: st.obs["robot_obs"][:, layout.TCP_POS]
+    yaw_of = lambda st: st.obs["robot_obs"][:, layout.TCP_EULER][:, 2]
+    width_of = lambda st: st.obs["robot_obs"][:, layout.GRIPPER_WIDTH]
 
     @jax.jit
     def expert_part(keys, cond, task_ids):
@@ -108,6 +111,8 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
         e_goal = ctrl.embed(params, goal_b.obs["rgb"], goal_b.obs["depth"], "goal")
         p_goal = tcp_of(goal_b)
         step = jax.vmap((idm_env or env).step)
+        off_goal = lambda st: (jnp.abs(wrap_angle(yaw_of(st) - yaw_of(goal_b))), jnp.abs(width_of(st) - width_of(goal_b)),
+                               cosine_distance(ctrl.embed(params, st.obs["rgb"], st.obs["depth"], "cur"), e_goal))
 
         def body(st, _):
             e_cur = ctrl.embed(params, st.obs["rgb"], st.obs["depth"], "cur")
@@ -117,10 +122,11 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
             st = step(st, a)
             return st, (jnp.linalg.norm(tcp_of(st) - p_goal, axis=-1), before)
 
-        _, (dist, before) = jax.lax.scan(body, start_b, None, length=steps)
-        return jnp.linalg.norm(tcp_of(start_b) - p_goal, axis=-1), dist, before  # [B], [steps, B], 2 x [steps, B]
+        final, (dist, before) = jax.lax.scan(body, start_b, None, length=steps)
+        # [B], [steps, B], 2 x [steps, B], 3 x [B] (yaw error, finger-width difference, D at the end)
+        return jnp.linalg.norm(tcp_of(start_b) - p_goal, axis=-1), dist, before, off_goal(final)
 
-    d0, dist, (tool_before, emb_before) = jax.device_get(idm_part(start_b, goal_b, gain_b))
+    d0, dist, (tool_before, emb_before), (yaw_end, width_end, d_end) = jax.device_get(idm_part(start_b, goal_b, gain_b))
     lags = np.asarray(jax.device_get(lags))
     out = {"chains": n, "chain_seed": chain_seed, "lead": lead, "ahead": ahead, "steps": steps,
            "expert_tracking_lag_m": {"median": float(np.median(lags)), "p90": float(np.percentile(lags, 90))},
@@ -144,6 +150,16 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
                "final_median_m": float(np.median(dist[-1, sl])), "min_m": float(np.mean(dist[:, sl].min(0))),
                "final_within_1cm": float(np.mean(dist[-1, sl] < 0.01)),
                "final_within_2cm": float(np.mean(dist[-1, sl] < 0.02)),
+               # what else than the tool's position the reach test's D sees at the end
+               "final_yaw_error_deg_median": float(np.degrees(np.median(yaw_end[sl]))),
+               "final_yaw_within_5deg": float(np.mean(yaw_end[sl] < np.radians(5.0))),
+               "final_finger_width_diff_mm_median": float(1000 * np.median(width_end[sl])),
+               "final_D_median": float(np.median(d_end[sl])),
+               "final_D_below_0.02": float(np.mean(d_end[sl] < 0.02)),
+               "final_per_episode": {"tool_m": [float(x) for x in dist[-1, sl]],
+                                     "yaw_error_deg": [float(x) for x in np.degrees(yaw_end[sl])],
+                                     "finger_width_diff_mm": [float(x) for x in 1000 * width_end[sl]],
+                                     "D": [float(x) for x in d_end[sl]]},
                "per_step_mean_m": [float(x) for x in dist[:, sl].mean(1)]}
         out["gains"][f"{g:g}"] = row
     return out
@@ -172,18 +188,21 @@ def main(argv=None):
     out = run(a.chains, a.chain_seed, a.lead, a.ahead, a.steps, gains, a.idm_ckpt, action_frame=a.action_frame)
     print(f"expert tracking lag (target - tool): median {100 * out['expert_tracking_lag_m']['median']:.1f} cm, "
           f"p90 {100 * out['expert_tracking_lag_m']['p90']:.1f} cm", file=sys.stderr)
-    print("| gain | start (cm) | after 5 | after 10 | final | min | final < 1 cm | < 2 cm |", file=sys.stderr)
+    print("| gain | start (cm) | after 5 | after 10 | final | min | final < 1 cm | < 2 cm | final yaw err (deg, median) "
+          "| finger width diff (mm, median) | final D (median) | final D < 0.02 |", file=sys.stderr)
     for g, r in out["gains"].items():
         print(f"| {g} | {100 * r['start_m']:.1f} | {100 * r['after_5_m']:.1f} | {100 * r['after_10_m']:.1f} | "
               f"{100 * r['final_m']:.1f} | {100 * r['min_m']:.1f} | {r['final_within_1cm']:.0%} | "
-              f"{r['final_within_2cm']:.0%} |", file=sys.stderr)
+              f"{r['final_within_2cm']:.0%} | {r['final_yaw_error_deg_median']:.1f} | "
+              f"{r['final_finger_width_diff_mm_median']:.1f} | {r['final_D_median']:.3f} | {r['final_D_below_0.02']:.0%} |",
+              file=sys.stderr)
     print("embedding distance D(now, goal) against the tool's distance to the goal: "
           + json.dumps(out["embedding_distance"]), file=sys.stderr)
     if a.out:
         os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)
-    print(json.dumps({g: {k: v for k, v in r.items() if k != "per_step_mean_m"} for g, r in out["gains"].items()}))
+    print(json.dumps({g: {k: v for k, v in r.items() if k not in ("per_step_mean_m", "final_per_episode")} for g, r in out["gains"].items()}))
 
 
 if __name__ == "__main__":

@@ -545,6 +545,9 @@ def test_reach_precision_measures_the_tool_distance_per_gain(env16, idm):
     for row in out["gains"].values():
         assert len(row["per_step_mean_m"]) == 3
         assert all(np.isfinite(row["per_step_mean_m"])) and row["min_m"] >= 0
+        ends = row["final_per_episode"]
+        assert all(len(v) == 2 for v in ends.values()) and min(ends["yaw_error_deg"]) >= 0
+        assert 0 <= row["final_D_below_0.02"] <= 1 and row["final_D_median"] == np.median(ends["D"])
     assert out["gains"]["1"]["start_m"] == out["gains"]["2"]["start_m"]  # the same starts for every gain
     assert np.isfinite(out["expert_tracking_lag_m"]["median"])
     assert out["embedding_distance"]["states"] == 2 * 2 * 3

@@ -101,3 +101,33 @@ def test_held_goal_config_errors_are_clear():
         c2[key] = bad
         with pytest.raises(ValueError, match=key):
             check_config(c2)
+
+
+@pytest.mark.slow
+def test_held_goal_collector_writes_pairs_towards_one_goal(tmp_path):
+    """Tiny IDM acts towards one fixed goal; each episode is its visited frames then the goal frame,
+    the dataset records pair_goal 'last_frame', and a re-run has nothing to redo."""
+    from clover_jax.configs.policy import get_config as policy_config
+    from clover_jax.data.loaders import FrameTable, PolicyPairLoader
+    from data_pipelines import held_goal_dagger
+    from experiments.train_policy import run
+
+    pc = policy_config("tiny")
+    pc.train.update(dict(num_steps=2, steps_per_call=2, batch_size=4, log_every=2, eval_every=2, eval_batches=1,
+                         ckpt_every=2))
+    run(pc, str(tmp_path / "idm"), progress=False, tensorboard=False)
+    config = held_goal_dagger.get_config("tiny")
+    config.idm_ckpt = str(tmp_path / "idm")
+    out = str(tmp_path / "held")
+    stats = held_goal_dagger.collect(config, out, progress=False)
+    n = config.rounds * config.episodes_per_scene
+    assert stats["episodes"] == n
+    table = FrameTable.load(out, "train", height=16, width=16)
+    assert table.goal_last.all() and len(table.episode_ids) == n
+    np.testing.assert_array_equal(table.seg_end - table.seg_start, config.idm_steps + 1)
+    np.testing.assert_array_equal(table.action[table.seg_end - 1, :6], 0.0)  # at the goal: stay
+    ld = PolicyPairLoader(table, 4, seed=0)
+    assert ld.num_anchors == n * config.idm_steps
+    with open(os.path.join(out, "held_goal-train.json")) as f:
+        assert json.load(f)["episodes"] == n
+    assert held_goal_dagger.collect(config, out, progress=False) == {}
