@@ -185,20 +185,26 @@ def collect(config, out: str, progress: bool = True) -> dict:
     return stats
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def collector_args(argv, description: str, make_config, default_out: str):
+    """(config, args) of an on-policy data collector's command line: --preset, --out, --idm_ckpt,
+    --no_progress and --config.key=value overrides of make_config(preset)."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("--preset", default="cpu")
-    p.add_argument("--out", default="data/clover_dagger/1.0.0")
+    p.add_argument("--out", default=default_out)
     p.add_argument("--idm_ckpt", default=None, help="the IDM that acts (default: the config's)")
     p.add_argument("--no_progress", action="store_true")
     args, rest = p.parse_known_args(argv)
     bad = [x for x in rest if not x.startswith("--config.")]
     if bad:
         p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
-    config = apply_overrides(get_config(args.preset), rest)
+    config = apply_overrides(make_config(args.preset), rest)
     if args.idm_ckpt:
         config.idm_ckpt = args.idm_ckpt
     return config, args
+
+
+def parse_args(argv=None):
+    return collector_args(argv, __doc__.splitlines()[0], get_config, "data/clover_dagger/1.0.0")
 
 
 def main(argv=None):

@@ -30,7 +30,6 @@ complete shard); counts in `held_goal-train.json`.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -40,7 +39,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from clover_jax.configs.overrides import apply_overrides
 from clover_jax.envs import layout
 from clover_jax.envs import scene as scene_lib
 from clover_jax.envs import tasks
@@ -49,7 +47,7 @@ from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.rollout import rollout_subtask
 from clover_jax.envs.rotations import wrap_angle
 from data_pipelines import generate
-from data_pipelines.dagger import idm_env_config
+from data_pipelines.dagger import collector_args, idm_env_config
 from data_pipelines.rlds_dataset import RLDSWriter
 
 PAIR_GOAL = "last_frame"
@@ -227,19 +225,7 @@ def collect(config, out: str, progress: bool = True) -> dict:
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--out", default="data/clover_held_goal/1.0.0")
-    p.add_argument("--idm_ckpt", default=None, help="the IDM that acts (default: the config's)")
-    p.add_argument("--no_progress", action="store_true")
-    args, rest = p.parse_known_args(argv)
-    bad = [x for x in rest if not x.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognised arguments: {' '.join(bad)} (config overrides look like --config.key=value)")
-    config = apply_overrides(get_config(args.preset), rest)
-    if args.idm_ckpt:
-        config.idm_ckpt = args.idm_ckpt
-    return config, args
+    return collector_args(argv, __doc__.splitlines()[0], get_config, "data/clover_held_goal/1.0.0")
 
 
 def main(argv=None):

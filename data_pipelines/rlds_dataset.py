@@ -467,7 +467,7 @@ class RLDSWriter:
                 write_json_atomic(progress_path(self.path, self.split), self._prog)
                 write_tfds_metadata(self.path, self.height, self.width, description=self.description,
                                     scene_signature=self.scene_signature, action_space=self.action_space,
-                                pair_goal=self.pair_goal)
+                                    pair_goal=self.pair_goal)
         finally:
             if bar is not None:
                 bar.close()

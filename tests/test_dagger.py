@@ -37,19 +37,25 @@ def test_per_episode_budgets_are_checked_before_anything_runs():
         rollout_subtask(None, Batched(), jnp.zeros(2, jnp.int32), None, budget=jnp.array([1, 2, 3]))
 
 
-@pytest.mark.slow
-def test_dagger_collects_expert_finishes_from_policy_states(tmp_path):
-    """Tiny IDM (a few steps of training on synthetic data) acts, the expert finishes; the written
-    episodes load as a FrameTable and mix into the policy's training source."""
+def _train_tiny_idm(workdir: str) -> None:
+    """A tiny IDM (2 steps on synthetic data) written to `workdir`, for the collectors to act with."""
     from clover_jax.configs.policy import get_config as policy_config
-    from clover_jax.data.loaders import FrameTable
-    from data_pipelines import dagger
     from experiments.train_policy import run
 
     pc = policy_config("tiny")
     pc.train.update(dict(num_steps=2, steps_per_call=2, batch_size=4, log_every=2, eval_every=2, eval_batches=1,
                          ckpt_every=2))
-    run(pc, str(tmp_path / "idm"), progress=False, tensorboard=False)
+    run(pc, workdir, progress=False, tensorboard=False)
+
+
+@pytest.mark.slow
+def test_dagger_collects_expert_finishes_from_policy_states(tmp_path):
+    """Tiny IDM (a few steps of training on synthetic data) acts, the expert finishes; the written
+    episodes load as a FrameTable and mix into the policy's training source."""
+    from clover_jax.data.loaders import FrameTable
+    from data_pipelines import dagger
+
+    _train_tiny_idm(str(tmp_path / "idm"))
     config = dagger.get_config("tiny")
     config.idm_ckpt = str(tmp_path / "idm")
     config.length_probs = (0.0, 1.0, 0.0, 0.0, 0.0)
@@ -107,15 +113,10 @@ def test_held_goal_config_errors_are_clear():
 def test_held_goal_collector_writes_pairs_towards_one_goal(tmp_path):
     """Tiny IDM acts towards one fixed goal; each episode is its visited frames then the goal frame,
     the dataset records pair_goal 'last_frame', and a re-run has nothing to redo."""
-    from clover_jax.configs.policy import get_config as policy_config
     from clover_jax.data.loaders import FrameTable, PolicyPairLoader
     from data_pipelines import held_goal_dagger
-    from experiments.train_policy import run
 
-    pc = policy_config("tiny")
-    pc.train.update(dict(num_steps=2, steps_per_call=2, batch_size=4, log_every=2, eval_every=2, eval_batches=1,
-                         ckpt_every=2))
-    run(pc, str(tmp_path / "idm"), progress=False, tensorboard=False)
+    _train_tiny_idm(str(tmp_path / "idm"))
     config = held_goal_dagger.get_config("tiny")
     config.idm_ckpt = str(tmp_path / "idm")
     out = str(tmp_path / "held")

@@ -663,6 +663,15 @@ class PolicyPairLoader(_IndexedLoader):
             return np.zeros(len(rows), bool)
         return (self._uniform(rows, epochs, 2) < self.hold_fraction) & ~self.held[rows]
 
+    def _tool_pose_label(self, t: np.ndarray, g: np.ndarray, gain: float) -> np.ndarray:
+        """Arm labels [P, 6] from the recorded tool poses of frames t and goals g [P]: gain x (goal -
+        current) / the action scales (the euler difference wrapped to (-pi, pi]), clipped to [-1, 1]."""
+        pos_scale, rot_scale = self._scales
+        ro = self.table.robot_obs
+        d_euler = np.angle(np.exp(1j * (ro[g, TCP_EULER] - ro[t, TCP_EULER])))
+        arm = np.concatenate([(ro[g, TCP_POS] - ro[t, TCP_POS]) / pos_scale, d_euler / rot_scale], axis=-1)
+        return np.clip(gain * arm, -1.0, 1.0)
+
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]
         hold = self.hold_mask(rows, epochs)
@@ -670,20 +679,11 @@ class PolicyPairLoader(_IndexedLoader):
         g = t + k
         tb = self.table
         action = tb.action[t].copy()
+        held = self.held[rows]
         if self.goal_relabel:  # held-goal pairs keep their recorded labels (already relabelled)
-            pos_scale, rot_scale = self._scales
-            ro = tb.robot_obs
-            d_euler = np.angle(np.exp(1j * (ro[g, TCP_EULER] - ro[t, TCP_EULER])))  # wrapped to (-pi, pi]
-            keep = self.held[rows][:, None]
-            action[:, :3] = np.where(keep, action[:, :3], np.clip((ro[g, TCP_POS] - ro[t, TCP_POS]) / pos_scale, -1.0, 1.0))
-            action[:, 3:6] = np.where(keep, action[:, 3:6], np.clip(d_euler / rot_scale, -1.0, 1.0))
+            action[~held, :6] = self._tool_pose_label(t[~held], g[~held], 1.0)
         if self.held_goal_gain:
-            pos_scale, rot_scale = self._scales
-            ro, h = tb.robot_obs, self.held[rows]
-            d_euler = np.angle(np.exp(1j * (ro[g, TCP_EULER] - ro[t, TCP_EULER])))
-            g_ = self.held_goal_gain
-            action[h, :3] = np.clip(g_ * (ro[g[h], TCP_POS] - ro[t[h], TCP_POS]) / pos_scale, -1.0, 1.0)
-            action[h, 3:6] = np.clip(g_ * d_euler[h] / rot_scale, -1.0, 1.0)
+            action[held, :6] = self._tool_pose_label(t[held], g[held], self.held_goal_gain)
         action[hold, :6] = 0.0
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
