@@ -34,7 +34,7 @@ import numpy as np
 
 def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, steps: int = 20,
         gains=(1.0,), idm_ckpt: str = "checkpoints/policy_idm_cpu", scene_name: str = "D",
-        action_frame: str = "") -> dict:
+        action_frame: str = "", attribute: bool = False) -> dict:
     """Load the IDM checkpoint, build the scene's env at its image size, and `measure`."""
     from clover_jax.control.closed_loop import controller_from_checkpoint, env_config_from_checkpoint
     from clover_jax.envs import chains as chains_lib
@@ -48,7 +48,8 @@ def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, s
         scene_name, dataclasses.replace(data_cfg, action_frame=action_frame))
     ctrl = controller_from_checkpoint(idm_ckpt, planner=None, num_subgoals=1)
     out = measure(env, ctrl, chains_lib.generate_chains(int(chains), seed=int(chain_seed)), chain_seed=chain_seed,
-                  lead=lead, ahead=ahead, steps=steps, gains=gains, idm_env=idm_env)
+                  lead=lead, ahead=ahead, steps=steps, gains=gains, idm_env=idm_env,
+                  attribute=attribute)
     return {**out, "scene": scene_name, "idm_ckpt": os.path.abspath(idm_ckpt), "idm_action_frame": action_frame}
 
 
@@ -62,11 +63,13 @@ def check_settings(chains, lead, ahead, steps, gains) -> None:
 
 
 def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20, ahead: int = 5, steps: int = 20,
-            gains=(1.0,), idm_env=None) -> dict:
+            gains=(1.0,), idm_env=None, attribute: bool = False) -> dict:
     """The measurement of the module docstring for `env` (with a camera at the IDM's image size) and
     `ctrl` (a FeedbackController: its policy, parameters and depth normalisation; no planner used).
     idm_env: the env (same scene and camera, e.g. another EnvConfig.action_frame) that steps the
-    IDM's part; default `env` (the expert's part always runs in `env`, as the demonstrations did)."""
+    IDM's part; default `env` (the expert's part always runs in `env`, as the demonstrations did).
+    attribute: also take the final D apart (`attribute_final_distance`), per gain under
+    "final_D_attribution"."""
     from clover_jax.envs import chains as chains_lib
     from clover_jax.envs import layout
     from clover_jax.envs.env import InitialCondition
@@ -123,10 +126,13 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
             return st, (jnp.linalg.norm(tcp_of(st) - p_goal, axis=-1), before)
 
         final, (dist, before) = jax.lax.scan(body, start_b, None, length=steps)
-        # [B], [steps, B], 2 x [steps, B], 3 x [B] (yaw error, finger-width difference, D at the end)
-        return jnp.linalg.norm(tcp_of(start_b) - p_goal, axis=-1), dist, before, off_goal(final)
+        # [B], [steps, B], 2 x [steps, B], 3 x [B] (yaw error, finger-width difference, D at the end), final states
+        return jnp.linalg.norm(tcp_of(start_b) - p_goal, axis=-1), dist, before, off_goal(final), final
 
-    d0, dist, (tool_before, emb_before), (yaw_end, width_end, d_end) = jax.device_get(idm_part(start_b, goal_b, gain_b))
+    d0, dist, (tool_before, emb_before), (yaw_end, width_end, d_end), final = idm_part(start_b, goal_b, gain_b)
+    d0, dist, tool_before, emb_before, yaw_end, width_end, d_end = jax.device_get(
+        (d0, dist, tool_before, emb_before, yaw_end, width_end, d_end))
+    attribution = attribute_final_distance(env, ctrl, final, goal_b) if attribute else None
     lags = np.asarray(jax.device_get(lags))
     out = {"chains": n, "chain_seed": chain_seed, "lead": lead, "ahead": ahead, "steps": steps,
            "expert_tracking_lag_m": {"median": float(np.median(lags)), "p90": float(np.percentile(lags, 90))},
@@ -161,8 +167,54 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
                                      "finger_width_diff_mm": [float(x) for x in 1000 * width_end[sl]],
                                      "D": [float(x) for x in d_end[sl]]},
                "per_step_mean_m": [float(x) for x in dist[:, sl].mean(1)]}
+        if attribution is not None:
+            row["final_D_attribution"] = summarise_attribution({k: v[sl] for k, v in attribution.items()})
         out["gains"][f"{g:g}"] = row
     return out
+
+
+def attribute_final_distance(env, ctrl, final, goal) -> dict[str, np.ndarray]:
+    """What holds the reach test's D(e_cur(F), e_goal(G)) above 0 between the IDM's final states F
+    and the goal states G (batched State pytrees, [B] leading), by counterfactual pictures:
+      "final": F's own picture (the D the table reports), "goal_floor": G's own picture, i.e. D at
+      the goal itself (the "cur" and "goal" queries differ, so it need not be 0);
+      "goal_with_final_<part>": G's picture with F's <part> (a qpos group of `env.qpos_groups()`,
+      or "lights": the LED and bulb), how much that part alone adds;
+      "final_with_goal_<part>": F's picture with G's <part>, how much setting that part right removes;
+      "rgb_final_depth_goal" / "rgb_goal_depth_final": the channels mixed;
+      "goal_query": D(e_goal(F), e_goal(G)), the goal query on both sides (0 at the goal).
+    Returns {name: D [B]} (numpy)."""
+    from clover_jax.envs import layout
+    from clover_jax.models.policy import cosine_distance
+
+    params = ctrl.params["policy"]
+    groups = env.qpos_groups()
+    lights_of = lambda st: st.info["scene_obs"][:, jnp.array([layout.LED, layout.LIGHTBULB])]
+
+    @jax.jit
+    def run(final, goal):
+        e_goal = ctrl.embed(params, goal.obs["rgb"], goal.obs["depth"], "goal")
+        d = lambda rgb, depth: cosine_distance(ctrl.embed(params, rgb, depth, "cur"), e_goal)
+        render = jax.vmap(env.render_qpos)
+        q_f, q_g = final.data.qpos, goal.data.qpos
+        out = {"final": d(final.obs["rgb"], final.obs["depth"]), "goal_floor": d(goal.obs["rgb"], goal.obs["depth"]),
+               "rgb_final_depth_goal": d(final.obs["rgb"], goal.obs["depth"]),
+               "rgb_goal_depth_final": d(goal.obs["rgb"], final.obs["depth"]),
+               "goal_query": cosine_distance(ctrl.embed(params, final.obs["rgb"], final.obs["depth"], "goal"), e_goal)}
+        for name, idx in groups.items():
+            out[f"goal_with_final_{name}"] = d(*render(goal, q_g.at[:, idx].set(q_f[:, idx])))
+            out[f"final_with_goal_{name}"] = d(*render(final, q_f.at[:, idx].set(q_g[:, idx])))
+        out["goal_with_final_lights"] = d(*render(goal, q_g, lights_of(final)))
+        out["final_with_goal_lights"] = d(*render(final, q_f, lights_of(goal)))
+        return out
+
+    return {k: np.asarray(v) for k, v in jax.device_get(run(final, goal)).items()}
+
+
+def summarise_attribution(d: dict[str, np.ndarray]) -> dict:
+    """Medians and per-episode values of `attribute_final_distance`'s arrays, and the share below D_S = 0.02."""
+    return {k: {"median": float(np.median(v)), "below_0.02": float(np.mean(v < 0.02)),
+                "per_episode": [float(x) for x in v]} for k, v in d.items()}
 
 
 def main(argv=None):
@@ -179,13 +231,16 @@ def main(argv=None):
     p.add_argument("--action_frame", default="", choices=("",) + ACTION_FRAMES,
                    help="the env's action frame for the IDM's part (default: the demonstrations'; the expert's "
                         "part always acts in the demonstrations' action space)")
+    p.add_argument("--attribute", action="store_true",
+                   help="also take the final D apart by counterfactual pictures (attribute_final_distance)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     try:
         gains = [float(x) for x in a.gains.split(",") if x.strip()]
     except ValueError:
         p.error(f"--gains must be comma-separated numbers, got {a.gains!r}")
-    out = run(a.chains, a.chain_seed, a.lead, a.ahead, a.steps, gains, a.idm_ckpt, action_frame=a.action_frame)
+    out = run(a.chains, a.chain_seed, a.lead, a.ahead, a.steps, gains, a.idm_ckpt, action_frame=a.action_frame,
+              attribute=a.attribute)
     print(f"expert tracking lag (target - tool): median {100 * out['expert_tracking_lag_m']['median']:.1f} cm, "
           f"p90 {100 * out['expert_tracking_lag_m']['p90']:.1f} cm", file=sys.stderr)
     print("| gain | start (cm) | after 5 | after 10 | final | min | final < 1 cm | < 2 cm | final yaw err (deg, median) "
@@ -196,13 +251,18 @@ def main(argv=None):
               f"{r['final_within_2cm']:.0%} | {r['final_yaw_error_deg_median']:.1f} | "
               f"{r['final_finger_width_diff_mm_median']:.1f} | {r['final_D_median']:.3f} | {r['final_D_below_0.02']:.0%} |",
               file=sys.stderr)
+    for g, r in out["gains"].items():
+        if "final_D_attribution" in r:
+            print(f"gain {g}, final D taken apart (median, share below 0.02): " + ", ".join(
+                f"{k} {v['median']:.4f} ({v['below_0.02']:.0%})" for k, v in r["final_D_attribution"].items()), file=sys.stderr)
     print("embedding distance D(now, goal) against the tool's distance to the goal: "
           + json.dumps(out["embedding_distance"]), file=sys.stderr)
     if a.out:
         os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)
-    print(json.dumps({g: {k: v for k, v in r.items() if k not in ("per_step_mean_m", "final_per_episode")} for g, r in out["gains"].items()}))
+    print(json.dumps({g: {k: v for k, v in r.items() if k not in ("per_step_mean_m", "final_per_episode", "final_D_attribution")}
+                      for g, r in out["gains"].items()}))
 
 
 if __name__ == "__main__":

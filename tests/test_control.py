@@ -540,7 +540,7 @@ def test_reach_precision_measures_the_tool_distance_per_gain(env16, idm):
 
     policy, params = idm
     ctrl = FeedbackController(policy, params, NORM, None, 1)
-    out = measure(env16, ctrl, generate_chains(2, seed=0), lead=3, ahead=2, steps=3, gains=(1.0, 2.0))
+    out = measure(env16, ctrl, generate_chains(2, seed=0), lead=3, ahead=2, steps=3, gains=(1.0, 2.0), attribute=True)
     assert set(out["gains"]) == {"1", "2"}
     for row in out["gains"].values():
         assert len(row["per_step_mean_m"]) == 3
@@ -548,7 +548,20 @@ def test_reach_precision_measures_the_tool_distance_per_gain(env16, idm):
         ends = row["final_per_episode"]
         assert all(len(v) == 2 for v in ends.values()) and min(ends["yaw_error_deg"]) >= 0
         assert 0 <= row["final_D_below_0.02"] <= 1 and row["final_D_median"] == np.median(ends["D"])
+        parts = row["final_D_attribution"]
+        assert parts["final"]["per_episode"] == pytest.approx(ends["D"], abs=1e-5)
+        assert {"goal_floor", "goal_query", "goal_with_final_arm", "final_with_goal_lights"} <= set(parts)
     assert out["gains"]["1"]["start_m"] == out["gains"]["2"]["start_m"]  # the same starts for every gain
+    # the attribution of a state against itself: every counterfactual picture is the goal's own
+    from experiments.reach_precision import attribute_final_distance
+
+    st = jax.jit(jax.vmap(env16.reset))(jax.random.split(jax.random.PRNGKey(1), 2), None)
+    same = attribute_final_distance(env16, ctrl, st, st)
+    np.testing.assert_allclose(same["goal_query"], 0.0, atol=1e-5)
+    for k in ("goal_with_final_arm", "final_with_goal_arm", "goal_with_final_red_block", "rgb_final_depth_goal"):
+        np.testing.assert_allclose(same[k], same["goal_floor"], atol=1e-4)
+    swapped = attribute_final_distance(env16, ctrl, jax.tree.map(lambda x: x[::-1], st), st)
+    assert not np.allclose(swapped["final"], same["goal_floor"], atol=1e-4)  # two different starts differ
     assert np.isfinite(out["expert_tracking_lag_m"]["median"])
     assert out["embedding_distance"]["states"] == 2 * 2 * 3
     with pytest.raises(ValueError, match="gains must be positive"):

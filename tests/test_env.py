@@ -350,3 +350,33 @@ def test_a_planner_of_another_look_is_refused_beside_the_env():
         check_planner_matches_policy(planner, 16, scene.Appearance())
     with pytest.raises(ValueError, match="the planner generates 16 px frames but the policy takes 32 px"):
         check_planner_matches_policy(planner, 32, two)
+
+
+@pytest.mark.slow
+def test_render_qpos_redraws_a_state_with_other_joint_positions():
+    """env.render_qpos(state, state's own qpos) is the state's own picture; with another state's
+    arm joints the picture changes, with the same arm it does not; the lights follow `lights`."""
+    from clover_jax.envs.env import EnvConfig
+
+    env16 = PlayTableEnv("A", EnvConfig(image_size=16))
+    reset = jax.jit(jax.vmap(env16.reset))
+    st = reset(jax.random.split(jax.random.PRNGKey(3), 2), None)
+    one = jax.tree.map(lambda x: x[0], st)
+    render = jax.jit(env16.render_qpos)
+    rgb, depth = render(one, one.data.qpos)
+    np.testing.assert_allclose(np.asarray(rgb, np.float32), np.asarray(one.obs["rgb"], np.float32), atol=1)
+    np.testing.assert_allclose(np.asarray(depth), np.asarray(one.obs["depth"]), rtol=1e-4)
+    groups = env16.qpos_groups()
+    assert set(groups) == {"arm", "fingers", "mechanisms", "red_block", "blue_block", "pink_block"}
+    assert sum(len(v) for v in groups.values()) == env16.mj_model.nq  # every joint in exactly one group
+    assert len(np.unique(np.concatenate(list(groups.values())))) == env16.mj_model.nq
+    other_arm = one.data.qpos.at[groups["arm"]].set(one.data.qpos[groups["arm"]] + 0.4)
+    _, d_arm = render(one, other_arm)
+    assert np.abs(np.asarray(d_arm) - np.asarray(one.obs["depth"])).max() > 0.01
+    lit = np.asarray(render(one, one.data.qpos, jnp.array([1.0, 1.0]))[0], np.float32)
+    dark = np.asarray(render(one, one.data.qpos, jnp.array([0.0, 0.0]))[0], np.float32)
+    assert np.abs(lit - dark).max() > 0  # the LED or bulb shows at 16 px
+    with pytest.raises(ValueError, match="qpos must have shape"):
+        env16.render_qpos(one, one.data.qpos[:5])
+    with pytest.raises(ValueError, match="needs a camera"):
+        PlayTableEnv("A").render_qpos(one, one.data.qpos)

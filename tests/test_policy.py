@@ -230,6 +230,36 @@ def test_distance_loss_matches_its_definition_and_trains_the_distance(idm):
         make_policy_loss(policy, bad)
 
 
+def test_self_distance_loss_pulls_the_reach_floor_at_the_goal_to_zero(idm):
+    """loss.self_distance_weight: Huber of D(e_cur(O), e_goal(O)) / distance_per_step onto 0, alone;
+    a gradient step lowers it; off by default; refused for BC and for bad weights."""
+    config, policy, params, data = idm
+    batch = dict(data.batch_at(3))
+    cfg = config.loss.copy_and_resolve_references()
+    base_loss, base_m = make_policy_loss(policy, cfg)(params, batch, None)
+    assert "self_distance" not in base_m
+    cfg.self_distance_weight, cfg.distance_per_step = 2.0, 0.02
+    loss_fn = make_policy_loss(policy, cfg)
+    loss, m = loss_fn(params, batch, None)
+    out = policy.apply(params, batch)
+    floor = np.asarray(cosine_distance(out["e_cur"], out["e_goal_self"])) / 0.02
+    assert floor.mean() > 0  # the two queries disagree at initialisation
+    huber = lambda x: np.where(np.abs(x) < 1, 0.5 * x ** 2, np.abs(x) - 0.5)
+    np.testing.assert_allclose(m["self_distance"], floor.mean(), rtol=1e-4)
+    np.testing.assert_allclose(loss, base_loss + 2.0 * np.mean(huber(floor)), rtol=1e-4)
+    grads = jax.grad(lambda p: loss_fn(p, batch, None)[1]["self_distance"])(params)
+    stepped = jax.tree.map(lambda p, g: p - 1e-2 * g, params, grads)
+    assert float(loss_fn(stepped, batch, None)[1]["self_distance"]) < float(m["self_distance"])
+    bad = cfg.copy_and_resolve_references()
+    bad.self_distance_weight = float("nan")
+    with pytest.raises(ValueError, match="self_distance_weight"):
+        make_policy_loss(policy, bad)
+    bc_cfg = get_config("tiny")
+    bc_cfg.model.kind = "bc"
+    with pytest.raises(ValueError, match="self_distance_weight > 0 needs the IDM"):
+        make_policy_loss(build_policy(bc_cfg), cfg)
+
+
 def _probe_policy(idm, switch: str, weight: float):
     """(config, policy, params, batch, batch size) for the tiny IDM with model.<switch> on and
     loss.<switch>_weight = weight, on the idm fixture's step-2 batch."""

@@ -70,6 +70,9 @@ def _base() -> ml_collections.ConfigDict:
     # clover_jax.models.policy.make_policy_loss). distance_per_step matches the controller's D_S.
     c.loss.distance_weight = 0.0
     c.loss.distance_per_step = 0.02
+    # Beyond the paper: pull D(e_cur(O), e_goal(O)), the reach test's value at the sub-goal itself,
+    # onto 0 (0 = off; in units of distance_per_step; see make_policy_loss)
+    c.loss.self_distance_weight = 0.0
     c.loss.gripper_probe_weight = 0.0  # > 0 needs model.gripper_probe (0 = off, the paper's recipe)
     c.loss.pose_probe_weight = 0.0  # > 0 needs model.pose_probe (0 = off, the paper's recipe)
 

@@ -469,6 +469,29 @@ class PlayTableEnv:
         return obs
 
     # ------------------------------------------------------------------ helpers
+    def qpos_groups(self) -> dict[str, np.ndarray]:
+        """Named groups of qpos addresses (what a state's picture is made of): "arm" (7 joints),
+        "fingers" (2), "mechanisms" (slider, drawer, button, switch), and one per block (7 each)."""
+        groups = {"arm": self._arm_qadr, "fingers": self._finger_qadr, "mechanisms": self._mech_qadr}
+        for c, a in zip(layout.BLOCKS, self._block_qadr):
+            groups[f"{c}_block"] = np.arange(a, a + 7)
+        return {k: np.asarray(v, np.int32) for k, v in groups.items()}
+
+    def render_qpos(self, state: State, qpos: jax.Array, lights: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+        """The camera's (rgb [S,S,3] uint8, depth [S,S,1]) of `state` with its joint positions replaced
+        by qpos [nq] (kinematics only, no physics step), the LED and bulb as `lights` [2] (led, bulb;
+        default the state's own). For counterfactual pictures, e.g. one state's objects beside
+        another's arm."""
+        if self.camera is None:
+            raise ValueError("render_qpos needs a camera (EnvConfig.image_size > 0)")
+        if qpos.shape != (self.mj_model.nq,):
+            raise ValueError(f"qpos must have shape ({self.mj_model.nq},), got {qpos.shape}")
+        data = mjx.kinematics(self.mjx_model, state.data.replace(qpos=qpos))
+        scene_obs = state.info["scene_obs"]
+        if lights is not None:
+            scene_obs = scene_obs.at[layout.LED].set(lights[0]).at[layout.LIGHTBULB].set(lights[1])
+        return self.camera.render(self.mjx_model, data, self.geom_rgba({"scene_obs": scene_obs}))
+
     def oracle_info(self, state: State) -> dict:
         """The oracle's view of a state: scene_obs, robot_obs, block_contacts, block_lin_vel, block_quat."""
         keys = ("scene_obs", "robot_obs", "block_contacts", "block_lin_vel", "block_quat")

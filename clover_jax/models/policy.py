@@ -442,7 +442,16 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     gripper target is 1 when batch["action"][:, 6] > 0 (open)
       +  distance_weight * distance loss (IDM only; 0 = off, the paper's recipe)
       +  gripper_probe_weight * gripper-state probe loss (IDM with model.gripper_probe; 0 = off)
-      +  pose_probe_weight * tool-pose probe loss (IDM with model.pose_probe; 0 = off).
+      +  pose_probe_weight * tool-pose probe loss (IDM with model.pose_probe; 0 = off)
+      +  self_distance_weight * query-consistency loss (IDM only; 0 = off, the paper's recipe).
+
+    The query-consistency loss (beyond the paper): the controller's D_S test compares the "cur"
+    embedding of the current frame with the "goal" embedding of the sub-goal, and the two queries
+    need not agree on one frame, so D is not 0 even at the sub-goal itself. This term regresses
+    that floor, the cosine distance between the current frame's "cur" and "goal" embeddings, onto
+    0 with a Huber penalty measured in units of distance_per_step (delta 1), alone: the distance
+    loss below carries the same term together with its steps-to-goal calibration. Metric:
+    self_distance (mean floor, in units of distance_per_step).
 
     The tool-pose probe loss (beyond the paper; training only): MSE, averaged over the
     POSE_TARGET_DIM dims, of the one linear read-out shared by e_cur and e_goal against the tool pose of the
@@ -471,8 +480,9 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     delta = float(loss_config.huber_delta)
     w_grip = float(loss_config.gripper_weight)
     w_dist = _loss_weight(loss_config, "distance_weight")
+    w_self = _loss_weight(loss_config, "self_distance_weight")
     per_step = float(loss_config.get("distance_per_step", 0.02))
-    if w_dist > 0 and not (per_step > 0.0 and np.isfinite(per_step)):
+    if (w_dist > 0 or w_self > 0) and not (per_step > 0.0 and np.isfinite(per_step)):
         raise ValueError(f"loss.distance_per_step must be a finite number > 0, got {per_step}")
     w_probe = _loss_weight(loss_config, "gripper_probe_weight")
     if w_probe > 0 and not getattr(policy.module, "gripper_probe", False):
@@ -480,9 +490,10 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     w_pose = _loss_weight(loss_config, "pose_probe_weight")
     if w_pose > 0 and not getattr(policy.module, "pose_probe", False):
         raise ValueError("loss.pose_probe_weight > 0 needs model.pose_probe = True (the IDM's pose probes)")
-    if w_dist > 0 and policy.kind != "idm":
-        raise ValueError(f"loss.distance_weight > 0 needs the IDM (current and goal embeddings); "
-                         f"this policy is {policy.kind!r}")
+    for name, w in (("distance_weight", w_dist), ("self_distance_weight", w_self)):
+        if w > 0 and policy.kind != "idm":
+            raise ValueError(f"loss.{name} > 0 needs the IDM (current and goal embeddings); "
+                             f"this policy is {policy.kind!r}")
 
     shift = int(augment_config.shift) if augment_config is not None else 0
     jitter = float(augment_config.color_jitter) if augment_config is not None else 0.0
@@ -519,6 +530,10 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             loss = loss + w_dist * d_loss
             metrics["distance_loss"] = d_loss
             metrics["distance_err_steps"] = jnp.mean(jnp.abs(d_k - steps))
+        if w_self > 0:
+            floor = cosine_distance(out["e_cur"], out["e_goal_self"]) / per_step
+            loss = loss + w_self * jnp.mean(optax.huber_loss(floor, 0.0, delta=1.0))
+            metrics["self_distance"] = jnp.mean(floor)
         if w_probe > 0:
             p_loss, err_goal = _probe_loss(out, batch, "gripper_open", "loss.gripper_probe_weight",
                                            "the recorded gripper opening")
