@@ -270,6 +270,15 @@ def _finite(v):
     return None if v is None or not np.isfinite(v) else float(v)
 
 
+def _dist_at(dists: list, sel, k: int) -> dict | None:
+    """Mean / median distance s = k steps before the goal over the curves of `sel` that reach back that far,
+    and the share below the paper's D_S = 0.02."""
+    d = np.array([dists[i][-1 - k] for i in sel if len(dists[i]) > k])
+    if not d.size:
+        return None
+    return {"mean": float(np.mean(d)), "median": float(np.median(d)), "below_0.02": float(np.mean(d < 0.02)), "n": int(d.size)}
+
+
 def summarize(curves: list[dict], dists: list) -> dict:
     """Monotonicity and range figures of one embedding (see the module docstring)."""
     def block(sel):
@@ -285,6 +294,8 @@ def summarize(curves: list[dict], dists: list) -> dict:
             "dist_at_start_mean": _finite(np.mean(start)), "dist_at_goal_mean": _finite(np.mean(goal)),
             "dist_range_mean": _finite(np.mean(start) - np.mean(goal)),
             "dist_max": _finite(max(float(np.max(d)) for d in (dists[i] for i in sel))),
+            # D at s = 0..3 steps from the goal (curves long enough), and how often D_S = 0.02 fires there
+            "dist_at_steps": {str(k): _dist_at(dists, sel, k) for k in range(4)},
         }, rho
 
     allsel = list(range(len(curves)))
@@ -346,16 +357,20 @@ def plot(path: str, names, curves: list[dict], dists: dict, summaries: dict, *, 
 
 
 def format_table(summaries: dict) -> str:
-    head = f"{'embedding':<15}{'curves':>7}{'rho mean':>10}{'rho med':>9}{'rho>0.8':>9}{'D start':>9}{'D goal':>9}"
+    head = (f"{'embedding':<15}{'curves':>7}{'rho mean':>10}{'rho med':>9}{'rho>0.8':>9}{'D start':>9}{'D goal':>9}"
+            f"{'D s=1':>8}{'D s=2':>8}{'D s=3':>8}{'<0.02 at s=0/1/2/3':>21}")
     lines = [head, "-" * len(head)]
 
     def f(v, p=3):
         return f"{v:.{p}f}" if v is not None else "n/a"
 
     for name, s in summaries.items():
+        at = s.get("dist_at_steps", {})
+        means = "".join(f"{f(at[k]['mean'] if at.get(k) else None):>8}" for k in "123")
+        shares = " / ".join(f"{100 * at[k]['below_0.02']:.0f}%" if at.get(k) else "n/a" for k in "0123")
         lines.append(f"{name:<15}{s['n_curves']:>7}{f(s['spearman_mean']):>10}{f(s['spearman_median']):>9}"
                      f"{100 * s['frac_rho_gt_0.8']:>8.0f}%{f(s['dist_at_start_mean']):>9}"
-                     f"{f(s['dist_at_goal_mean']):>9}")
+                     f"{f(s['dist_at_goal_mean']):>9}{means}{shares:>21}")
     return "\n".join(lines)
 
 

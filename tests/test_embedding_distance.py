@@ -102,6 +102,11 @@ def test_monotone_sequence_gives_rho_one():
     assert s["frac_rho_gt_0.8"] == 1.0 and s["n_undefined"] == 0
     assert s["dist_at_start_mean"] == pytest.approx((0.9 + 1.0) / 2) and s["dist_at_goal_mean"] == 0.0
     assert s["per_offset"]["3"]["n_curves"] == 1
+    at = s["dist_at_steps"]  # D s steps before the goal: (0.2, 0.1 ** 2) at s = 1, (0.9, 0.6 ** 2) at s = 3
+    assert at["0"] == {"mean": 0.0, "median": 0.0, "below_0.02": 1.0, "n": 2}
+    assert at["1"]["mean"] == pytest.approx((0.2 + 0.1 ** 2) / 2) and at["1"]["below_0.02"] == 0.5
+    assert at["3"]["mean"] == pytest.approx((0.9 + 0.6 ** 2) / 2) and at["3"]["n"] == 2
+    assert "D s=1" in ed.format_table({"x": s}) and "100% / 50% / 0% / 0%" in ed.format_table({"x": s})
     rev = ed.summarize(curves, [d[::-1] for d in dists])
     assert rev["spearman_mean"] == pytest.approx(-1.0) and rev["frac_rho_gt_0.8"] == 0.0
 
