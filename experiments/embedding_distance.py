@@ -370,7 +370,7 @@ def format_table(summaries: dict) -> str:
         shares = " / ".join(f"{100 * at[k]['below_0.02']:.0f}%" if at.get(k) else "n/a" for k in "0123")
         lines.append(f"{name:<15}{s['n_curves']:>7}{f(s['spearman_mean']):>10}{f(s['spearman_median']):>9}"
                      f"{100 * s['frac_rho_gt_0.8']:>8.0f}%{f(s['dist_at_start_mean']):>9}"
-                     f"{f(s['dist_at_goal_mean']):>9}{means}{shares:>21}")
+                     f"{f(s['dist_at_goal_mean']):>9}{means}  {shares:>19}")
     return "\n".join(lines)
 
 
