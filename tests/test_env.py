@@ -354,8 +354,8 @@ def test_a_planner_of_another_look_is_refused_beside_the_env():
 
 @pytest.mark.slow
 def test_render_qpos_redraws_a_state_with_other_joint_positions():
-    """env.render_qpos(state, state's own qpos) is the state's own picture; with another state's
-    arm joints the picture changes, with the same arm it does not; the lights follow `lights`."""
+    """env.render_qpos(state, state's own qpos) is the state's own picture; with the arm joints
+    moved the depth changes; the lights follow `lights`; the groups cover every joint once."""
     from clover_jax.envs.env import EnvConfig
 
     env16 = PlayTableEnv("A", EnvConfig(image_size=16))

@@ -196,6 +196,11 @@ def test_gripper_hysteresis_keeps_the_last_command_between_thresholds(idm):
     np.testing.assert_array_equal(np.asarray(plain), np.asarray(same))
 
 
+def _huber(x):
+    """optax.huber_loss(x, 0, delta=1) in numpy."""
+    return np.where(np.abs(x) < 1, 0.5 * x ** 2, np.abs(x) - 0.5)
+
+
 def test_distance_loss_matches_its_definition_and_trains_the_distance(idm):
     config, policy, params, data = idm
     batch = dict(data.batch_at(3))
@@ -209,8 +214,7 @@ def test_distance_loss_matches_its_definition_and_trains_the_distance(idm):
     out = policy.apply(params, batch)
     d_k = np.asarray(cosine_distance(out["e_cur"], out["e_goal"])) / 0.02
     d_0 = np.asarray(cosine_distance(out["e_cur"], out["e_goal_self"])) / 0.02
-    huber = lambda x: np.where(np.abs(x) < 1, 0.5 * x ** 2, np.abs(x) - 0.5)
-    expect = np.mean(huber(d_k - batch["goal_steps"])) + np.mean(huber(d_0))
+    expect = np.mean(_huber(d_k - batch["goal_steps"])) + np.mean(_huber(d_0))
     np.testing.assert_allclose(m["distance_loss"], expect, rtol=1e-4)
     np.testing.assert_allclose(loss, base_loss + 0.5 * expect, rtol=1e-4)
     np.testing.assert_allclose(m["distance_err_steps"], np.mean(np.abs(d_k - batch["goal_steps"])), rtol=1e-4)
@@ -244,9 +248,8 @@ def test_self_distance_loss_pulls_the_reach_floor_at_the_goal_to_zero(idm):
     out = policy.apply(params, batch)
     floor = np.asarray(cosine_distance(out["e_cur"], out["e_goal_self"])) / 0.02
     assert floor.mean() > 0  # the two queries disagree at initialisation
-    huber = lambda x: np.where(np.abs(x) < 1, 0.5 * x ** 2, np.abs(x) - 0.5)
     np.testing.assert_allclose(m["self_distance"], floor.mean(), rtol=1e-4)
-    np.testing.assert_allclose(loss, base_loss + 2.0 * np.mean(huber(floor)), rtol=1e-4)
+    np.testing.assert_allclose(loss, base_loss + 2.0 * np.mean(_huber(floor)), rtol=1e-4)
     grads = jax.grad(lambda p: loss_fn(p, batch, None)[1]["self_distance"])(params)
     stepped = jax.tree.map(lambda p, g: p - 1e-2 * g, params, grads)
     assert float(loss_fn(stepped, batch, None)[1]["self_distance"]) < float(m["self_distance"])

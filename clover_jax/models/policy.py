@@ -519,20 +519,21 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             "action_mse": jnp.mean(err ** 2),
             "gripper_acc": jnp.mean(((out["gripper_logit"] > 0).astype(jnp.float32) == g_target).astype(jnp.float32)),
         }
+        if w_dist > 0 or w_self > 0:  # D(e_cur(O), e_goal(O)) in steps: the reach test's value at the goal itself
+            floor = cosine_distance(out["e_cur"], out["e_goal_self"]) / per_step
+            floor_loss = jnp.mean(optax.huber_loss(floor, 0.0, delta=1.0))
         if w_dist > 0:
             if "goal_steps" not in batch:
                 raise ValueError("loss.distance_weight > 0 needs batch['goal_steps'] (steps from the "
                                  "current to the goal frame); this data source does not provide it")
             steps = batch["goal_steps"].astype(jnp.float32)
             d_k = cosine_distance(out["e_cur"], out["e_goal"]) / per_step
-            d_0 = cosine_distance(out["e_cur"], out["e_goal_self"]) / per_step
-            d_loss = jnp.mean(optax.huber_loss(d_k, steps, delta=1.0)) + jnp.mean(optax.huber_loss(d_0, 0.0, delta=1.0))
+            d_loss = jnp.mean(optax.huber_loss(d_k, steps, delta=1.0)) + floor_loss
             loss = loss + w_dist * d_loss
             metrics["distance_loss"] = d_loss
             metrics["distance_err_steps"] = jnp.mean(jnp.abs(d_k - steps))
         if w_self > 0:
-            floor = cosine_distance(out["e_cur"], out["e_goal_self"]) / per_step
-            loss = loss + w_self * jnp.mean(optax.huber_loss(floor, 0.0, delta=1.0))
+            loss = loss + w_self * floor_loss
             metrics["self_distance"] = jnp.mean(floor)
         if w_probe > 0:
             p_loss, err_goal = _probe_loss(out, batch, "gripper_open", "loss.gripper_probe_weight",
