@@ -67,6 +67,17 @@ def compare(a: dict, b: dict, methods: list[str] | None = None, pairs: list[tupl
     return out
 
 
+def parse_pairs(specs: list[str], parser: argparse.ArgumentParser) -> list[tuple[str, str]]:
+    """--pair values "MA:MB" -> [(MA, MB)]; a malformed one is a parser error naming it."""
+    pairs = []
+    for spec in specs:
+        ma, sep, mb = spec.partition(":")
+        if not (sep and ma and mb):
+            parser.error(f"--pair takes METHOD_A:METHOD_B, got {spec!r}")
+        pairs.append((ma, mb))
+    return pairs
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("a")
@@ -76,12 +87,7 @@ def main(argv=None):
                    help="pair method MA of A with method MB of B (repeatable; instead of --methods)")
     p.add_argument("--out", default="")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    pairs = []
-    for spec in args.pair:
-        ma, sep, mb = spec.partition(":")
-        if not (sep and ma and mb):
-            p.error(f"--pair takes METHOD_A:METHOD_B, got {spec!r}")
-        pairs.append((ma, mb))
+    pairs = parse_pairs(args.pair, p)
     if pairs and args.methods:
         p.error("--pair and --methods do not combine")
     res = compare(load_report(args.a), load_report(args.b), [m for m in args.methods.split(",") if m] or None, pairs)

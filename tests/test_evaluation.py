@@ -426,3 +426,45 @@ def test_sweep_merge_refuses_unreadable_and_foreign_report_files(tmp_path):
         with pytest.raises(SystemExit, match=message) as e:
             main(["--merge", str(tmp_path / "good.json"), str(tmp_path / name), "--out", out])
         assert name in str(e.value)
+
+
+def test_pool_evaluations_joins_chain_seeds_and_refuses_the_same_chains_twice(tmp_path):
+    import copy
+    import json
+
+    from clover_jax.evaluation import stats
+    from experiments import pool_evaluations as pe
+
+    def report(seed, a, b, sha=None):
+        meth = lambda s: {"chain_successes": s, "chain_set_sha256": sha or f"set{seed}"}
+        return {"config": {"scene": "D", "chain_seed": seed, "budget": 360, "control": {"min_dwell": 5}},
+                "checkpoints": {"idm_ckpt": {"path": "x", "meta_sha256": "m1"}},
+                "methods": {"timeout": meth(a), "open_loop_dt5": meth(b)}}
+
+    r1, r2 = report(1, [2, 0, 5], [1, 0, 3]), report(2, [4, 1], [4, 2])
+    res = pe.pool([r1, r2], ["r1", "r2"], [("timeout", "open_loop_dt5")])
+    assert res["methods"]["timeout"] == stats.bootstrap_chain_metrics([2, 0, 5, 4, 1])
+    assert res["methods"]["timeout"]["avg_len"] == pytest.approx(12 / 5)
+    pair = res["pairs"]["timeout:open_loop_dt5"]
+    assert pair == stats.paired_difference([2, 0, 5, 4, 1], [1, 0, 3, 4, 2])
+    assert (pair["chains_a_longer"], pair["chains_b_longer"]) == (2, 1)
+    assert [r["num_chains"] for r in res["reports"]] == [3, 2]
+    with pytest.raises(ValueError, match="count them twice"):
+        pe.pool([r1, report(1, [2, 0, 5], [1, 0, 3])], ["r1", "again"])
+    other = copy.deepcopy(r2)
+    other["config"]["control"]["min_dwell"] = 1
+    with pytest.raises(ValueError, match="control"):
+        pe.pool([r1, other], ["r1", "other"])
+    other = copy.deepcopy(r2)
+    other["checkpoints"]["idm_ckpt"]["meta_sha256"] = "m2"
+    with pytest.raises(ValueError, match="other checkpoints"):
+        pe.pool([r1, other], ["r1", "other"])
+    with pytest.raises(ValueError, match="at least two"):
+        pe.pool([r1], ["r1"])
+    with pytest.raises(ValueError, match="'bc' not in r1"):
+        pe.pool([r1, r2], ["r1", "r2"], [("bc", "timeout")])
+    p1, p2 = tmp_path / "1.json", tmp_path / "2.json"
+    p1.write_text(json.dumps(r1))
+    p2.write_text(json.dumps(r2))
+    pe.main([str(p1), str(p2), "--pair", "timeout:open_loop_dt5", "--out", str(tmp_path / "pool.json")])
+    assert json.loads((tmp_path / "pool.json").read_text())["pairs"]["timeout:open_loop_dt5"] == pair
