@@ -78,6 +78,13 @@ def parse_pairs(specs: list[str], parser: argparse.ArgumentParser) -> list[tuple
     return pairs
 
 
+def format_paired(label: str, d: dict) -> str:
+    """One line for a `stats.paired_difference` result: A, B, A - B with its interval, chain counts."""
+    lo, hi = d["avg_len_diff_ci"]
+    return (f"{label}: A {d['avg_len_a']:.2f} - B {d['avg_len_b']:.2f} = {d['avg_len_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] "
+            f"on {d['num_chains']} chains (A further {d['chains_a_longer']}, B further {d['chains_b_longer']})")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("a")
@@ -93,10 +100,7 @@ def main(argv=None):
     res = compare(load_report(args.a), load_report(args.b), [m for m in args.methods.split(",") if m] or None, pairs)
     res.update(a=args.a, b=args.b)
     for m, d in res["methods"].items():
-        lo, hi = d["avg_len_diff_ci"]
-        print(f"{m}: A {d['avg_len_a']:.2f} - B {d['avg_len_b']:.2f} = {d['avg_len_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] "
-              f"on {d['num_chains']} chains (A further {d['chains_a_longer']}, B further {d['chains_b_longer']})",
-              file=sys.stderr)
+        print(format_paired(m, d), file=sys.stderr)
     emit_report(res, args.out)
 
 

@@ -9,7 +9,8 @@ can be pooled: per method label present in every report, SR_1..SR_5 and the aver
 with a bootstrap interval over all pooled chains (`clover_jax.evaluation.stats`), and for each
 `--pair MA:MB` the paired difference MA - MB, pairing the two methods chain by chain within
 each report. The reports must agree in scene, budget, controller and planner settings and
-checkpoints; a chain set that appears twice (the same seed and chains) is refused, since it
+checkpoints (keys an older report predates count at the behaviour before they existed, as
+`experiments.reporting.with_config_defaults` fills them); a chain set that appears twice (the same seed and chains) is refused, since it
 would count the same chains twice. JSON on stdout and in --out.
 """
 from __future__ import annotations
@@ -17,8 +18,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments.compare_evaluations import load_report, parse_pairs
-from experiments.reporting import emit_report
+from experiments.compare_evaluations import format_paired, load_report, parse_pairs
+from experiments.reporting import emit_report, with_config_defaults
 
 # config keys that must agree for the chains of the reports to be samples of one setting
 _SAME_CONFIG = ("scene", "budget", "control", "planner", "action_frame")
@@ -34,6 +35,7 @@ def pool(reports: list[dict], names: list[str], pairs: list[tuple[str, str]] | N
 
     if len(reports) < 2:
         raise ValueError(f"pooling needs at least two reports, got {len(reports)}")
+    reports = [with_config_defaults(r) for r in reports]  # keys a report predates compare as their behaviour then
     first = reports[0]
     for rep, name in zip(reports[1:], names[1:]):
         for key in _SAME_CONFIG:
@@ -92,9 +94,7 @@ def main(argv=None):
         lo, hi = d["avg_len_ci"]
         print(f"{m}: {d['avg_len']:.2f} [{lo:.2f}, {hi:.2f}] on {d['num_chains']} chains", file=sys.stderr)
     for m, d in res["pairs"].items():
-        lo, hi = d["avg_len_diff_ci"]
-        print(f"{m}: {d['avg_len_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] paired on {d['num_chains']} chains "
-              f"(A further {d['chains_a_longer']}, B further {d['chains_b_longer']})", file=sys.stderr)
+        print(format_paired(m, d), file=sys.stderr)
     emit_report(res, args.out)
 
 

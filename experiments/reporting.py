@@ -1,6 +1,8 @@
 """Shared output of the experiment scripts.
 
     emit_report(report, out)                      print the JSON, and write it to `out` if set
+    with_config_defaults(report)                  an evaluation / sweep report with the config keys
+                                                  it predates filled in, so reports of one setting compare equal
     closed_loop_summary(num_successes, chains, seed=..., planner=..., checkpoint=...,
                         failure_counters=..., extra=...)
                                                   the common JSON of a closed-loop chain run
@@ -16,6 +18,20 @@ import numpy as np
 
 # the env's per-episode failure counters (clover_jax.envs.env.PlayTableEnv: State.metrics)
 ENV_FAILURE_COUNTERS = ("nonfinite_actions", "clipped_actions", "diverged_steps")
+
+
+def with_config_defaults(report: dict) -> dict:
+    """The report with config keys it predates filled in: from its preset's current defaults (new
+    settings are added switched off, i.e. at the behaviour of the runs before them), except the
+    control keys whose default changed later, which read as the behaviour before they existed
+    (`CONTROL_BEFORE_KEY_EXISTED`)."""
+    from clover_jax.configs.evaluation import CONTROL_BEFORE_KEY_EXISTED, get_config
+
+    # through JSON, as a report stores them (tuples become lists), so that filled-in keys compare equal
+    defaults = json.loads(json.dumps(get_config(report["config"].get("preset", "cpu")).to_dict()))
+    cfg = {**{k: v for k, v in defaults.items() if k != "control"}, **report["config"]}
+    cfg["control"] = {**defaults["control"], **CONTROL_BEFORE_KEY_EXISTED, **report["config"].get("control", {})}
+    return dict(report, config=cfg)
 
 
 def emit_report(report: dict, out: str = "") -> None:

@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from clover_jax.control.methods import MethodRow, check_threshold, describe_reach, reach_settings
+from experiments.reporting import with_config_defaults
 
 
 def sweep_rows(cfg) -> list[MethodRow]:
@@ -120,27 +121,13 @@ _RUN_KEYS = ("scene", "chain_seed", "chain_file", "budget")
 _FREE_CONTROL = ("d_s", "d_r")  # what may differ between merged points
 
 
-def _with_defaults(report: dict) -> dict:
-    """The report with config keys it predates filled in: from its preset's current defaults (new
-    settings are added switched off, i.e. at the behaviour of the runs before them), except the
-    control keys whose default changed later, which read as the behaviour before they existed
-    (`CONTROL_BEFORE_KEY_EXISTED`)."""
-    from clover_jax.configs.evaluation import CONTROL_BEFORE_KEY_EXISTED, get_config
-
-    # through JSON, as a report stores them (tuples become lists), so that filled-in keys compare equal
-    defaults = json.loads(json.dumps(get_config(report["config"].get("preset", "cpu")).to_dict()))
-    cfg = {**{k: v for k, v in defaults.items() if k != "control"}, **report["config"]}
-    cfg["control"] = {**defaults["control"], **CONTROL_BEFORE_KEY_EXISTED, **report["config"].get("control", {})}
-    return dict(report, config=cfg)
-
-
 def merge_reports(reports: list[dict], paths: list[str], method: str = "clover_oracle") -> dict:
     """One sweep report from sweep reports and evaluation reports (their rows of `method`); see the
     module docstring. ValueError when the runs are not comparable or a grid point repeats with
     different results."""
     if not reports:
         raise ValueError("merge needs at least one report")
-    reports = [_with_defaults(r) for r in reports]
+    reports = [with_config_defaults(r) for r in reports]
     base = reports[0]
     ckpt = base["checkpoints"]["idm_ckpt"]["meta_sha256"]
     points, grid = {}, {}
