@@ -51,14 +51,18 @@ train-planner:
 
 # SSIM / PSNR / depth RMSE / goal-embedding distance per sub-goal on scene-D validation clips, vs copy-frame
 eval-planner:
-	$(PY) -m experiments.eval_planner --ckpt $(or $(PLANNER),runs/planner) $(if $(PLANNER_NOFLOW),--ckpt_noflow $(PLANNER_NOFLOW)) --policy $(or $(IDM),checkpoints/policy_idm_cpu) --data $(DATA_DIR) --out outputs/eval_planner/eval_planner.json --samples outputs/eval_planner
+	$(PY) -m experiments.eval_planner --ckpt $(or $(PLANNER),runs/planner) $(if $(PLANNER_NOFLOW),--ckpt_noflow $(PLANNER_NOFLOW)) $(if $(IDM),--policy $(IDM)) --data $(DATA_DIR) --out outputs/eval_planner/eval_planner.json --samples outputs/eval_planner
 
 $(DATA_DIR)/dataset_info.json:
 	$(MAKE) data
 
-# feedback-driven policy (IDM) on the demonstration data; PRESET=tiny|cpu|paper, ARGS="--config.train.num_steps=2000"
+# feedback-driven policy (IDM) on the demonstration data; PRESET=tiny|cpu|paper, ARGS="--config.train.num_steps=2000".
+# IDM_RECIPE: the best measured recipe on the CPU default, beyond the paper's (a tool-pose read-out of
+# both embeddings and the query-consistency loss, training only; the committed
+# checkpoints/policy_idm_self_cpu); IDM_RECIPE= trains the paper's recipe
+IDM_RECIPE ?= --config.model.pose_probe=True --config.loss.pose_probe_weight=1.0 --config.loss.self_distance_weight=1.0
 train-policy:
-	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/policy) --data_path $(DATA_DIR) $(ARGS)
+	$(PY) -m experiments.train_policy --preset $(or $(PRESET),cpu) --workdir $(or $(WORKDIR),runs/policy) --data_path $(DATA_DIR) $(IDM_RECIPE) $(ARGS)
 
 # the behaviour-cloning baseline (paper Fig. 7a) with the same backbone and machinery
 train-policy-bc:

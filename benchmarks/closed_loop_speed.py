@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from clover_jax.configs import defaults
+
 
 def _time(fn, *args, repeats: int = 3) -> tuple[float, float]:
     """(compile + first run seconds, median seconds of `repeats` further runs)."""
@@ -103,8 +105,8 @@ def main(argv=None):
     p.add_argument("--planner", default="oracle", choices=("oracle", "diffusion"))
     p.add_argument("--ddim_steps", type=int, default=5)
     p.add_argument("--max_plans_per_step", type=int, default=0)
-    p.add_argument("--ckpt", default="checkpoints/policy_idm_cpu")
-    p.add_argument("--planner_ckpt", default="checkpoints/planner_cpu")
+    p.add_argument("--ckpt", default=defaults.IDM_CHECKPOINT)
+    p.add_argument("--planner_ckpt", default=defaults.PLANNER_CHECKPOINT)
     p.add_argument("--no_oracle_memory", dest="oracle_memory", action="store_false",
                    help="the memoryless oracle planner (evaluate's control.oracle_memory=False)")
     a = p.parse_args(argv)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from clover_jax.configs import defaults
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.envs import scene as scene_lib
 from clover_jax.envs import tasks
@@ -47,7 +48,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     """generate.get_config(preset) plus the DAgger settings (chains of 5; no action noise)."""
     c = generate.get_config(preset)
     c.seed = 1  # the demonstrations use seed 0: other chains and start states
-    c.idm_ckpt = "checkpoints/policy_idm_cpu"
+    c.idm_ckpt = defaults.IDM_CHECKPOINT
     c.episodes_per_scene = 48 if preset != "tiny" else 2
     c.batch_size = 16 if preset != "tiny" else 2
     c.length_probs = (0.0, 0.0, 0.0, 0.0, 1.0)

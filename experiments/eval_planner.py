@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from clover_jax.configs import defaults
 from clover_jax.envs import scene as scene_lib
 from experiments.reporting import emit_report
 
@@ -109,7 +110,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ckpt", default="runs/planner", help="planner checkpoint (flow regulariser on)")
     p.add_argument("--ckpt_noflow", default="", help="the same planner trained without the flow regulariser")
-    p.add_argument("--policy", default="checkpoints/policy_idm_cpu", help="IDM for the goal-embedding distance ('' skips)")
+    p.add_argument("--policy", default=defaults.IDM_CHECKPOINT, help="IDM for the goal-embedding distance ('' skips)")
     p.add_argument("--data", default="data/clover_rlds/1.0.0")
     p.add_argument("--split", default="validation")
     p.add_argument("--clips", type=int, default=64)

@@ -33,6 +33,13 @@ Figures (JSON on stdout and in --out):
                       cos 2 yaw, sin 2 yaw) for the current and the goal frame, and the probes'
                       yaw-change error: |(probe(goal) - probe(cur)) - true change| of the yaw,
                       rad, against predicting no change
+  action_magnitude    per dim (x, y, z, roll, pitch, yaw), on the pairs whose label moves that dim
+                      (|label| > MOVING_LABEL): how much of the label's size the prediction
+                      carries, mean(pred * sign(label)) / mean(|label|) ("ratio"; 1 = full speed,
+                      below 1 the policy moves slower than the demonstrations), the slope of a
+                      least-squares fit pred ~ label over all pairs, and the share of moving pairs;
+                      1 / ratio measured on the training scenes is what `control.arm_gain`
+                      (experiments.evaluate) takes to restore the demonstrations' speed
   baselines           the same MSE for predicting 0 and for predicting the train split's mean
                       action, and the majority-class gripper accuracy, to read the figures against
 """
@@ -53,6 +60,7 @@ from experiments.embedding_distance import depth_normalisation
 from experiments.reporting import emit_report
 
 DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
+MOVING_LABEL = 0.3  # |label| above this: the demonstration moves that dim at that step (actions in [-1, 1])
 
 
 def enumerate_pairs(table: FrameTable, k_max: int, scene: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -77,6 +85,21 @@ def enumerate_pairs(table: FrameTable, k_max: int, scene: str | None) -> tuple[n
         ts.append(sel)
         gs.append(sel + k)
     return np.concatenate(ts), np.concatenate(gs)
+
+
+def action_magnitude(pred: np.ndarray, label: np.ndarray, moving: float = MOVING_LABEL) -> dict:
+    """pred, label [P, 6] -> {dim name: {"ratio", "slope", "moving_share"}} (module docstring,
+    action_magnitude). A dim with no moving pair has ratio None."""
+    if pred.shape != label.shape or pred.ndim != 2 or pred.shape[1] != len(DIM_NAMES):
+        raise ValueError(f"pred and label must both be [P, {len(DIM_NAMES)}], got {pred.shape} and {label.shape}")
+    out = {}
+    for j, name in enumerate(DIM_NAMES):
+        p, a = pred[:, j].astype(np.float64), label[:, j].astype(np.float64)
+        m = np.abs(a) > moving
+        ratio = float(np.mean(p[m] * np.sign(a[m])) / np.mean(np.abs(a[m]))) if m.any() else None
+        slope = float(np.polyfit(a, p, 1)[0]) if a.std() > 0 else None
+        out[name] = {"ratio": ratio, "slope": slope, "moving_share": float(m.mean())}
+    return out
 
 
 def gripper_breakdown(table: FrameTable, t: np.ndarray, g: np.ndarray, pred_open: np.ndarray) -> dict:
@@ -245,6 +268,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "gripper_acc_at_threshold": float(acc_thr.mean()), "gripper_close_threshold": threshold,
         "gripper_by_context": gripper_breakdown(table, t, g, pred_open),
         "gripper_hysteresis": gripper_hysteresis(table, t, p_close),
+        "action_magnitude": action_magnitude(pred_a, target[:, :6]),
         "per_k": {str(int(kk)): {"n": int(np.sum(k == kk)), "action_mse": float(err2[k == kk].mean()),
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
         **({"gripper_probe": probe_report(table, t, g, pred_w)} if probe else {}),

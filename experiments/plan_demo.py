@@ -17,10 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from clover_jax.configs import defaults
+
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--planner_ckpt", default="checkpoints/planner_cpu")
+    p.add_argument("--planner_ckpt", default=defaults.PLANNER_CHECKPOINT)
     p.add_argument("--scene", default="D")
     p.add_argument("--chains", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)

@@ -31,9 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from clover_jax.configs import defaults
+
 
 def run(chains: int = 32, chain_seed: int = 0, lead: int = 20, ahead: int = 5, steps: int = 20,
-        gains=(1.0,), idm_ckpt: str = "checkpoints/policy_idm_cpu", scene_name: str = "D",
+        gains=(1.0,), idm_ckpt: str = defaults.IDM_CHECKPOINT, scene_name: str = "D",
         action_frame: str = "", attribute: bool = False) -> dict:
     """Load the IDM checkpoint, build the scene's env at its image size, and `measure`."""
     from clover_jax.control.closed_loop import controller_from_checkpoint, env_config_from_checkpoint
@@ -227,7 +229,7 @@ def main(argv=None):
     p.add_argument("--ahead", type=int, default=5)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--gains", default="1")
-    p.add_argument("--idm_ckpt", default="checkpoints/policy_idm_cpu")
+    p.add_argument("--idm_ckpt", default=defaults.IDM_CHECKPOINT)
     p.add_argument("--action_frame", default="", choices=("",) + ACTION_FRAMES,
                    help="the env's action frame for the IDM's part (default: the demonstrations'; the expert's "
                         "part always acts in the demonstrations' action space)")

@@ -280,6 +280,24 @@ def test_gripper_hysteresis_rule_by_hand():
     assert rep["close>0.8,open<0.1"] == 1.0
 
 
+def test_action_magnitude_by_hand():
+    from experiments.eval_policy import action_magnitude
+
+    label = np.zeros((4, 6), np.float32)
+    label[:, 0] = [1.0, -1.0, 0.1, 0.0]  # x moves on the first two pairs
+    label[:, 5] = [0.8, -0.8, 0.0, 0.0]  # yaw too
+    pred = np.zeros_like(label)
+    pred[:, 0] = [0.5, -0.5, 0.05, 0.0]  # half the size everywhere
+    pred[:, 5] = [0.4, 0.4, 0.0, 0.0]  # right size once, wrong sign once
+    rep = action_magnitude(pred, label)
+    assert rep["x"]["ratio"] == pytest.approx(0.5) and rep["x"]["slope"] == pytest.approx(0.5)
+    assert rep["x"]["moving_share"] == 0.5
+    assert rep["yaw"]["ratio"] == pytest.approx(0.0)  # (0.4 - 0.4) / 2 / 0.8
+    assert rep["roll"] == {"ratio": None, "slope": None, "moving_share": 0.0}
+    with pytest.raises(ValueError, match=r"\[P, 6\]"):
+        action_magnitude(pred[:, :5], label[:, :5])
+
+
 def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsys):
     from experiments import eval_policy
 
@@ -290,6 +308,7 @@ def test_eval_policy_cli_writes_the_report(dataset, checkpoints, tmp_path, capsy
         rep = json.load(f)
     assert json.loads(capsys.readouterr().out) == rep and rep["kind"] == "idm" and rep["num_pairs"] > 0
     assert "gripper_probe" not in rep and "pose_probe" not in rep
+    assert list(rep["action_magnitude"]) == ["x", "y", "z", "roll", "pitch", "yaw"]
 
 
 def test_eval_policy_reports_the_probes_of_a_probe_trained_idm(dataset, tmp_path):

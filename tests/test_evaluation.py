@@ -468,3 +468,20 @@ def test_pool_evaluations_joins_chain_seeds_and_refuses_the_same_chains_twice(tm
     p2.write_text(json.dumps(r2))
     pe.main([str(p1), str(p2), "--pair", "timeout:open_loop_dt5", "--out", str(tmp_path / "pool.json")])
     assert json.loads((tmp_path / "pool.json").read_text())["pairs"]["timeout:open_loop_dt5"] == pair
+
+
+def test_the_default_checkpoints_are_committed_and_of_their_kind():
+    """Every script's default model (clover_jax.configs.defaults) is a committed, self-describing
+    checkpoint of the kind it stands for, and the evaluation config uses the same three."""
+    from clover_jax.configs import defaults
+    from clover_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
+
+    want = {defaults.IDM_CHECKPOINT: ("build_policy", "idm"), defaults.BC_CHECKPOINT: ("build_policy", "bc"),
+            defaults.PLANNER_CHECKPOINT: ("build_planner", None)}
+    for path, (builder, kind) in want.items():
+        meta = read_meta(resolve_checkpoint_dir(path, path))
+        assert meta["builder"].endswith(builder) and meta["config"]["model"].get("kind") == kind, path
+        assert meta["dataset_stats"], path
+    c = eval_config("cpu")
+    assert (c.idm_ckpt, c.bc_ckpt, c.planner_ckpt) == (defaults.IDM_CHECKPOINT, defaults.BC_CHECKPOINT,
+                                                        defaults.PLANNER_CHECKPOINT)

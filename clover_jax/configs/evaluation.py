@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from clover_jax.configs import defaults
+
 PRESETS = ("tiny", "cpu", "paper")
 
 # control settings whose default changed after reports were written: a report that lacks the key
@@ -45,9 +47,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # the paper's headline comparison: CLOVER, CLOVER with perfect (oracle) sub-goals, open loop and
     # BC; the ablations no_replan / timeout by name (--config.methods=...)
     c.methods = "clover,clover_oracle,open_loop,bc"
-    c.idm_ckpt = "checkpoints/policy_idm_cpu"
-    c.bc_ckpt = "checkpoints/policy_bc_cpu"
-    c.planner_ckpt = "checkpoints/planner_cpu"
+    c.idm_ckpt = defaults.IDM_CHECKPOINT
+    c.bc_ckpt = defaults.BC_CHECKPOINT
+    c.planner_ckpt = defaults.PLANNER_CHECKPOINT
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
     # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The

@@ -3,8 +3,8 @@
 `get_config(preset)` returns an `ml_collections.ConfigDict`; presets:
   tiny   unit tests: 16 px, 1 layer, dim 32, a few seconds per test
   cpu    the CPU default: 64 px, patch 16 (4x4 tokens), RGB ViT dim 128 x 4 layers x 4 heads,
-         depth ViT dim 64 x 2 layers (1.6M params), sized for 10k steps at batch 64 on a
-         2-core machine in well under an hour (see benchmarks/policy_train_speed.py: patch 8 at
+         depth ViT dim 64 x 2 layers (1.6M params); 6k steps (the default) at batch 64 take
+         20-36 min on a 2-core machine (see benchmarks/policy_train_speed.py: patch 8 at
          the same widths cost ~4x the CPU time per step)
   paper  accelerators: 128 px, ViT-S-like (dim 384, 6 layers, 6 heads), batch 128
 
@@ -93,7 +93,7 @@ def _base() -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
-    c.train.num_steps = 10_000
+    c.train.num_steps = 6_000  # every committed CPU IDM; validation loss rose after ~6k steps
     c.train.batch_size = 64
     c.train.steps_per_call = 10
     c.train.log_every = 100
