@@ -7,5 +7,5 @@ a result whose command names no IDM and predates the change reproduces with that
 explicitly (every report records the checkpoints it ran).
 """
 IDM_CHECKPOINT = "checkpoints/policy_idm_self_cpu"
-BC_CHECKPOINT = "checkpoints/policy_bc_cpu"
+BC_CHECKPOINT = "checkpoints/policy_bc_v3_cpu"  # trained on the same data (version 3) as IDM_CHECKPOINT
 PLANNER_CHECKPOINT = "checkpoints/planner_cpu"
