@@ -2,7 +2,7 @@
 
 IDM_CHECKPOINT is the best measured feedback policy on this project's CPU default (the tool-pose
 read-out and the query-consistency loss, beyond the paper's recipe; see the README's results).
-Until the end of 2026-12 it was checkpoints/policy_idm_cpu (the paper's recipe with augmentation):
+Before 2026-12-20 it was checkpoints/policy_idm_cpu (the paper's recipe with augmentation):
 a result whose command names no IDM and predates the change reproduces with that path given
 explicitly (every report records the checkpoints it ran).
 """

@@ -93,7 +93,7 @@ def _base() -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
-    c.train.num_steps = 6_000  # every committed CPU IDM; validation loss rose after ~6k steps
+    c.train.num_steps = 6_000  # what every committed CPU IDM trained for
     c.train.batch_size = 64
     c.train.steps_per_call = 10
     c.train.log_every = 100

@@ -6,12 +6,12 @@ The first `chains` chains of chain seed 0's 1000 whose first task is a rotation;
 as a fixed 360-step scan (evaluate_chains with a record function); the npz keeps the first."""
 import sys
 import numpy as np
-import jax, jax.numpy as jnp
+import jax
 from clover_jax.configs.evaluation import get_config
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.control import methods as methods_lib
 from clover_jax.control.expert_assist import loop_state
-from clover_jax.envs import chains as C, layout
+from clover_jax.envs import chains as C
 from clover_jax.envs.rollout import evaluate_chains
 from experiments.evaluate import build_controller, check_config, evaluation_env
 
