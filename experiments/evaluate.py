@@ -257,6 +257,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
     grip = {} if c.gripper_close_threshold < 0 else {"gripper_close_threshold": float(c.gripper_close_threshold)}
     if planner_kind is not None and c.gripper_open_threshold >= 0:
         grip["gripper_open_threshold"] = float(c.gripper_open_threshold)
+    if planner_kind is not None and c.gripper_hold_width > 0:
+        grip["gripper_hold_width"] = float(c.gripper_hold_width)
     if planner_kind is None:
         from clover_jax.control.bc_controller import bc_controller_from_checkpoint
 

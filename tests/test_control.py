@@ -370,6 +370,36 @@ def test_gripper_settle_holds_the_reach_test_after_a_gripper_command_change(idm)
         FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_settle=-1)
 
 
+def test_gripper_hold_width_gates_the_hysteresis_on_a_held_object(idm):
+    """Close threshold 1 (P(close) never exceeds it) and open threshold 0 (a closed gripper never
+    opens): with hysteresis alone every closed gripper stays closed. With the hold gate at 2 cm only
+    the row whose closed fingers stand 5 cm apart (on a block) stays closed; closed fingers that met
+    nothing (opening 0) follow the plain rule and open, and an open gripper stays open."""
+    from clover_jax.envs import layout
+
+    policy, params = idm
+    st = fake_states(2)
+    robot = np.zeros((B, 15), np.float32)
+    robot[:, layout.GRIPPER_ACTION] = [-1.0, -1.0, 1.0]
+    robot[:, layout.GRIPPER_WIDTH] = [0.05, 0.0, 0.08]
+    st = FakeStates(obs={**st.obs, "robot_obs": jnp.asarray(robot)})
+    grips = {}
+    for hold in (None, 0.02):
+        ctrl = FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_close_threshold=1.0,
+                                  gripper_open_threshold=0.0, gripper_hold_width=hold)
+        ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(4))
+        a, _ = ctrl.act(ctrl.params, ls, st)
+        grips[hold] = np.asarray(a[:, 6])
+    np.testing.assert_array_equal(grips[None], [-1.0, -1.0, 1.0])
+    np.testing.assert_array_equal(grips[0.02], [-1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="set gripper_open_threshold too"):
+        FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_hold_width=0.02)
+    for bad in (0.0, -0.01, 0.08):
+        with pytest.raises(ValueError, match="gripper_hold_width must be in"):
+            FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_open_threshold=0.1,
+                               gripper_hold_width=bad)
+
+
 def test_bad_inputs_are_clear_errors(idm):
     policy, params = idm
     with pytest.raises(ValueError, match="num_subgoals"):

@@ -83,6 +83,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)
+    # > 0 (metres; needs the hysteresis): it holds only while the fingers' opening is above this width,
+    # i.e. while they stand on an object; closed fingers that met nothing open at the close threshold
+    c.control.gripper_hold_width = -1.0
     # plan at most this many episodes per step (0: all that need it, batch-independent). On the CPU one
     # oracle plan for 16 episodes costs ~25 control steps (benchmarks/closed_loop_speed.py), so the
     # default caps it; an episode then may wait a step or two for a plan (holding still meanwhile)

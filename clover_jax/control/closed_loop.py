@@ -134,6 +134,10 @@ class FeedbackController:
     gripper_open_threshold: gripper hysteresis (None: off): a gripper whose last command was
     "close" (the env's robot_obs, the controller's own last action) opens only when the policy's
     P(close) falls below this value, instead of below gripper_close_threshold.
+    gripper_hold_width: gates that hysteresis on a held object (None: off; beyond the paper): it
+    applies only while the gripper's opening (robot_obs, metres) is above this width, i.e. while
+    closed fingers stand on an object. Closed fingers that met nothing (opening near 0) open at
+    gripper_close_threshold again, so a premature close on the approach can be undone.
     reach_query ("cur": the paper's pair, "goal": the goal query on both sides, "tool": the oracle's
     tool-state distance, for a planner whose `gives_tool_state` is true) and d_s_relative: the default reach
     test of `init` (module docstring).
@@ -146,7 +150,7 @@ class FeedbackController:
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
                  d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
-                 gripper_settle: int = 0):
+                 gripper_settle: int = 0, gripper_hold_width: float | None = None):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -169,6 +173,7 @@ class FeedbackController:
             raise ValueError(f"gripper_open_threshold must be in [0, gripper_close_threshold = "
                              f"{gripper_close_threshold}] (None: no hysteresis), got {gripper_open_threshold}")
         self.gripper_open_threshold = None if gripper_open_threshold is None else float(gripper_open_threshold)
+        self.gripper_hold_width = check_gripper_hold_width(gripper_hold_width, self.gripper_open_threshold)
         self.max_plans_per_step = int(max_plans_per_step)
         self.gives_tool_state = bool(getattr(planner, "gives_tool_state", False))
         self.reach_mode = reach_query_code(reach_query, self.gives_tool_state)
@@ -342,6 +347,8 @@ class FeedbackController:
             raise ValueError("gripper hysteresis needs robot_obs in the observations (the last gripper command)")
         last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
         closed = last_grip < 0 if self.gripper_open_threshold is not None else None
+        if self.gripper_hold_width is not None:
+            closed = closed & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
         action = self.policy.predict_action_from_embeddings(params["policy"], e_cur, ls.plan_emb[rows, goal],
                                                             self.gripper_close_threshold, closed,
                                                             self.gripper_open_threshold, e_prev=e_prev)
@@ -399,6 +406,19 @@ def check_min_dwell(min_dwell) -> int:
     if int(min_dwell) < 1:
         raise ValueError(f"min_dwell must be >= 1 (1: off, D_S may fire at the first step), got {min_dwell}")
     return int(min_dwell)
+
+
+def check_gripper_hold_width(width, open_threshold) -> float | None:
+    """The hysteresis' hold gate in metres, None (off) or in (0, GRIPPER_MAX_WIDTH); it gates the
+    hysteresis, so it needs gripper_open_threshold."""
+    if width is None:
+        return None
+    width = float(width)
+    if not 0.0 < width < layout.GRIPPER_MAX_WIDTH:
+        raise ValueError(f"gripper_hold_width must be in (0, {layout.GRIPPER_MAX_WIDTH}) m (None: off), got {width}")
+    if open_threshold is None:
+        raise ValueError("gripper_hold_width gates the gripper hysteresis; set gripper_open_threshold too")
+    return width
 
 
 def check_gripper_settle(gripper_settle) -> int:
