@@ -1,6 +1,6 @@
 """Summarise rotation_trace.py outputs as JSON: first-subtask successes, how often the gripper was
 commanded open while the block was lifted (> 2 cm above its start), steps lifted, |block turn| at
-the end (deg). python docs/results/gripper_hold/rotation_summary.py A.npz [B.npz ...]"""
+the end (deg), steps commanded closed with the fingers on nothing (opening < 1 cm). python docs/results/gripper_hold/rotation_summary.py A.npz [B.npz ...]"""
 import json
 import sys
 
@@ -19,10 +19,13 @@ for f in sys.argv[1:]:
         bz = scene[e, :n, 6 + 6 * b + 2]
         up = bz > bz[0] + 0.02
         opened_up = np.flatnonzero(up[:-1] & (action[e, 1:n, 6] > 0) & (action[e, :n - 1, 6] < 0))
+        closed_empty = (robot[e, :n, 14] < 0) & (robot[e, :n, 6] < 0.01)
         eps.append({"task": str(t), "success": bool(d["succ"][e] > 0), "steps": n, "steps_lifted": int(up.sum()),
+                    "steps_closed_empty": int(closed_empty.sum()),
                     "opened_while_lifted": int(len(opened_up)),
                     "block_turn_deg": round(float(np.degrees(abs(wrap(scene[e, n - 1, 6 + 6 * b + 5] - scene[e, 0, 6 + 6 * b + 5])))), 1)})
     out[f] = {"episodes": len(eps), "first_subtask_successes": sum(e["success"] for e in eps),
               "episodes_that_opened_while_lifted": sum(e["opened_while_lifted"] > 0 for e in eps),
-              "median_steps_lifted": float(np.median([e["steps_lifted"] for e in eps])), "per_episode": eps}
+              "median_steps_lifted": float(np.median([e["steps_lifted"] for e in eps])),
+              "median_steps_closed_empty": float(np.median([e["steps_closed_empty"] for e in eps])), "per_episode": eps}
 print(json.dumps(out, indent=1))
