@@ -30,6 +30,10 @@ Every control step, for a batch of B episodes at once:
      It tells what a reach test that sees the robot's true state would give this policy.
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
+     The gripper closes when P(close) > gripper_close_threshold; two switches beyond the paper
+     (off by default) add memory: gripper_open_threshold (hysteresis: a closed gripper opens only
+     below that lower P(close)) and gripper_hold_width (the hysteresis holds only while the closed
+     fingers stand on an object, opening above that width in metres).
 D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
 threshold sweep is one batch of (episode, threshold) pairs.
 
