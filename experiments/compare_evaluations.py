@@ -11,6 +11,11 @@ the chain-difficulty spread both share. Prints, per method present in both, A mi
 length with its 95% interval and the chains each got further on; JSON on stdout and in --out.
 `--pair MA:MB` pairs method MA of A with method MB of B instead (e.g. Algorithm 1 of one run
 against open loop of another; A may equal B), labelled "MA:MB".
+
+A and B may each be a comma-separated list of reports, one per chain seed (A1,A2 B1,B2): report i
+of A is paired with report i of B (same scene, chain seed, budget), and the paired chains of all
+seeds are joined into one bootstrap; a chain seed listed twice is refused (it would count the
+same chains twice).
 """
 from __future__ import annotations
 
@@ -34,36 +39,51 @@ def load_report(path: str) -> dict:
     return rep
 
 
-def compare(a: dict, b: dict, methods: list[str] | None = None, pairs: list[tuple[str, str]] | None = None) -> dict:
+def compare(a, b, methods: list[str] | None = None, pairs: list[tuple[str, str]] | None = None) -> dict:
     """Paired differences A - B per method label present in both (or in `methods`), or per
-    (method of A, method of B) in `pairs`."""
+    (method of A, method of B) in `pairs`. `a` and `b` are reports or equally long lists of
+    reports, one per chain seed; list entry i of A pairs with entry i of B, and the seeds' chains
+    are joined."""
     from clover_jax.evaluation import stats
 
-    for key in ("scene", "chain_seed", "budget"):
-        if a["config"].get(key) != b["config"].get(key):
-            raise ValueError(f"the reports differ in {key} ({a['config'].get(key)!r} vs {b['config'].get(key)!r}): "
-                             "their chains are not the same")
+    a_reps, b_reps = (list(x) if isinstance(x, (list, tuple)) else [x] for x in (a, b))
+    if len(a_reps) != len(b_reps) or not a_reps:
+        raise ValueError(f"A and B need as many reports each (one per chain seed), got {len(a_reps)} and {len(b_reps)}")
+    for ra, rb in zip(a_reps, b_reps):
+        for key in ("scene", "chain_seed", "budget"):
+            if ra["config"].get(key) != rb["config"].get(key):
+                raise ValueError(f"the reports differ in {key} ({ra['config'].get(key)!r} vs {rb['config'].get(key)!r}): "
+                                 "their chains are not the same")
+    seeds = [(r["config"].get("chain_seed"), r["config"].get("chain_file", "")) for r in a_reps]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"a chain seed is listed twice ({[s for s, _ in seeds]}): its chains would count twice")
     if pairs:
         for ma, mb in pairs:
-            for m, rep, name in ((ma, a, "A"), (mb, b, "B")):
-                if m not in rep["methods"]:
-                    raise ValueError(f"method {m!r} not in report {name} (it has {list(rep['methods'])})")
+            for m, reps, name in ((ma, a_reps, "A"), (mb, b_reps, "B")):
+                for rep in reps:
+                    if m not in rep["methods"]:
+                        raise ValueError(f"method {m!r} not in report {name} (it has {list(rep['methods'])})")
         rows = [(f"{ma}:{mb}", ma, mb) for ma, mb in pairs]
     else:
-        common = [m for m in a["methods"] if m in b["methods"]]
+        common = [m for m in a_reps[0]["methods"] if all(m in r["methods"] for r in a_reps + b_reps)]
         if methods:
             missing = [m for m in methods if m not in common]
             if missing:
                 raise ValueError(f"method(s) {missing} not in both reports (common: {common})")
             common = methods
         if not common:
-            raise ValueError(f"no method in both reports (A: {list(a['methods'])}, B: {list(b['methods'])})")
+            raise ValueError(f"no method in both reports (A: {list(a_reps[0]['methods'])}, B: {list(b_reps[0]['methods'])})")
         rows = [(m, m, m) for m in common]
-    out = {"scene": a["config"]["scene"], "chain_seed": a["config"]["chain_seed"], "methods": {}}
+    chain_seed = a_reps[0]["config"]["chain_seed"] if len(a_reps) == 1 else [s for s, _ in seeds]
+    out = {"scene": a_reps[0]["config"]["scene"], "chain_seed": chain_seed, "methods": {}}
     for label, ma, mb in rows:
-        sa, sb = a["methods"][ma]["chain_successes"], b["methods"][mb]["chain_successes"]
-        n = min(len(sa), len(sb))
-        out["methods"][label] = stats.paired_difference(sa[:n], sb[:n])
+        sa, sb = [], []
+        for ra, rb in zip(a_reps, b_reps):
+            xa, xb = ra["methods"][ma]["chain_successes"], rb["methods"][mb]["chain_successes"]
+            n = min(len(xa), len(xb))
+            sa += list(xa[:n])
+            sb += list(xb[:n])
+        out["methods"][label] = stats.paired_difference(sa, sb)
     return out
 
 
@@ -87,8 +107,8 @@ def format_paired(label: str, d: dict) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("a")
-    p.add_argument("b")
+    p.add_argument("a", help="evaluation.json, or a comma-separated list of them (one per chain seed)")
+    p.add_argument("b", help="as A: the same chain seeds in the same order")
     p.add_argument("--methods", default="", help="comma-separated method labels (default: all in both)")
     p.add_argument("--pair", action="append", default=[], metavar="MA:MB",
                    help="pair method MA of A with method MB of B (repeatable; instead of --methods)")
@@ -97,7 +117,8 @@ def main(argv=None):
     pairs = parse_pairs(args.pair, p)
     if pairs and args.methods:
         p.error("--pair and --methods do not combine")
-    res = compare(load_report(args.a), load_report(args.b), [m for m in args.methods.split(",") if m] or None, pairs)
+    a, b = ([load_report(f) for f in arg.split(",") if f] for arg in (args.a, args.b))
+    res = compare(a, b, [m for m in args.methods.split(",") if m] or None, pairs)
     res.update(a=args.a, b=args.b)
     for m, d in res["methods"].items():
         print(format_paired(m, d), file=sys.stderr)

@@ -356,6 +356,22 @@ def test_compare_evaluations_pairs_the_common_chains(tmp_path):
         ce.compare(a, b, pairs=[("bc", "timeout")])
     with pytest.raises(SystemExit):
         ce.main([str(pa), str(pb), "--pair", "bc"])
+    # one report per chain seed on each side: seed i of A pairs with seed i of B, chains joined
+    a1, b1 = report([4, 1], chain_seed=1), report([3, 1, 0], chain_seed=1)
+    joined = ce.compare([a, a1], [b, b1], ["bc"])
+    assert joined["methods"]["bc"] == stats.paired_difference([2, 0, 5, 4, 1], [1, 0, 3, 3, 1])
+    assert joined["chain_seed"] == [0, 1]
+    pa1, pb1 = tmp_path / "a1.json", tmp_path / "b1.json"
+    pa1.write_text(json.dumps(a1))
+    pb1.write_text(json.dumps(b1))
+    ce.main([f"{pa},{pa1}", f"{pb},{pb1}", "--methods", "bc", "--out", str(tmp_path / "j.json")])
+    assert json.loads((tmp_path / "j.json").read_text())["methods"]["bc"] == joined["methods"]["bc"]
+    with pytest.raises(ValueError, match="as many reports"):
+        ce.compare([a, a1], [b])
+    with pytest.raises(ValueError, match="listed twice"):
+        ce.compare([a, a], [b, b])
+    with pytest.raises(ValueError, match="chain_seed"):
+        ce.compare([a, a1], [b1, b])
 
 
 def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():

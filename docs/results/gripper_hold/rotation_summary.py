@@ -6,6 +6,8 @@ import sys
 
 import numpy as np
 
+from clover_jax.envs import layout
+
 blocks = ("red", "blue", "pink")
 wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi
 out = {}
@@ -19,7 +21,7 @@ for f in sys.argv[1:]:
         bz = scene[e, :n, 6 + 6 * b + 2]
         up = bz > bz[0] + 0.02
         opened_up = np.flatnonzero(up[:-1] & (action[e, 1:n, 6] > 0) & (action[e, :n - 1, 6] < 0))
-        closed_empty = (robot[e, :n, 14] < 0) & (robot[e, :n, 6] < 0.01)
+        closed_empty = (robot[e, :n, layout.GRIPPER_ACTION] < 0) & (robot[e, :n, layout.GRIPPER_WIDTH] < 0.01)
         eps.append({"task": str(t), "success": bool(d["succ"][e] > 0), "steps": n, "steps_lifted": int(up.sum()),
                     "steps_closed_empty": int(closed_empty.sum()),
                     "opened_while_lifted": int(len(opened_up)),
