@@ -352,6 +352,65 @@ def test_pose_probe_loss_matches_its_definition_and_needs_its_switches(idm):
         build_policy(bc_config)
 
 
+def test_hold_probe_loss_matches_its_definition_and_needs_its_switches(idm):
+    config, policy, params, batch, b = _probe_policy(idm, "hold_probe", 0.5)
+    batch["holding_cur"] = (np.arange(b) % 2).astype(np.float32)
+    batch["holding_goal"] = (np.arange(b) % 3 == 0).astype(np.float32)
+    loss_fn = make_policy_loss(policy, config.loss)
+    loss, m = loss_fn(params, batch, None)
+    out = policy.apply(params, batch)
+    bce = lambda z, y: np.mean(np.logaddexp(0.0, z) - y * z)  # sigmoid BCE with logits
+    expect = bce(np.asarray(out["holding_cur_logit"]), batch["holding_cur"]) + \
+        bce(np.asarray(out["holding_goal_logit"]), batch["holding_goal"])
+    np.testing.assert_allclose(m["hold_probe_loss"], expect, rtol=1e-5)
+    off = config.loss.copy_and_resolve_references()
+    off.hold_probe_weight = 0.0
+    base, base_m = make_policy_loss(policy, off)(params, batch, None)
+    assert "hold_probe_loss" not in base_m
+    np.testing.assert_allclose(loss, base + 0.5 * expect, rtol=1e-5)
+    assert set(params["params"]["hold_readout"]) == {"kernel", "bias"}  # one read-out, both queries
+    with pytest.raises(ValueError, match="holding_cur"):
+        loss_fn(params, {k: v for k, v in batch.items() if not k.startswith("holding")}, None)
+    with pytest.raises(ValueError, match="model.hold_probe"):
+        make_policy_loss(idm[1], config.loss)
+    bc_config = get_config("tiny")
+    bc_config.model.kind, bc_config.model.hold_probe = "bc", True
+    with pytest.raises(ValueError, match="hold_probe needs the IDM"):
+        build_policy(bc_config)
+
+
+def test_holding_target_needs_a_close_command_and_fingers_on_an_object():
+    from clover_jax.data.loaders import holding_target
+    from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_WIDTH, ROBOT_OBS_DIM
+
+    ro = np.zeros((4, ROBOT_OBS_DIM), np.float32)
+    ro[:, GRIPPER_ACTION] = [-1, -1, 1, 1]  # close, close, open, open
+    ro[:, GRIPPER_WIDTH] = [0.047, 0.003, 0.047, 0.08]  # on a block, on nothing, opening, open
+    np.testing.assert_array_equal(holding_target(ro), [1, 0, 0, 0])
+
+
+def test_gripper_state_input_makes_only_the_gripper_read_the_current_embedding():
+    config = get_config("tiny")
+    config.model.gripper_state_input = True
+    policy = build_policy(config)
+    params = policy.init(jax.random.PRNGKey(3))
+    e = config.model.embed_dim
+    assert params["params"]["heads"]["gripper_fc0"]["kernel"].shape[0] == 2 * e
+    assert params["params"]["heads"]["action_fc0"]["kernel"].shape[0] == e
+    rng = np.random.default_rng(0)
+    e_cur = jnp.asarray(rng.normal(size=(3, e)), jnp.float32)
+    err = jnp.asarray(rng.normal(size=(3, e)), jnp.float32)
+    shift = jnp.asarray(rng.normal(size=(1, e)), jnp.float32)
+    a = policy.module.apply(params, e_cur, e_cur + err, method="from_embeddings")
+    b_ = policy.module.apply(params, e_cur + shift, e_cur + shift + err, method="from_embeddings")
+    np.testing.assert_allclose(a["action"], b_["action"], rtol=1e-5, atol=1e-6)  # same error, same arm action
+    assert float(jnp.max(jnp.abs(a["gripper_logit"] - b_["gripper_logit"]))) > 1e-4  # the gripper sees the state
+    bc_config = get_config("tiny")
+    bc_config.model.kind, bc_config.model.gripper_state_input = "bc", True
+    with pytest.raises(ValueError, match="gripper_state_input needs the IDM"):
+        build_policy(bc_config)
+
+
 @pytest.fixture(scope="module")
 def motion_idm():
     config = get_config("tiny")

@@ -61,6 +61,11 @@ def _base() -> ml_collections.ConfigDict:
     # (position and yaw, clover_jax.data.loaders.tool_pose_target), trained with
     # loss.pose_probe_weight (training-only target)
     c.model.pose_probe = False
+    # IDM only, beyond the paper: the gripper head also reads e_cur beside the error (the action
+    # head still reads the error alone); and one linear read-out of e_cur and e_goal onto "the
+    # hand holds an object" (loaders.holding_target), trained with loss.hold_probe_weight
+    c.model.gripper_state_input = False
+    c.model.hold_probe = False
 
     c.loss = ml_collections.ConfigDict()
     c.loss.action_loss = "huber"
@@ -75,6 +80,7 @@ def _base() -> ml_collections.ConfigDict:
     c.loss.self_distance_weight = 0.0
     c.loss.gripper_probe_weight = 0.0  # > 0 needs model.gripper_probe (0 = off, the paper's recipe)
     c.loss.pose_probe_weight = 0.0  # > 0 needs model.pose_probe (0 = off, the paper's recipe)
+    c.loss.hold_probe_weight = 0.0  # > 0 needs model.hold_probe (0 = off, the paper's recipe)
 
     c.optim = ml_collections.ConfigDict()
     c.optim.lr = 3e-4

@@ -62,7 +62,7 @@ import numpy as np
 
 from clover_jax.data.rlds_format import (PAIR_GOALS, ROBOT_OBS_DIM, DatasetFormatError, open_split, read_json,
                                          write_json_atomic)
-from clover_jax.envs.layout import GRIPPER_MAX_WIDTH, GRIPPER_WIDTH, TCP_EULER, TCP_POS
+from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_MAX_WIDTH, GRIPPER_WIDTH, TCP_EULER, TCP_POS
 
 STATS_VERSION = 3
 DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
@@ -582,6 +582,9 @@ class PolicyPairLoader(_IndexedLoader):
       gripper_open_cur, gripper_open_goal  float32 [B]  recorded gripper opening width of the
                              current / goal frame over its maximum (0 closed .. 1 open); targets of
                              the optional gripper-state probe loss, never a policy input
+      tool_pose_cur, tool_pose_goal  float32 [B, POSE_TARGET_DIM]  tool_pose_target (pose read-out)
+      holding_cur, holding_goal  float32 [B]  holding_target, 1 = the hand holds an object (holding
+                             read-out); training-only targets like the two above
       rgb_prev, depth_prev   (motion_offset > 0 only) the frame max(t - motion_offset, segment start)
     Also has `statistics()` (JSON-able; saved in checkpoints) and `batch_at(step)`.
     """
@@ -693,7 +696,9 @@ class PolicyPairLoader(_IndexedLoader):
                "gripper_open_cur": gripper_opening(tb.robot_obs[t]),
                "gripper_open_goal": gripper_opening(tb.robot_obs[g]),
                "tool_pose_cur": tool_pose_target(tb.robot_obs[t]),
-               "tool_pose_goal": tool_pose_target(tb.robot_obs[g])}
+               "tool_pose_goal": tool_pose_target(tb.robot_obs[g]),
+               "holding_cur": holding_target(tb.robot_obs[t]),
+               "holding_goal": holding_target(tb.robot_obs[g])}
         if self.motion_offset:
             p = previous_frames(tb, t, self.motion_offset)
             out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
@@ -741,6 +746,18 @@ def tool_pose_target(robot_obs: np.ndarray) -> np.ndarray:
 def gripper_opening(robot_obs: np.ndarray) -> np.ndarray:
     """robot_obs [..., 15] -> gripper opening in [0, 1] [...]: width / GRIPPER_MAX_WIDTH, clipped."""
     return np.clip(robot_obs[..., GRIPPER_WIDTH] / GRIPPER_MAX_WIDTH, 0.0, 1.0).astype(np.float32)
+
+
+HOLD_MIN_WIDTH = 0.02  # m: closed fingers stand further apart than this only on an object
+
+
+def holding_target(robot_obs: np.ndarray) -> np.ndarray:
+    """robot_obs [..., 15] -> float32 [...]: 1 where the hand holds an object, i.e. the last gripper
+    command was "close" (robot_obs[GRIPPER_ACTION] < 0) and the fingers stopped more than
+    HOLD_MIN_WIDTH apart (on a block they stand ~0.045-0.05 m apart, on nothing they close to ~0);
+    else 0. A training-only target (the policy never reads proprioception)."""
+    closed = robot_obs[..., GRIPPER_ACTION] < 0
+    return (closed & (robot_obs[..., GRIPPER_WIDTH] > HOLD_MIN_WIDTH)).astype(np.float32)
 
 
 def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> PolicyPairLoader:

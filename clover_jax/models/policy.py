@@ -10,6 +10,11 @@ Feedback policy (IDM): error = e_goal - e_cur -> MLP heads: action [B,6] (tanh) 
   off) the heads also read the motion e_cur - e_prev, e_prev the "cur" embedding of the frame d
   steps earlier (the first frame of the subtask when there are fewer): the env's relative actions
   move a target pose that the arm trails, and the recent motion says how far it trails.
+  With gripper_state_input (beyond the paper, off) the gripper head alone also reads e_cur: from
+  the error alone "holding a block, nothing changes" and "empty hand, nothing changes" look alike
+  (the fingers are nearly invisible from the static camera), and so do a lift and an empty hand
+  moving up. hold_probe (training only, off) adds one linear read-out of e_cur and e_goal onto
+  "the hand holds an object" (loaders.holding_target), so that the embedding carries it.
 BC baseline: the same backbone on the current frame only ("cur" query); its embedding is
   concatenated with a projection of the 384-d instruction embedding before the same heads.
 
@@ -144,14 +149,15 @@ class ActionHeads(nn.Module):
     hidden: tuple
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, gripper_x=None):
+        """gripper_x [B, F'] (optional): what the gripper head reads instead of x."""
         def mlp(h, out, name):
             for i, w in enumerate(self.hidden):
                 h = nn.relu(nn.Dense(w, name=f"{name}_fc{i}")(h))
             return nn.Dense(out, name=f"{name}_out")(h)
 
         action = jnp.tanh(mlp(x, 6, "action"))
-        gripper = mlp(x, 1, "gripper")[:, 0]
+        gripper = mlp(x if gripper_x is None else gripper_x, 1, "gripper")[:, 0]
         return action, gripper
 
 
@@ -175,7 +181,9 @@ class FeedbackPolicy(BackboneFields):
       pose_probe, also tool_pose_cur_pred / tool_pose_goal_pred [B, POSE_TARGET_DIM]: one linear
       read-out, shared by e_cur and e_goal, regressed onto the frame's tool pose (clover_jax.data.
       loaders.tool_pose_target; training only: the same read-out of the error e_goal - e_cur is
-      then the pose change, yaw included)
+      then the pose change, yaw included); with hold_probe, also holding_cur_logit /
+      holding_goal_logit [B]: one linear read-out, shared by both queries, of "the hand holds an
+      object" (training only; loaders.holding_target)
     embed(rgb, depth, which) -> [B,E], which in {"cur", "goal"}
     embed_both(rgb, depth) -> (cur [B,E], goal [B,E]) from one backbone pass
     """
@@ -184,6 +192,8 @@ class FeedbackPolicy(BackboneFields):
     gripper_probe: bool = False
     motion_offset: int = 0
     pose_probe: bool = False
+    gripper_state_input: bool = False
+    hold_probe: bool = False
 
     def setup(self):
         self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=2)
@@ -195,6 +205,8 @@ class FeedbackPolicy(BackboneFields):
             # one read-out for both queries: then probe(e_goal - e_cur) = pose change, linearly,
             # and the queries are not pulled apart (separate gripper probes did that)
             self.pose_readout = nn.Dense(POSE_TARGET_DIM)
+        if self.hold_probe:
+            self.hold_readout = nn.Dense(1)  # shared by both queries, like the pose read-out
 
     def _check(self, rgb, depth, suffix=""):
         _check_image("rgb" + suffix, rgb, self.image_size, 3)
@@ -232,7 +244,7 @@ class FeedbackPolicy(BackboneFields):
         e_cur = self.encoder.aggregate(tokens[:b], "cur")
         e_goal = self.encoder.aggregate(tokens[b:2 * b], "goal")
         e_prev = self.encoder.aggregate(tokens[2 * b:], "cur") if self.motion_offset else None
-        action, gripper = self.heads(self._head_input(e_cur, e_goal, e_prev))
+        action, gripper = self._heads(e_cur, e_goal, e_prev)
         out = {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal,
                "e_goal_self": self.encoder.aggregate(tokens[:b], "goal")}
         if self.motion_offset:
@@ -243,7 +255,16 @@ class FeedbackPolicy(BackboneFields):
         if self.pose_probe:
             out["tool_pose_cur_pred"] = self.pose_readout(e_cur)
             out["tool_pose_goal_pred"] = self.pose_readout(e_goal)
+        if self.hold_probe:
+            out["holding_cur_logit"] = self.hold_readout(e_cur)[:, 0]
+            out["holding_goal_logit"] = self.hold_readout(e_goal)[:, 0]
         return out
+
+    def _heads(self, e_cur, e_goal, e_prev):
+        """(action [B,6], gripper logit [B]): both heads read _head_input; with gripper_state_input
+        the gripper head reads [_head_input, e_cur] instead."""
+        x = self._head_input(e_cur, e_goal, e_prev)
+        return self.heads(x, jnp.concatenate([x, e_cur], axis=-1) if self.gripper_state_input else None)
 
     def _head_input(self, e_cur, e_goal, e_prev):
         """[B, E] (the error e_goal - e_cur), or [B, 2E] with the motion e_cur - e_prev."""
@@ -257,7 +278,7 @@ class FeedbackPolicy(BackboneFields):
     def from_embeddings(self, e_cur, e_goal, e_prev=None):
         """The heads alone on precomputed embeddings [B,E] (cur query, goal query, and with
         motion_offset the earlier frame's cur query)."""
-        action, gripper = self.heads(self._head_input(e_cur, e_goal, e_prev))
+        action, gripper = self._heads(e_cur, e_goal, e_prev)
         return {"action": action, "gripper_logit": gripper}
 
 
@@ -396,13 +417,18 @@ def build_policy(config) -> Policy:
                   depth_stem=tuple(m.get("depth_stem", ())))
     probe = bool(m.get("gripper_probe", False))
     pose_probe = bool(m.get("pose_probe", False))
+    state_input = bool(m.get("gripper_state_input", False))
+    hold_probe = bool(m.get("hold_probe", False))
     motion = check_motion_offset(m.get("motion_offset", 0), "model.motion_offset")
     if m.kind == "idm":
-        module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion, pose_probe=pose_probe)
+        module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion, pose_probe=pose_probe,
+                                gripper_state_input=state_input, hold_probe=hold_probe)
     elif m.kind == "bc":
-        if probe or pose_probe:
-            name = "gripper_probe" if probe else "pose_probe"
-            raise ValueError(f"model.{name} needs the IDM (it probes the current and goal embeddings)")
+        for name, on in (("gripper_probe", probe), ("pose_probe", pose_probe), ("hold_probe", hold_probe)):
+            if on:
+                raise ValueError(f"model.{name} needs the IDM (it probes the current and goal embeddings)")
+        if state_input:
+            raise ValueError("model.gripper_state_input needs the IDM (the BC heads read the current embedding already)")
         if motion:
             raise ValueError("model.motion_offset needs the IDM (its heads read the motion beside the error)")
         module = BCPolicy(**kwargs, lang_dim=m.lang_dim)
@@ -443,6 +469,7 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
       +  distance_weight * distance loss (IDM only; 0 = off, the paper's recipe)
       +  gripper_probe_weight * gripper-state probe loss (IDM with model.gripper_probe; 0 = off)
       +  pose_probe_weight * tool-pose probe loss (IDM with model.pose_probe; 0 = off)
+      +  hold_probe_weight * holding read-out loss (IDM with model.hold_probe; 0 = off)
       +  self_distance_weight * query-consistency loss (IDM only; 0 = off, the paper's recipe).
 
     The query-consistency loss (beyond the paper): the controller's D_S test compares the "cur"
@@ -490,6 +517,9 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
     w_pose = _loss_weight(loss_config, "pose_probe_weight")
     if w_pose > 0 and not getattr(policy.module, "pose_probe", False):
         raise ValueError("loss.pose_probe_weight > 0 needs model.pose_probe = True (the IDM's pose probes)")
+    w_hold = _loss_weight(loss_config, "hold_probe_weight")
+    if w_hold > 0 and not getattr(policy.module, "hold_probe", False):
+        raise ValueError("loss.hold_probe_weight > 0 needs model.hold_probe = True (the IDM's holding read-out)")
     for name, w in (("distance_weight", w_dist), ("self_distance_weight", w_self)):
         if w > 0 and policy.kind != "idm":
             raise ValueError(f"loss.{name} > 0 needs the IDM (current and goal embeddings); "
@@ -546,6 +576,17 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             loss = loss + w_pose * pose_loss
             metrics["pose_probe_loss"] = pose_loss
             metrics["pose_probe_yaw_mae"] = jnp.mean(jnp.abs(err_goal[:, POSE_YAW])) * POSE_YAW_SCALE
+        if w_hold > 0:
+            missing = [k for k in ("holding_cur", "holding_goal") if k not in batch]
+            if missing:
+                raise ValueError(f"loss.hold_probe_weight > 0 needs batch keys {missing} (whether the hand holds "
+                                 "an object); this data source does not provide them")
+            h_loss = sum(jnp.mean(optax.sigmoid_binary_cross_entropy(out[f"holding_{q}_logit"], batch[f"holding_{q}"]))
+                         for q in ("cur", "goal"))
+            loss = loss + w_hold * h_loss
+            metrics["hold_probe_loss"] = h_loss
+            metrics["holding_acc"] = jnp.mean(((out["holding_goal_logit"] > 0) == (batch["holding_goal"] > 0.5))
+                                              .astype(jnp.float32))
         metrics["loss"] = loss
         return loss, metrics
 
