@@ -1,6 +1,8 @@
 """Where the IDM's gripper errs on the scene-D demonstrations: accuracy by context for a sweep of
 close thresholds (no hysteresis), and for the "steady open" pairs (the command stays open until the
-goal) by task family and by the anchor's position in its segment (quarters). Ad-hoc check (stop 38).
+goal) by task family and by the anchor's position in its segment (quarters), and in the first quarter
+by whether the tool rises, sinks or stays level (> 2 mm) between the current and the goal frame.
+Ad-hoc check (stop 38).
 
     python docs/results/gripper_state/gripper_by_phase.py --ckpt checkpoints/policy_idm_self_cpu \
         --out docs/results/gripper_state/gripper_by_phase_idm_self.json
@@ -20,11 +22,11 @@ def main():
     import jax.numpy as jnp
 
     from clover_jax.data.loaders import FrameTable
-    from clover_jax.training.checkpoint import load_model_from_checkpoint
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
     from experiments.embedding_distance import depth_normalisation, embed_frames
     from experiments.eval_policy import enumerate_pairs, gripper_breakdown
 
-    policy, params, meta = load_model_from_checkpoint(a.ckpt)
+    policy, params, meta = load_model_from_checkpoint(resolve_checkpoint_dir(a.ckpt, "--ckpt"))
     thr0 = float(meta["config"]["control"]["gripper_close_threshold"])
     table = FrameTable.load(a.data, "validation", height=policy.image_size, width=policy.image_size)
     t, g = enumerate_pairs(table, int(meta["config"]["data"]["k_max"]), "D")
@@ -55,7 +57,17 @@ def main():
         for q in range(4):
             mq = m & (phase >= q / 4) & (phase < (q + 1) / 4)
             cells.append({"n": int(mq.sum()), "acc": float(right[mq].mean()) if mq.any() else None})
-        quarters[str(f)] = {"n": int(m.sum()), "acc": float(right[m].mean()), "by_quarter": cells}
+        from clover_jax.envs.layout import TCP_POS
+
+        z = table.robot_obs[:, TCP_POS][:, 2]
+        early = m & (phase < 0.25)
+        dz = z[g] - z[t]
+        motion = {}
+        for name, mm in (("rises", dz > 0.002), ("sinks", dz < -0.002), ("level", np.abs(dz) <= 0.002)):
+            c = early & mm
+            motion[name] = {"n": int(c.sum()), "acc": float(right[c].mean()) if c.any() else None}
+        quarters[str(f)] = {"n": int(m.sum()), "acc": float(right[m].mean()), "by_quarter": cells,
+                            "first_quarter_by_tool_motion": motion}
     out["steady_open_by_family"] = quarters
     out["threshold"] = thr0
     s = json.dumps(out, indent=1)

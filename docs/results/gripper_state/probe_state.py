@@ -40,12 +40,12 @@ def main():
 
     from clover_jax.data.loaders import FrameTable
     from clover_jax.models.policy import ActionHeads, gripper_closes
-    from clover_jax.training.checkpoint import load_model_from_checkpoint
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
     from experiments.embedding_distance import depth_normalisation, embed_frames
     from experiments.eval_policy import enumerate_pairs, gripper_breakdown
 
     t0 = time.time()
-    policy, params, meta = load_model_from_checkpoint(a.ckpt)
+    policy, params, meta = load_model_from_checkpoint(resolve_checkpoint_dir(a.ckpt, "--ckpt"))
     cfg = meta["config"]
     k_max = int(cfg["data"]["k_max"])
     thr = float(cfg["control"]["gripper_close_threshold"])
