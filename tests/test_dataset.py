@@ -19,7 +19,7 @@ import pytest
 tfds = pytest.importorskip("tensorflow_datasets")
 
 from clover_jax.data.loaders import (FrameTable, PlannerClipLoader, PolicyPairLoader, dataset_statistics,  # noqa: E402
-                                     tool_pose_target)
+                                     holding_target, tool_pose_target)
 from clover_jax.data.rlds_format import DatasetFormatError, open_split  # noqa: E402
 from data_pipelines.rlds_dataset import EpisodeError, RLDSWriter, write_split  # noqa: E402
 from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episode, synthetic_episodes  # noqa: E402
@@ -155,7 +155,8 @@ def test_policy_pairs(table):
         assert b[k].shape == (7, H, W, 1) and b[k].dtype == np.float32
     assert b["action"].shape == (7, 7) and b["lang_emb"].shape == (7, 384)
     assert set(b) == {"rgb_cur", "depth_cur", "rgb_goal", "depth_goal", "action", "lang_emb", "goal_steps",
-                      "gripper_open_cur", "gripper_open_goal", "tool_pose_cur", "tool_pose_goal"}
+                      "gripper_open_cur", "gripper_open_goal", "tool_pose_cur", "tool_pose_goal",
+                      "holding_cur", "holding_goal"}
     assert b["tool_pose_cur"].shape == (7, 6) and b["tool_pose_cur"].dtype == np.float32
     assert b["goal_steps"].shape == (7,) and b["goal_steps"].dtype == np.float32
     assert table.robot_obs.shape == (table.num_frames, 15) and table.robot_obs.dtype == np.float32
@@ -177,6 +178,8 @@ def test_policy_pairs(table):
             np.testing.assert_allclose(bb[key], np.clip(table.robot_obs[frame, 6] / 0.08, 0, 1), rtol=1e-6)
             assert bb[key].dtype == np.float32 and bb[key].min() >= 0 and bb[key].max() <= 1
         np.testing.assert_array_equal(bb["tool_pose_goal"], tool_pose_target(table.robot_obs[t + k]))
+        np.testing.assert_array_equal(bb["holding_cur"], holding_target(table.robot_obs[t]))
+        assert bb["holding_goal"].dtype == np.float32 and set(np.unique(bb["holding_goal"])) <= {0.0, 1.0}
     ks = np.concatenate([ld.goal_offsets(*ld.sample_ids(s)) for s in range(40)])
     assert set(ks.tolist()) == {1, 2, 3, 4, 5}
     b2 = PolicyPairLoader(table, 7, seed=3).batch_at(0)
