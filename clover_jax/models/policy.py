@@ -446,13 +446,18 @@ def _loss_weight(loss_config, key: str) -> float:
     return w
 
 
+def _require_targets(batch: dict, key: str, weight_name: str, what: str) -> None:
+    """A clear error unless the batch holds the training targets {key}_cur and {key}_goal."""
+    missing = [k for k in (f"{key}_cur", f"{key}_goal") if k not in batch]
+    if missing:
+        raise ValueError(f"{weight_name} > 0 needs batch keys {missing} ({what}); this data source does not provide them")
+
+
 def _probe_loss(out: dict, batch: dict, key: str, weight_name: str, what: str) -> tuple:
     """(mean sq. error of the current frame's probe + the same of the goal frame's, the goal
     frame's errors) for the probe outputs out[key_cur_pred] / out[key_goal_pred] against
     batch[key_cur] / batch[key_goal]; a clear error when the batch lacks the targets."""
-    missing = [k for k in (f"{key}_cur", f"{key}_goal") if k not in batch]
-    if missing:
-        raise ValueError(f"{weight_name} > 0 needs batch keys {missing} ({what}); this data source does not provide them")
+    _require_targets(batch, key, weight_name, what)
     err_cur = out[f"{key}_cur_pred"] - batch[f"{key}_cur"]
     err_goal = out[f"{key}_goal_pred"] - batch[f"{key}_goal"]
     return jnp.mean(err_cur ** 2) + jnp.mean(err_goal ** 2), err_goal
@@ -577,10 +582,7 @@ def make_policy_loss(policy: Policy, loss_config, augment_config=None) -> Callab
             metrics["pose_probe_loss"] = pose_loss
             metrics["pose_probe_yaw_mae"] = jnp.mean(jnp.abs(err_goal[:, POSE_YAW])) * POSE_YAW_SCALE
         if w_hold > 0:
-            missing = [k for k in ("holding_cur", "holding_goal") if k not in batch]
-            if missing:
-                raise ValueError(f"loss.hold_probe_weight > 0 needs batch keys {missing} (whether the hand holds "
-                                 "an object); this data source does not provide them")
+            _require_targets(batch, "holding", "loss.hold_probe_weight", "whether the hand holds an object")
             h_loss = sum(jnp.mean(optax.sigmoid_binary_cross_entropy(out[f"holding_{q}_logit"], batch[f"holding_{q}"]))
                          for q in ("cur", "goal"))
             loss = loss + w_hold * h_loss

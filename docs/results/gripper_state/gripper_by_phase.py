@@ -5,7 +5,7 @@ by whether the tool rises, sinks or stays level (> 2 mm) between the current and
 Ad-hoc check (stop 38).
 
     python docs/results/gripper_state/gripper_by_phase.py --ckpt checkpoints/policy_idm_self_cpu \
-        --out docs/results/gripper_state/gripper_by_phase_idm_self.json
+        --out docs/results/gripper_state/gripper_by_phase_policy_idm_self_cpu.json
 """
 import argparse
 import json
@@ -22,6 +22,7 @@ def main():
     import jax.numpy as jnp
 
     from clover_jax.data.loaders import FrameTable
+    from clover_jax.envs.layout import TCP_POS
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
     from experiments.embedding_distance import depth_normalisation, embed_frames
     from experiments.eval_policy import enumerate_pairs, gripper_breakdown
@@ -48,6 +49,7 @@ def main():
     seg = table.frame_seg[t]
     phase = (t - table.seg_start[seg]) / (table.seg_end[seg] - table.seg_start[seg])
     right = ~(p_close > thr0) == cmd_open[t]
+    dz = table.robot_obs[g, TCP_POS.start + 2] - table.robot_obs[t, TCP_POS.start + 2]  # tool height change
     quarters = {}
     for f in np.unique(fam):
         m = steady_open & (fam == f)
@@ -57,11 +59,7 @@ def main():
         for q in range(4):
             mq = m & (phase >= q / 4) & (phase < (q + 1) / 4)
             cells.append({"n": int(mq.sum()), "acc": float(right[mq].mean()) if mq.any() else None})
-        from clover_jax.envs.layout import TCP_POS
-
-        z = table.robot_obs[:, TCP_POS][:, 2]
         early = m & (phase < 0.25)
-        dz = z[g] - z[t]
         motion = {}
         for name, mm in (("rises", dz > 0.002), ("sinks", dz < -0.002), ("level", np.abs(dz) <= 0.002)):
             c = early & mm
