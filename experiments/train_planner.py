@@ -23,7 +23,7 @@ import numpy as np
 
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.planner import PRESETS, get_config
-from clover_jax.models.planner import build_planner, make_planner_loss
+from clover_jax.models.planner import build_planner, goal_embedder_from_checkpoint, make_planner_loss
 from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_params
 from clover_jax.training.loop import MetricLogger, fit
 from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch
@@ -87,10 +87,16 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
         state = ckpt.restore(state)
         print(f"resumed from step {int(state.step)} in {ckpt.directory}", file=sys.stderr)
 
-    loss_fn = make_planner_loss(planner, config, config.get("augment"))
+    embedder = None
+    if float(config.embed_loss.weight) > 0:
+        if not config.embed_loss.policy_ckpt:
+            raise ValueError("embed_loss.weight > 0 needs embed_loss.policy_ckpt (an IDM checkpoint folder)")
+        embedder = goal_embedder_from_checkpoint(config.embed_loss.policy_ckpt, train_data.norm,
+                                                 int(config.model.image_size))
+    loss_fn = make_planner_loss(planner, config, config.get("augment"), goal_embedder=embedder)
     train_fn = make_train_fn(loss_fn, tx, ema_decay=config.ema.decay, ema_every=config.ema.every,
                              ema_warmup=config.ema.warmup, schedule=schedule, mesh=mesh)
-    eval_fn = make_eval_fn(make_planner_loss(planner, config), mesh)  # no augmentation
+    eval_fn = make_eval_fn(make_planner_loss(planner, config, goal_embedder=embedder), mesh)  # no augmentation
     eval_batches = [eval_data.batch_at(i) for i in range(config.train.eval_batches)]
     sample_batch = {k: v[:4] for k, v in eval_batches[0].items()}
     sample_dir = os.path.join(workdir, "samples")

@@ -23,6 +23,7 @@ from clover_jax.data.loaders import (FrameTable, PlannerClipLoader, PolicyPairLo
 from clover_jax.data.rlds_format import DatasetFormatError, open_split  # noqa: E402
 from data_pipelines.rlds_dataset import EpisodeError, RLDSWriter, write_split  # noqa: E402
 from data_pipelines.synthetic_episodes import HashEncoder, synthetic_episode, synthetic_episodes  # noqa: E402
+from clover_jax.envs.tasks import TASK_NAMES  # noqa: E402
 
 H = W = 16
 T = 20
@@ -510,3 +511,27 @@ def test_held_goal_pairs_take_the_episode_last_frame_as_goal(table, tmp_path):
         RLDSWriter(str(tmp_path / "bad"), "train", height=H, width=W, pair_goal="first_frame")
     with pytest.raises(DatasetFormatError, match="pairs frames with goals as last_frame"):
         RLDSWriter(path, "validation", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder())
+
+
+def test_repeat_tasks_lists_the_pairs_of_matching_segments_that_many_times(table):
+    """`repeat_tasks` / `task_repeat` (beyond the paper, off by default) list the anchors of the
+    segments whose task name starts with a given prefix task_repeat times per epoch, the others
+    once; prefixes that match no task and counts below 1 are clear errors."""
+    base = PolicyPairLoader(table, 8, seed=0, k_max=3, prefetch=0)
+    name = table.seg_task[0]
+    hit_seg = np.array([t.startswith(name) for t in table.seg_task])
+    ld = PolicyPairLoader(table, 8, seed=0, k_max=3, prefetch=0, repeat_tasks=name, task_repeat=3)
+    hit = hit_seg[table.frame_seg[base.anchors]]
+    assert ld.num_anchors == base.num_anchors + 2 * int(hit.sum())
+    counts = np.bincount(ld.anchors, minlength=table.num_frames)
+    np.testing.assert_array_equal(counts[base.anchors], np.where(hit, 3, 1))
+    assert ld.statistics()["repeat_tasks"] == [name] and ld.statistics()["task_repeat"] == 3
+    off = PolicyPairLoader(table, 8, seed=0, k_max=3, prefetch=0, repeat_tasks=name, task_repeat=1)
+    np.testing.assert_array_equal(off.anchors, base.anchors)
+    with pytest.raises(ValueError, match="match no task name"):
+        PolicyPairLoader(table, 8, repeat_tasks="fly_to_the_moon", task_repeat=2)
+    with pytest.raises(ValueError, match="task_repeat must be an integer >= 1"):
+        PolicyPairLoader(table, 8, repeat_tasks=name, task_repeat=0)
+    absent = next(t for t in TASK_NAMES if not any(s.startswith(t) for s in table.seg_task))
+    with pytest.raises(DatasetFormatError, match="no segment's task starts with"):
+        PolicyPairLoader(table, 8, repeat_tasks=absent, task_repeat=2)

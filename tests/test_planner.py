@@ -252,3 +252,66 @@ def test_clip_augmentation_switch_in_the_loss(tiny):
     assert np.isfinite(float(l_on)) and float(l_on) != float(l_none)
     with pytest.raises(ValueError, match="augment"):
         make_planner_loss(planner, config, ml_collections.ConfigDict(dict(shift=-1, color_jitter=0.0)))
+
+
+def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
+    """embed_loss (beyond the paper, off by default): w x the mean cosine distance between a frozen
+    IDM's goal-query embeddings of the predicted clean frames and of the true ones, on clips whose
+    text was kept; the frames reach the IDM as the policy's own normalisation would give them; the
+    term's gradient reaches the planner; a weight without an IDM is a clear error."""
+    from clover_jax.configs.policy import get_config as policy_config
+    from clover_jax.data.loaders import denormalize_planner_frames, normalize_policy_frames, planner_to_policy_frames
+    from clover_jax.models.planner import make_goal_embedder
+    from clover_jax.models.policy import build_policy, cosine_distance
+
+    config, planner, params = tiny
+    config = config.copy_and_resolve_references()
+    config.flow.weight = 0.0
+    config.diffusion.cond_drop = 0.5
+    planner = build_planner(config)
+    pcfg = policy_config("tiny")
+    assert pcfg.model.image_size == config.model.image_size
+    policy = build_policy(pcfg)
+    pparams = policy.init(jax.random.PRNGKey(1))
+    pl_norm = {"depth_lo": 0.3, "depth_hi": 1.9, "depth_far": None}
+    po_norm = {"depth_mean": 1.1, "depth_std": 0.4, "depth_far": 1.5}
+    x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 16, 16, 4)).astype(np.float32))
+    r_direct, d_direct = planner_to_policy_frames(x, pl_norm, po_norm)
+    r_ref, d_ref = normalize_policy_frames(*denormalize_planner_frames(np.asarray(x), pl_norm), po_norm)
+    np.testing.assert_allclose(np.asarray(r_direct), r_ref, atol=1 / 127.5)
+    np.testing.assert_allclose(np.asarray(d_direct), d_ref, rtol=1e-5, atol=1e-5)
+
+    embed = make_goal_embedder(policy, pparams, po_norm, pl_norm)
+    batch = {k: jnp.asarray(v) for k, v in _batch(config, b=4, seed=7).items()}
+    rng = jax.random.PRNGKey(5)
+    w = 0.7
+    on = config.copy_and_resolve_references()
+    on.embed_loss.weight = w
+    loss_off, m_off = make_planner_loss(planner, config)(params, batch, rng)
+    loss_on, m_on = make_planner_loss(planner, on, goal_embedder=embed)(params, batch, rng)
+    # the definition, step by step: the same terms the loss draws from its key
+    terms = planner.diffusion.training_terms(jax.random.split(rng)[0], batch["frames_rgbd"], batch["cond_rgbd"],
+                                             batch["lang_tokens"], batch["lang_mask"])
+    x0 = planner.net.apply(params, terms["x_t"], batch["cond_rgbd"], terms["t"], terms["text"], terms["mask"])
+    b, k = batch["frames_rgbd"].shape[:2]
+    flat = lambda a: a.reshape((b * k,) + a.shape[2:])
+    dist = cosine_distance(embed(flat(planner.diffusion.to_frames(x0, batch["cond_rgbd"]))),
+                           embed(flat(batch["frames_rgbd"]))).reshape(b, k).mean(axis=1)
+    keep = ~np.asarray(terms["dropped"])
+    assert 0 < keep.sum() < b  # the seed keeps some clips' text and drops others'
+    expected = float(np.asarray(dist)[keep].mean())
+    np.testing.assert_allclose(float(m_on["embed_loss"]), expected, rtol=1e-4)
+    np.testing.assert_allclose(float(loss_on), float(loss_off) + w * expected, rtol=1e-5)
+    assert float(m_off["embed_loss"]) == 0.0
+    grads = jax.grad(lambda p: make_planner_loss(planner, on, goal_embedder=embed)(p, batch, rng)[1]["embed_loss"])(params)
+    assert float(optax_global_norm(grads)) > 0
+    with pytest.raises(ValueError, match="needs a goal_embedder"):
+        make_planner_loss(planner, on)
+    bad = config.copy_and_resolve_references()
+    bad.embed_loss.weight = -1.0
+    with pytest.raises(ValueError, match="embed_loss.weight must be finite and >= 0"):
+        make_planner_loss(planner, bad, goal_embedder=embed)
+
+
+def optax_global_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(tree)))

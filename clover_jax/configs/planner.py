@@ -17,6 +17,7 @@ Sections:
              motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
   augment    beyond the paper, off: per-clip random shift (pixels) and colour jitter in training
+  embed_loss beyond the paper, off: weight and IDM checkpoint of the goal-embedding loss
   sample     DDIM steps, guidance weight, sampler loop
   optim, ema, train  as for the policy (clover_jax.training)
   data       dataset path, frames K, frame stride
@@ -73,6 +74,13 @@ def _base() -> ml_collections.ConfigDict:
     c.augment = ml_collections.ConfigDict()
     c.augment.shift = 0
     c.augment.color_jitter = 0.0
+
+    # beyond the paper, off: cosine distance between a frozen IDM's goal-query embeddings of the
+    # predicted clean frames and of the true ones, added with this weight (the planner learns what
+    # steers that IDM); the IDM is a policy checkpoint folder whose image size matches the planner's
+    c.embed_loss = ml_collections.ConfigDict()
+    c.embed_loss.weight = 0.0
+    c.embed_loss.policy_ckpt = ""
 
     c.sample = ml_collections.ConfigDict()
     c.sample.num_steps = 10

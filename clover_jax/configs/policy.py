@@ -131,6 +131,10 @@ def _base() -> ml_collections.ConfigDict:
     # > 0: held-goal arm labels g * (goal tool pose - current tool pose) / action scale instead of the
     # recorded ones (which count from the env's commanded target, unseen in the frames); 0 = recorded
     c.data.held_goal_gain = 0.0
+    # beyond the paper, off: pairs of segments whose task name starts with one of these prefixes
+    # (comma-separated, e.g. "rotate_") are drawn task_repeat times per epoch (training split only)
+    c.data.repeat_tasks = ""
+    c.data.task_repeat = 1
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

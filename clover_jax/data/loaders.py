@@ -502,6 +502,21 @@ def denormalize_planner_frames(rgbd, norm: dict):
     return rgb, depth
 
 
+def planner_to_policy_frames(rgbd, planner_norm: dict, policy_norm: dict):
+    """Planner-normalised RGB-D [..., H, W, 4] in [-1, 1] -> the policy's (rgb [..., H, W, 3] in
+    [-1, 1], depth [..., H, W, 1]) without a round trip through uint8, so gradients pass (the
+    planner's embedding loss). Same result as normalize_policy_frames(*denormalize_planner_frames(x))
+    up to the uint8 rounding of RGB. numpy or jax arrays."""
+    n_pl, n_po = planner_depth_norm(planner_norm), policy_depth_norm(policy_norm)
+    xp = _jnp() if _is_jax(rgbd) else np
+    x = xp.clip(xp.asarray(rgbd, dtype=xp.float32), -1.0, 1.0)
+    d = (x[..., 3] + 1.0) * xp.float32(0.5 * (n_pl["depth_hi"] - n_pl["depth_lo"])) + xp.float32(n_pl["depth_lo"])
+    if n_po["depth_far"] is not None:
+        d = xp.minimum(d, xp.float32(n_po["depth_far"]))
+    dep = ((d - xp.float32(n_po["depth_mean"])) / xp.float32(n_po["depth_std"]))[..., None]
+    return x[..., :3], dep
+
+
 def _is_jax(x) -> bool:
     return type(x).__module__.startswith("jax")  # jax.Array or a tracer; numpy needs no jax import
 
@@ -592,7 +607,8 @@ class PolicyPairLoader(_IndexedLoader):
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, k_max: int = 5,
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
                  extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
-                 motion_offset: int = 0, held_goal_repeat: int = 1, held_goal_gain: float = 0.0):
+                 motion_offset: int = 0, held_goal_repeat: int = 1, held_goal_gain: float = 0.0,
+                 repeat_tasks: tuple = (), task_repeat: int = 1):
         super().__init__(table, batch_size, seed, prefetch)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
@@ -623,6 +639,14 @@ class PolicyPairLoader(_IndexedLoader):
         held = table.goal_last[table.frame_seg[anchors]]
         if self.held_goal_repeat > 1 and held.any():
             anchors = np.concatenate([anchors[~held]] + [anchors[held]] * self.held_goal_repeat)
+        self.repeat_tasks, self.task_repeat = check_task_repeat(repeat_tasks, task_repeat)
+        if self.repeat_tasks and self.task_repeat > 1:
+            seg_hit = np.array([t.startswith(self.repeat_tasks) for t in table.seg_task], bool)
+            hit = seg_hit[table.frame_seg[anchors]]
+            if not hit.any():
+                raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment's task starts with "
+                                         f"any of repeat_tasks {list(self.repeat_tasks)}")
+            anchors = np.concatenate([anchors] + [anchors[hit]] * (self.task_repeat - 1))
         self.anchors = anchors
         self.held = table.goal_last[table.frame_seg[self.anchors]]  # goal = the segment's last frame
         self.room = np.minimum(last[self.anchors] - self.anchors, self.k_max)  # k in [1, room]
@@ -640,6 +664,7 @@ class PolicyPairLoader(_IndexedLoader):
                 "goal_relabel": self.goal_relabel, "motion_offset": self.motion_offset,
                 "held_goal_repeat": self.held_goal_repeat, "held_goal_pairs": int(self.held.sum()),
                 "held_goal_gain": self.held_goal_gain,
+                "repeat_tasks": list(self.repeat_tasks), "task_repeat": self.task_repeat,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -703,6 +728,22 @@ class PolicyPairLoader(_IndexedLoader):
             p = previous_frames(tb, t, self.motion_offset)
             out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
         return out
+
+
+def check_task_repeat(repeat_tasks, task_repeat) -> tuple[tuple, int]:
+    """(task-name prefixes, repeat count) checked: prefixes a comma-separated string or a sequence
+    of non-empty names, each a prefix of at least one of the 34 tasks; the count an integer >= 1."""
+    from clover_jax.envs.tasks import TASK_NAMES
+
+    if isinstance(repeat_tasks, str):
+        repeat_tasks = [p.strip() for p in repeat_tasks.split(",") if p.strip()]
+    prefixes = tuple(str(p) for p in repeat_tasks)
+    unknown = [p for p in prefixes if not any(t.startswith(p) for t in TASK_NAMES)]
+    if unknown:
+        raise ValueError(f"repeat_tasks {unknown} match no task name (they are prefixes of task names, e.g. 'rotate_')")
+    if isinstance(task_repeat, bool) or int(task_repeat) != task_repeat or task_repeat < 1:
+        raise ValueError(f"task_repeat must be an integer >= 1, got {task_repeat!r}")
+    return prefixes, int(task_repeat)
 
 
 def check_motion_offset(value, name: str = "motion_offset") -> int:
@@ -783,4 +824,6 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
                             goal_relabel=bool(config.data.get("goal_relabel", False)),
                             held_goal_repeat=int(config.data.get("held_goal_repeat", 1)),
                             held_goal_gain=float(config.data.get("held_goal_gain", 0.0)),
+                            repeat_tasks=str(config.data.get("repeat_tasks", "")) if ds_split == "train" else (),
+                            task_repeat=int(config.data.get("task_repeat", 1)) if ds_split == "train" else 1,
                             motion_offset=int(config.model.get("motion_offset", 0)))

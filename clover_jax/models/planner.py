@@ -133,8 +133,37 @@ def build_planner(config) -> VisualPlanner:
                          num_frames=int(m.num_frames), lang_dim=int(m.lang_dim))
 
 
-def make_planner_loss(planner: VisualPlanner, config, augment_config=None) -> Callable[[Any, dict, jax.Array], tuple]:
-    """loss_fn(params, batch, rng) -> (loss, metrics): min-SNR-weighted v-MSE + flow.weight * warp loss.
+def make_goal_embedder(policy, policy_params, policy_norm: dict, planner_norm: dict) -> Callable[[jax.Array], jax.Array]:
+    """embed(rgbd [N, H, W, 4] planner-normalised) -> [N, E]: a frozen IDM's goal-query embedding
+    (clover_jax.models.policy.Policy), differentiable in the frames, for the planner's embedding loss."""
+    from clover_jax.data.loaders import planner_to_policy_frames
+
+    if getattr(policy, "kind", None) != "idm":
+        raise ValueError("the planner's embedding loss needs an inverse-dynamics policy (a model with a goal query)")
+    params = jax.lax.stop_gradient(policy_params)
+
+    def embed(rgbd):
+        rgb, depth = planner_to_policy_frames(rgbd, planner_norm, policy_norm)
+        return policy.embed(params, rgb, depth, "goal")
+
+    return embed
+
+
+def goal_embedder_from_checkpoint(path: str, planner_norm: dict, image_size: int) -> Callable[[jax.Array], jax.Array]:
+    """make_goal_embedder for the IDM checkpoint folder `path`; its image size must be the planner's."""
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
+
+    policy, params, meta = load_model_from_checkpoint(resolve_checkpoint_dir(path, "embed_loss.policy_ckpt"))
+    if int(policy.image_size) != int(image_size):
+        raise ValueError(f"embed_loss.policy_ckpt {path!r} takes {policy.image_size} px frames, the planner makes "
+                         f"{image_size} px ones")
+    return make_goal_embedder(policy, params, meta["dataset_stats"], planner_norm)
+
+
+def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
+                      goal_embedder: Callable[[jax.Array], jax.Array] | None = None) -> Callable[[Any, dict, jax.Array], tuple]:
+    """loss_fn(params, batch, rng) -> (loss, metrics): min-SNR-weighted v-MSE + flow.weight * warp loss
+    (+ embed_loss.weight * embedding loss, beyond the paper, off by default).
 
     augment_config (training only; None for evaluation; beyond the paper, off in every preset):
     `shift` pixels and `color_jitter`, applied with `rng` to each clip as a whole, the same
@@ -146,10 +175,24 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None) -> Ca
     the arm and the moved objects are a few percent of the image, so an unweighted loss is
     dominated by the static scene and a planner that copies its conditioning frame scores well.
 
+    With embed_loss.weight = w > 0 (beyond the paper) `goal_embedder` (make_goal_embedder: a frozen
+    IDM's goal query) embeds the predicted clean frames and the true ones, and w times their mean
+    cosine distance is added, over all K frames of the clips whose text was not dropped (the
+    unconditional branch keeps the paper's loss). Uniform over noise levels: at high noise the
+    prediction is the conditional mean of the future, and this term asks that mean to point the
+    IDM where the true future does.
+
     Metrics: loss, diffusion_loss, v_mse (unweighted), x0_mse (implied clean-sample error),
     x0_mse_changed (the same on changed pixels only), changed_fraction, flow_loss (0 when the
-    regulariser is off).
+    regulariser is off), embed_loss (0 when off).
     """
+    from clover_jax.models.policy import cosine_distance
+
+    w_embed = float(config.get("embed_loss", {}).get("weight", 0.0))
+    if not (np.isfinite(w_embed) and w_embed >= 0):
+        raise ValueError(f"embed_loss.weight must be finite and >= 0, got {w_embed}")
+    if w_embed > 0 and goal_embedder is None:
+        raise ValueError("embed_loss.weight > 0 needs a goal_embedder (an IDM checkpoint in embed_loss.policy_ckpt)")
     diff = planner.diffusion
     w_flow = float(config.flow.weight)
     motion_w = float(config.diffusion.get("motion_weight", 0.0))
@@ -205,6 +248,18 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None) -> Ca
             metrics["flow_loss"] = flow_loss
         else:
             metrics["flow_loss"] = jnp.zeros(())
+        if w_embed > 0:
+            b, kk = frames.shape[:2]
+            flat = lambda x: x.reshape((b * kk,) + x.shape[2:])
+            e_hat = goal_embedder(flat(diff.to_frames(x0_out, cond)))
+            e_true = jax.lax.stop_gradient(goal_embedder(flat(frames)))
+            dist = jnp.mean(cosine_distance(e_hat, e_true).reshape(b, kk), axis=1)
+            keep = (~terms["dropped"]).astype(dist.dtype)
+            embed_loss = jnp.sum(dist * keep) / jnp.maximum(jnp.sum(keep), 1.0)
+            loss = loss + w_embed * embed_loss
+            metrics["embed_loss"] = embed_loss
+        else:
+            metrics["embed_loss"] = jnp.zeros(())
         metrics["loss"] = loss
         return loss, metrics
 
