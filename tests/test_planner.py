@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from clover_jax.configs.planner import get_config
@@ -304,7 +305,7 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     np.testing.assert_allclose(float(loss_on), float(loss_off) + w * expected, rtol=1e-5)
     assert float(m_off["embed_loss"]) == 0.0
     grads = jax.grad(lambda p: make_planner_loss(planner, on, goal_embedder=embed)(p, batch, rng)[1]["embed_loss"])(params)
-    assert float(optax_global_norm(grads)) > 0
+    assert float(optax.global_norm(grads)) > 0
     with pytest.raises(ValueError, match="needs a goal_embedder"):
         make_planner_loss(planner, on)
     bad = config.copy_and_resolve_references()
@@ -312,6 +313,3 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     with pytest.raises(ValueError, match="embed_loss.weight must be finite and >= 0"):
         make_planner_loss(planner, bad, goal_embedder=embed)
 
-
-def optax_global_norm(tree):
-    return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(tree)))

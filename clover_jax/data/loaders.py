@@ -459,8 +459,12 @@ def normalize_policy_frames(rgb: np.ndarray, depth: np.ndarray, norm: dict) -> t
     """
     n = policy_depth_norm(norm)
     xp, rgb_n, d = _unit_rgb_and_clipped_depth(rgb, depth, n["depth_far"])
-    dep = ((d - xp.float32(n["depth_mean"])) / xp.float32(n["depth_std"]))[..., None]
-    return rgb_n, dep
+    return rgb_n, _policy_depth(xp, d, n)
+
+
+def _policy_depth(xp, d, n: dict):
+    """Depth in metres [..., H, W], already clipped at depth_far -> the policy's [..., H, W, 1]."""
+    return ((d - xp.float32(n["depth_mean"])) / xp.float32(n["depth_std"]))[..., None]
 
 
 def planner_depth_norm(stats: dict) -> dict:
@@ -494,12 +498,17 @@ def normalize_planner_frames(rgb, depth, norm: dict):
 def denormalize_planner_frames(rgbd, norm: dict):
     """Inverse of normalize_planner_frames: [..., H, W, 4] in [-1, 1] -> (rgb uint8 [..., H, W, 3],
     depth float32 metres [..., H, W]). numpy or jax arrays."""
+    xp, x, depth = _planner_rgb_and_metres(rgbd, norm)
+    return xp.round((x[..., :3] + 1.0) * 127.5).astype(xp.uint8), depth
+
+
+def _planner_rgb_and_metres(rgbd, norm: dict):
+    """(xp, rgbd clipped to [-1, 1] as float32, its depth channel in metres [..., H, W])."""
     n = planner_depth_norm(norm)
     xp = _jnp() if _is_jax(rgbd) else np
     x = xp.clip(xp.asarray(rgbd, dtype=xp.float32), -1.0, 1.0)
-    rgb = xp.round((x[..., :3] + 1.0) * 127.5).astype(xp.uint8)
     depth = (x[..., 3] + 1.0) * xp.float32(0.5 * (n["depth_hi"] - n["depth_lo"])) + xp.float32(n["depth_lo"])
-    return rgb, depth
+    return xp, x, depth
 
 
 def planner_to_policy_frames(rgbd, planner_norm: dict, policy_norm: dict):
@@ -507,14 +516,11 @@ def planner_to_policy_frames(rgbd, planner_norm: dict, policy_norm: dict):
     [-1, 1], depth [..., H, W, 1]) without a round trip through uint8, so gradients pass (the
     planner's embedding loss). Same result as normalize_policy_frames(*denormalize_planner_frames(x))
     up to the uint8 rounding of RGB. numpy or jax arrays."""
-    n_pl, n_po = planner_depth_norm(planner_norm), policy_depth_norm(policy_norm)
-    xp = _jnp() if _is_jax(rgbd) else np
-    x = xp.clip(xp.asarray(rgbd, dtype=xp.float32), -1.0, 1.0)
-    d = (x[..., 3] + 1.0) * xp.float32(0.5 * (n_pl["depth_hi"] - n_pl["depth_lo"])) + xp.float32(n_pl["depth_lo"])
-    if n_po["depth_far"] is not None:
-        d = xp.minimum(d, xp.float32(n_po["depth_far"]))
-    dep = ((d - xp.float32(n_po["depth_mean"])) / xp.float32(n_po["depth_std"]))[..., None]
-    return x[..., :3], dep
+    n = policy_depth_norm(policy_norm)
+    xp, x, d = _planner_rgb_and_metres(rgbd, planner_norm)
+    if n["depth_far"] is not None:
+        d = xp.minimum(d, xp.float32(n["depth_far"]))
+    return x[..., :3], _policy_depth(xp, d, n)
 
 
 def _is_jax(x) -> bool:

@@ -140,11 +140,10 @@ def make_goal_embedder(policy, policy_params, policy_norm: dict, planner_norm: d
 
     if getattr(policy, "kind", None) != "idm":
         raise ValueError("the planner's embedding loss needs an inverse-dynamics policy (a model with a goal query)")
-    params = jax.lax.stop_gradient(policy_params)
 
-    def embed(rgbd):
+    def embed(rgbd):  # policy_params are closed-over constants: the loss's gradient never reaches them
         rgb, depth = planner_to_policy_frames(rgbd, planner_norm, policy_norm)
-        return policy.embed(params, rgb, depth, "goal")
+        return policy.embed(policy_params, rgb, depth, "goal")
 
     return embed
 
