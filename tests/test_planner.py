@@ -259,7 +259,8 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     """embed_loss (beyond the paper, off by default): w x the mean cosine distance between a frozen
     IDM's goal-query embeddings of the predicted clean frames and of the true ones, on clips whose
     text was kept; the frames reach the IDM as the policy's own normalisation would give them; the
-    term's gradient reaches the planner; a weight without an IDM is a clear error."""
+    term's gradient reaches the planner; a weight without an IDM is a clear error; embed_loss.uncond
+    averages over every clip, embed_loss.shift shifts both frames alike before the IDM."""
     from clover_jax.configs.policy import get_config as policy_config
     from clover_jax.data.loaders import denormalize_planner_frames, normalize_policy_frames, planner_to_policy_frames
     from clover_jax.models.planner import make_goal_embedder
@@ -308,8 +309,31 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     assert float(optax.global_norm(grads)) > 0
     with pytest.raises(ValueError, match="needs a goal_embedder"):
         make_planner_loss(planner, on)
+    # embed_loss.uncond: the same distances, averaged over every clip, the dropped-text ones too
+    both = on.copy_and_resolve_references()
+    both.embed_loss.uncond = True
+    _, m_both = make_planner_loss(planner, both, goal_embedder=embed)(params, batch, rng)
+    np.testing.assert_allclose(float(m_both["embed_loss"]), float(np.asarray(dist).mean()), rtol=1e-4)
+    # embed_loss.shift: both frames shifted by the same offsets, drawn from the loss's key folded with 7
+    from clover_jax.data.augment import shift_examples
+    sh = on.copy_and_resolve_references()
+    sh.embed_loss.shift = 3
+    loss_sh, m_sh = make_planner_loss(planner, sh, goal_embedder=embed)(params, batch, rng)
+    pred_s, true_s = shift_examples((planner.diffusion.to_frames(x0, batch["cond_rgbd"]), batch["frames_rgbd"]),
+                                    jax.random.fold_in(rng, 7), 3)
+    dist_s = cosine_distance(embed(flat(pred_s)), embed(flat(true_s))).reshape(b, k).mean(axis=1)
+    np.testing.assert_allclose(float(m_sh["embed_loss"]), float(np.asarray(dist_s)[keep].mean()), rtol=1e-4)
+    assert abs(float(m_sh["embed_loss"]) - expected) > 1e-6  # the shift changed what the IDM saw
+    np.testing.assert_allclose(float(m_sh["diffusion_loss"]), float(m_on["diffusion_loss"]), rtol=1e-6)
+    shifted = shift_examples((batch["frames_rgbd"],), jax.random.PRNGKey(0), 2)[0]
+    assert shifted.shape == batch["frames_rgbd"].shape
+    assert not np.allclose(np.asarray(shifted), np.asarray(batch["frames_rgbd"]))
     bad = config.copy_and_resolve_references()
     bad.embed_loss.weight = -1.0
     with pytest.raises(ValueError, match="embed_loss.weight must be finite and >= 0"):
+        make_planner_loss(planner, bad, goal_embedder=embed)
+    bad = on.copy_and_resolve_references()
+    bad.embed_loss.shift = -2
+    with pytest.raises(ValueError, match="embed_loss.shift must be >= 0"):
         make_planner_loss(planner, bad, goal_embedder=embed)
 

@@ -17,7 +17,8 @@ Sections:
              motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
   augment    beyond the paper, off: per-clip random shift (pixels) and colour jitter in training
-  embed_loss beyond the paper, off: weight and IDM checkpoint of the goal-embedding loss
+  embed_loss beyond the paper, off: weight and IDM checkpoint of the goal-embedding loss; whether it
+             also trains the unconditional branch; a random shift of both frames before the IDM
   sample     DDIM steps, guidance weight, sampler loop
   optim, ema, train  as for the policy (clover_jax.training)
   data       dataset path, frames K, frame stride
@@ -81,6 +82,8 @@ def _base() -> ml_collections.ConfigDict:
     c.embed_loss = ml_collections.ConfigDict()
     c.embed_loss.weight = 0.0
     c.embed_loss.policy_ckpt = ""
+    c.embed_loss.uncond = False  # True: the term also on clips whose text was dropped (the unconditional branch)
+    c.embed_loss.shift = 0  # > 0: predicted and true frames shifted alike by a random (dy, dx) before the IDM
 
     c.sample = ml_collections.ConfigDict()
     c.sample.num_steps = 10

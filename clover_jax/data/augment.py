@@ -14,6 +14,9 @@ motion from the conditioning frame through the K future frames for the planner.
     augment_clip_batch(batch, rng, shift=4, color_jitter=0.1) -> batch
       batch: cond_rgbd [B, H, W, 4] and frames_rgbd [B, K, H, W, 4], normalised RGB-D in [-1, 1]
       (channels 0-2 RGB, 3 depth: depth is shifted, never colour-changed)
+    shift_examples(xs, rng, shift=4) -> xs
+      arrays [B, ..., H, W, C] of one batch, each example shifted by one random (dy, dx) shared by
+      all the arrays (the planner's embedding loss shifts predicted and true frames alike)
 """
 from __future__ import annotations
 
@@ -48,6 +51,20 @@ def _shift(x: jax.Array, d: jax.Array, pad: int) -> jax.Array:
         start = (0,) * (xi.ndim - 3) + (pad + di[0], pad + di[1], 0)
         return jax.lax.dynamic_slice(xp, start, xi.shape)
     return jax.vmap(one)(x, d)
+
+
+def shift_examples(xs: tuple, rng: jax.Array, shift: int) -> tuple:
+    """Arrays [B, ..., H, W, C] with the same leading B, example b of every array shifted by one
+    random (dy, dx) in [-shift, shift] drawn from rng (edge pixels repeated); shift = 0 returns them."""
+    if shift < 0:
+        raise ValueError(f"shift must be >= 0, got {shift}")
+    if not shift:
+        return tuple(xs)
+    b = xs[0].shape[0]
+    if any(x.shape[0] != b for x in xs):
+        raise ValueError(f"shift_examples: arrays of different batch sizes {[tuple(x.shape) for x in xs]}")
+    d = jax.random.randint(rng, (b, 2), -shift, shift + 1)
+    return tuple(_shift(x, d, shift) for x in xs)
 
 
 def _recolour(rgbs: list, con: jax.Array, bri: jax.Array) -> list:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from clover_jax.data.augment import augment_clip_batch, check_augment
+from clover_jax.data.augment import augment_clip_batch, check_augment, shift_examples
 from clover_jax.models.diffusion import Diffusion
 from clover_jax.models.unet import VideoUNet
 
@@ -177,9 +177,13 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
     With embed_loss.weight = w > 0 (beyond the paper) `goal_embedder` (make_goal_embedder: a frozen
     IDM's goal query) embeds the predicted clean frames and the true ones, and w times their mean
     cosine distance is added, over all K frames of the clips whose text was not dropped (the
-    unconditional branch keeps the paper's loss). Uniform over noise levels: at high noise the
+    unconditional branch keeps the paper's loss), or of every clip with embed_loss.uncond = True
+    (classifier-free guidance scales cond minus uncond, so a texture only the conditional branch
+    learned is amplified by the guidance weight). Uniform over noise levels: at high noise the
     prediction is the conditional mean of the future, and this term asks that mean to point the
-    IDM where the true future does.
+    IDM where the true future does. With embed_loss.shift = s > 0 the predicted and the true
+    frames of a clip are shifted alike by one random (dy, dx) in [-s, s] before the IDM sees them:
+    a texture tuned to the ViT's fixed patch grid does not survive the shift, motion does.
 
     Metrics: loss, diffusion_loss, v_mse (unweighted), x0_mse (implied clean-sample error),
     x0_mse_changed (the same on changed pixels only), changed_fraction, flow_loss (0 when the
@@ -187,9 +191,14 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
     """
     from clover_jax.models.policy import cosine_distance
 
-    w_embed = float(config.get("embed_loss", {}).get("weight", 0.0))
+    embed_config = config.get("embed_loss", {})
+    w_embed = float(embed_config.get("weight", 0.0))
     if not (np.isfinite(w_embed) and w_embed >= 0):
         raise ValueError(f"embed_loss.weight must be finite and >= 0, got {w_embed}")
+    embed_uncond = bool(embed_config.get("uncond", False))
+    embed_shift = int(embed_config.get("shift", 0))
+    if embed_shift < 0:
+        raise ValueError(f"embed_loss.shift must be >= 0 pixels, got {embed_shift}")
     if w_embed > 0 and goal_embedder is None:
         raise ValueError("embed_loss.weight > 0 needs a goal_embedder (an IDM checkpoint in embed_loss.policy_ckpt)")
     diff = planner.diffusion
@@ -250,10 +259,14 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
         if w_embed > 0:
             b, kk = frames.shape[:2]
             flat = lambda x: x.reshape((b * kk,) + x.shape[2:])
-            e_hat = goal_embedder(flat(diff.to_frames(x0_out, cond)))
-            e_true = jax.lax.stop_gradient(goal_embedder(flat(frames)))
+            pred_frames, true_frames = diff.to_frames(x0_out, cond), frames
+            if embed_shift:  # its own stream, so the other draws stay as they are without it
+                pred_frames, true_frames = shift_examples((pred_frames, true_frames), jax.random.fold_in(rng, 7),
+                                                          embed_shift)
+            e_hat = goal_embedder(flat(pred_frames))
+            e_true = jax.lax.stop_gradient(goal_embedder(flat(true_frames)))
             dist = jnp.mean(cosine_distance(e_hat, e_true).reshape(b, kk), axis=1)
-            keep = (~terms["dropped"]).astype(dist.dtype)
+            keep = jnp.ones_like(dist) if embed_uncond else (~terms["dropped"]).astype(dist.dtype)
             embed_loss = jnp.sum(dist * keep) / jnp.maximum(jnp.sum(keep), 1.0)
             loss = loss + w_embed * embed_loss
             metrics["embed_loss"] = embed_loss
