@@ -183,7 +183,7 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
     prediction is the conditional mean of the future, and this term asks that mean to point the
     IDM where the true future does. With embed_loss.shift = s > 0 the predicted and the true
     frames of a clip are shifted alike by one random (dy, dx) in [-s, s] before the IDM sees them:
-    a texture tuned to the ViT's fixed patch grid does not survive the shift, motion does.
+    a texture tuned to the ViT's fixed patch grid should not survive the shift, motion does.
 
     Metrics: loss, diffusion_loss, v_mse (unweighted), x0_mse (implied clean-sample error),
     x0_mse_changed (the same on changed pixels only), changed_fraction, flow_loss (0 when the
