@@ -318,7 +318,7 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     from clover_jax.data.augment import shift_examples
     sh = on.copy_and_resolve_references()
     sh.embed_loss.shift = 3
-    loss_sh, m_sh = make_planner_loss(planner, sh, goal_embedder=embed)(params, batch, rng)
+    _, m_sh = make_planner_loss(planner, sh, goal_embedder=embed)(params, batch, rng)
     pred_s, true_s = shift_examples((planner.diffusion.to_frames(x0, batch["cond_rgbd"]), batch["frames_rgbd"]),
                                     jax.random.fold_in(rng, 7), 3)
     dist_s = cosine_distance(embed(flat(pred_s)), embed(flat(true_s))).reshape(b, k).mean(axis=1)

@@ -56,8 +56,7 @@ def _shift(x: jax.Array, d: jax.Array, pad: int) -> jax.Array:
 def shift_examples(xs: tuple, rng: jax.Array, shift: int) -> tuple:
     """Arrays [B, ..., H, W, C] with the same leading B, example b of every array shifted by one
     random (dy, dx) in [-shift, shift] drawn from rng (edge pixels repeated); shift = 0 returns them."""
-    if shift < 0:
-        raise ValueError(f"shift must be >= 0, got {shift}")
+    check_augment(shift, 0.0)
     if not shift:
         return tuple(xs)
     b = xs[0].shape[0]
