@@ -203,8 +203,9 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         t, g = t[sel], g[sel]
     norm = depth_normalisation(meta, table)
 
-    probe = bool(getattr(policy.module, "gripper_probe", False))
-    pose_probe = bool(getattr(policy.module, "pose_probe", False))
+    module = getattr(policy, "module", None)  # an IDM ensemble has no probes' outputs
+    probe = bool(getattr(module, "gripper_probe", False))
+    pose_probe = bool(getattr(module, "pose_probe", False))
 
     @jax.jit
     def predict(p, batch):

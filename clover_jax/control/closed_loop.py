@@ -34,7 +34,8 @@ Every control step, for a batch of B episodes at once:
      (off by default) add memory: gripper_open_threshold (hysteresis: a closed gripper opens only
      below that lower P(close)) and gripper_hold_width (the hysteresis holds only while the closed
      fingers stand on an object, opening above that width in metres).
-D is the cosine distance 1 - cos. D_S and D_R are per-episode arrays in the loop state, so a
+D is the policy's state distance (`policy.distance`): the cosine distance 1 - cos, or for an IDM
+ensemble (clover_jax.models.ensemble, beyond the paper) its members' mean. D_S and D_R are per-episode arrays in the loop state, so a
 threshold sweep is one batch of (episode, threshold) pairs.
 
 The controller follows the batched protocol of `clover_jax.envs.rollout` (`batched = True`):
@@ -56,7 +57,7 @@ from flax import struct
 
 from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
 from clover_jax.envs import layout, scene
-from clover_jax.models.policy import Policy, cosine_distance
+from clover_jax.models.policy import Policy
 
 
 @struct.dataclass
@@ -287,7 +288,7 @@ class FeedbackController:
         emb = self.embed(params["policy"], plan["rgb"].reshape((n * k,) + plan["rgb"].shape[2:]),
                          plan["depth"].reshape((n * k,) + plan["depth"].shape[2:]), "goal").reshape(n, k, -1)
         # D(g(O_k-1), g(O_k)) for k = 0..K-1, O_-1 the frame planned from; D_R reads k >= 1
-        steps = cosine_distance(jnp.concatenate([e_now_goal[rows][:, None], emb[:, :-1]], axis=1), emb)
+        steps = self.policy.distance(jnp.concatenate([e_now_goal[rows][:, None], emb[:, :-1]], axis=1), emb)
         consistency = jnp.max(steps[:, 1:], axis=-1) if k > 1 else jnp.zeros((n,), jnp.float32)
         put = lambda full, part: full.at[rows].set(part)
         consistency = put(ls.plan_consistency, consistency)
@@ -328,8 +329,8 @@ class FeedbackController:
         rows = jnp.arange(b)
         idx = jnp.minimum(ls.index, self.K - 1)
         e_test = jnp.where((ls.reach_mode == REACH_GOAL)[:, None], e_now_goal, e_cur)
-        d = cosine_distance(e_test, ls.plan_emb[rows, idx])
-        d_next = cosine_distance(e_test, ls.plan_emb[rows, jnp.minimum(idx + 1, self.K - 1)])
+        d = self.policy.distance(e_test, ls.plan_emb[rows, idx])
+        d_next = self.policy.distance(e_test, ls.plan_emb[rows, jnp.minimum(idx + 1, self.K - 1)])
         passed = ls.advance_on_pass & jnp.where(idx + 1 < self.K, d_next < d, d < 0.5 * ls.step_dist[rows, idx])
         if self.gives_tool_state:  # the oracle's reach test (a diagnostic): metres to the sub-goal's tool state
             gap = tool_state(states.obs["robot_obs"]) - ls.plan_tool[rows, idx]

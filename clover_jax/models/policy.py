@@ -359,6 +359,11 @@ class Policy:
             raise ValueError(f"embed_both needs the IDM (two queries), this policy is {self.kind!r}")
         return self.module.apply(params, rgb, depth, method="embed_both")
 
+    def distance(self, a: jax.Array, b: jax.Array) -> jax.Array:
+        """The state distance between embeddings a, b [..., E] -> [...]: `cosine_distance` (an IDM
+        ensemble, clover_jax.models.ensemble, averages its members')."""
+        return cosine_distance(a, b)
+
     def predict_action(self, params, batch: dict, gripper_close_threshold: float = 0.4) -> jax.Array:
         """7-D action [B,7]: 6-D relative action, then gripper +1 (open) / -1 (close).
 

@@ -11,6 +11,8 @@ Layout: `<dir>/<step>/` per saved step (orbax CheckpointManager), items
 restoring checks that the checkpoint's `model` config section and parameter shapes equal the
 current ones and raises CheckpointMismatchError naming each difference.
 `load_model_from_checkpoint(dir)` needs nothing but the folder.
+`write_exported(dst, params, meta)` writes a model folder (what `export_model` and the IDM ensemble
+export produce).
 `warm_start_params(dir, config, builder, params)` reads another run's EMA parameters into a new
 run of the same architecture (fine-tuning: fresh optimiser, step 0).
 """
@@ -256,12 +258,21 @@ def export_model(src: str, dst: str, step: int | None = None) -> str:
     meta = read_meta(src, step)
     model, params, _ = load_model_from_checkpoint(src, meta["step"], use_ema=True)
     del model
+    write_exported(dst, params, {**meta, "exported": True, "exported_from": os.path.abspath(src)})
+    return int(meta["step"])
+
+
+def write_exported(dst: str, params, meta: dict) -> None:
+    """Write an exported model folder: `params` as its EMA parameters and `meta` (which must hold
+    format, builder, config, param_shapes, dataset_stats, step) as its metadata. `dst` must be new
+    or empty (FileExistsError otherwise)."""
+    missing = [k for k in ("format", "builder", "config", "param_shapes", "dataset_stats", "step") if k not in meta]
+    if missing:
+        raise ValueError(f"exported metadata lacks {missing}")
     if os.path.exists(dst) and os.listdir(dst):
         raise FileExistsError(f"export target {os.path.abspath(dst)} exists and is not empty")
-    meta = {**meta, "exported": True, "exported_from": os.path.abspath(src)}
     mngr = _manager(dst, create=True, max_to_keep=1)
-    mngr.save(meta["step"], args=ocp.args.Composite(ema_params=ocp.args.StandardSave(params),
-                                                    meta=ocp.args.JsonSave(meta)), force=True)
+    mngr.save(int(meta["step"]), args=ocp.args.Composite(ema_params=ocp.args.StandardSave(params),
+                                                         meta=ocp.args.JsonSave(meta)), force=True)
     mngr.wait_until_finished()
     mngr.close()
-    return int(meta["step"])

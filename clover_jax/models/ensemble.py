@@ -1,0 +1,211 @@
+"""An ensemble of IDMs of one architecture, behind the IDM's interface (beyond the paper's recipe).
+
+Trainings of one IDM recipe with different seeds spread widely in closed loop, so an ensemble
+averages N of them: every member embeds the frames with its own weights, the heads' outputs are
+averaged (the arm action, and the gripper's P(open) before the controller's threshold), and the
+state distance is the members' mean cosine distance. The controller sees one policy.
+
+Shapes: a member's embedding is [B,E]; the ensemble's is the N member embeddings side by side,
+[B,N*E] (member i in columns i*E..(i+1)*E), so the controller can store and index it as any
+embedding. `distance(a, b)` [..., N*E] -> [...] is the mean over members of `cosine_distance`
+(an ensemble of one is its member exactly). Parameters: the members' parameter trees stacked on
+a leading axis [N, ...] (the members are vmapped).
+
+Build it from a config whose `model` section is the members' shared one plus `ensemble_size`
+(`build_policy_ensemble`, the builder a checkpoint names), or write a model folder from trained
+runs with `export_ensemble(members, dst)` (`python -m experiments.export_ensemble`); that folder
+loads with `load_model_from_checkpoint` as any checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from clover_jax.models.policy import Policy, _to_action, build_policy, cosine_distance
+
+BUILDER = "clover_jax.models.ensemble:build_policy_ensemble"
+# dataset statistics that may differ between members trained on the same data (the loader seed)
+PER_RUN_STATS = ("seed",)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyEnsemble:
+    """N IDMs of one architecture (`member`, the shared built Policy) acting as one IDM."""
+
+    member: Policy
+    size: int
+    kind: str = "idm"
+
+    def __post_init__(self):
+        if self.member.kind != "idm":
+            raise ValueError(f"an ensemble needs IDM members, got kind {self.member.kind!r}")
+        if self.member.motion_offset:
+            raise ValueError("an ensemble of IDMs with motion input (model.motion_offset > 0) is not supported")
+        if int(self.size) < 1:
+            raise ValueError(f"model.ensemble_size must be >= 1, got {self.size}")
+
+    @property
+    def image_size(self) -> int:
+        return self.member.image_size
+
+    @property
+    def lang_dim(self) -> int:
+        return self.member.lang_dim
+
+    @property
+    def motion_offset(self) -> int:
+        return 0
+
+    # ------------------------------------------------------------------ parameters
+    def init(self, rng: jax.Array):
+        """Stacked parameters [N, ...] of N independently initialised members."""
+        trees = [self.member.init(jax.random.fold_in(rng, i)) for i in range(self.size)]
+        return stack_params(trees)
+
+    def _check_params(self, params):
+        n = jax.tree.leaves(params)[0].shape[0]
+        if n != self.size:
+            raise ValueError(f"ensemble parameters hold {n} members, the ensemble was built for {self.size}")
+
+    # ------------------------------------------------------------------ embeddings
+    def _join(self, e: jax.Array) -> jax.Array:
+        """[N,B,E] -> [B,N*E]."""
+        n, b, d = e.shape
+        return jnp.transpose(e, (1, 0, 2)).reshape(b, n * d)
+
+    def _split(self, e: jax.Array) -> jax.Array:
+        """[..., N*E] -> [N, ..., E]."""
+        if e.shape[-1] % self.size:
+            raise ValueError(f"ensemble embeddings must have N*E columns (N = {self.size}), got {e.shape[-1]}")
+        parts = e.reshape(e.shape[:-1] + (self.size, e.shape[-1] // self.size))
+        return jnp.moveaxis(parts, -2, 0)
+
+    def embed(self, params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
+        """[B,N*E]: every member's embedding of frames rgb [B,S,S,3], depth [B,S,S,1] with query `which`."""
+        self._check_params(params)
+        return self._join(jax.vmap(lambda p: self.member.embed(p, rgb, depth, which))(params))
+
+    def embed_both(self, params, rgb: jax.Array, depth: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The "cur" and "goal" embeddings [B,N*E] of the same frames."""
+        self._check_params(params)
+        cur, goal = jax.vmap(lambda p: self.member.embed_both(p, rgb, depth))(params)
+        return self._join(cur), self._join(goal)
+
+    def distance(self, a: jax.Array, b: jax.Array) -> jax.Array:
+        """Mean over members of the cosine distance, a, b [..., N*E] -> [...]."""
+        return jnp.mean(cosine_distance(self._split(a), self._split(b)), axis=0)
+
+    # ------------------------------------------------------------------ actions
+    def _average(self, outs: dict) -> dict:
+        """Members' head outputs (leading axis N) -> the ensemble's: mean action [B,6], and the
+        gripper logit of the mean P(open) [B]."""
+        p_open = jnp.mean(jax.nn.sigmoid(outs["gripper_logit"]), axis=0)
+        p_open = jnp.clip(p_open, 1e-6, 1.0 - 1e-6)
+        return {"action": jnp.mean(outs["action"], axis=0), "gripper_logit": jnp.log(p_open) - jnp.log1p(-p_open)}
+
+    def apply(self, params, batch: dict) -> dict:
+        """batch (rgb_cur, depth_cur, rgb_goal, depth_goal) -> {"action" [B,6], "gripper_logit" [B]}, averaged."""
+        self._check_params(params)
+        outs = jax.vmap(lambda p: self.member.apply(p, batch))(params)
+        return self._average({k: outs[k] for k in ("action", "gripper_logit")})
+
+    def predict_action(self, params, batch: dict, gripper_close_threshold: float = 0.4) -> jax.Array:
+        """7-D action [B,7] of the averaged heads (see Policy.predict_action)."""
+        return _to_action(self.apply(params, batch), gripper_close_threshold)
+
+    def predict_action_from_embeddings(self, params, e_cur: jax.Array, e_goal: jax.Array,
+                                       gripper_close_threshold: float = 0.4,
+                                       gripper_closed: jax.Array | None = None,
+                                       gripper_open_threshold: float | None = None,
+                                       e_prev: jax.Array | None = None) -> jax.Array:
+        """Policy.predict_action_from_embeddings with ensemble embeddings e_cur, e_goal [B,N*E]."""
+        if e_prev is not None:
+            raise ValueError("an IDM ensemble takes no motion input (e_prev)")
+        self._check_params(params)
+        outs = jax.vmap(lambda p, c, g: self.member.module.apply(p, c, g, None, method="from_embeddings"))(
+            params, self._split(e_cur), self._split(e_goal))
+        return _to_action(self._average(outs), gripper_close_threshold, gripper_closed, gripper_open_threshold)
+
+
+def stack_params(trees: list) -> Any:
+    """Member parameter trees of one structure -> one tree with a leading axis [N, ...]."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def build_policy_ensemble(config) -> PolicyEnsemble:
+    """The ensemble described by `config.model`: the members' model section plus `ensemble_size`."""
+    model = config.model.to_dict() if isinstance(config.model, ml_collections.ConfigDict) else dict(config.model)
+    size = model.pop("ensemble_size", None)
+    if size is None:
+        raise ValueError("an ensemble config needs model.ensemble_size")
+    return PolicyEnsemble(member=build_policy(ml_collections.ConfigDict({"model": model})), size=int(size))
+
+
+def _without(d: dict, keys) -> dict:
+    return {k: v for k, v in d.items() if k not in keys}
+
+
+def ensemble_metadata(metas: list[dict], member_ids: list[dict], params) -> dict:
+    """The exported metadata of an ensemble of the members whose checkpoint metadata are `metas`.
+
+    The members must share builder, model section, control section and dataset statistics (bar
+    the loader seed): one architecture, trained on the same data, acting in one action space.
+    The config is the first member's with model.ensemble_size = N; `ensemble_members` names them."""
+    from clover_jax.training.checkpoint import FORMAT, param_shapes
+
+    if not metas:
+        raise ValueError("an ensemble needs at least one member")
+    first = metas[0]
+    for i, m in enumerate(metas):
+        name = member_ids[i]["path"]
+        if m.get("builder") != "clover_jax.models.policy:build_policy" or m["config"]["model"].get("kind") != "idm":
+            raise ValueError(f"ensemble member {name} is not an IDM checkpoint (builder {m.get('builder')!r})")
+        for section in ("model", "control"):
+            if m["config"][section] != first["config"][section]:
+                diff = sorted(k for k in set(m["config"][section]) | set(first["config"][section])
+                              if m["config"][section].get(k) != first["config"][section].get(k))
+                raise ValueError(f"ensemble member {name} differs from {member_ids[0]['path']} in config.{section}: {diff}")
+        a, b = _without(m.get("dataset_stats") or {}, PER_RUN_STATS), _without(first.get("dataset_stats") or {}, PER_RUN_STATS)
+        if a != b:
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise ValueError(f"ensemble member {name} was trained on other data than {member_ids[0]['path']} "
+                             f"(dataset_stats differ in {diff})")
+    config = dict(first["config"])
+    config["model"] = {**first["config"]["model"], "ensemble_size": len(metas)}
+    stats = dict(first.get("dataset_stats") or {})
+    stats["seed"] = [(m.get("dataset_stats") or {}).get("seed") for m in metas]
+    return {"format": FORMAT, "builder": BUILDER, "config": config, "param_shapes": param_shapes(params),
+            "dataset_stats": stats, "step": 0, "exported": True, "ensemble_members": member_ids}
+
+
+def export_ensemble(members: list[str], dst: str) -> dict:
+    """Write the ensemble of the IDM checkpoints `members` (training runs or model folders; each
+    at its latest step, EMA parameters) as a model folder `dst`. Returns its metadata."""
+    from clover_jax.training.checkpoint import (load_model_from_checkpoint, read_meta, resolve_checkpoint_dir,
+                                                write_exported)
+
+    if len(members) < 2:
+        raise ValueError(f"an ensemble needs at least two members, got {len(members)}")
+    if len(set(os.path.abspath(m) for m in members)) != len(members):
+        raise ValueError(f"ensemble members repeat: {members}")
+    metas, ids, trees = [], [], []
+    for path in members:
+        d = resolve_checkpoint_dir(path, "ensemble member")
+        meta = read_meta(d)
+        metas.append(meta)
+        ids.append({"path": os.path.abspath(d), "step": int(meta["step"]),
+                    "exported_from": meta.get("exported_from")})
+    ensemble_metadata(metas, ids, {})  # the compatibility checks, before loading any weights
+    for path in members:
+        _, params, _ = load_model_from_checkpoint(resolve_checkpoint_dir(path, "ensemble member"), use_ema=True)
+        trees.append(params)
+    stacked = jax.tree.map(np.asarray, stack_params(trees))
+    meta = ensemble_metadata(metas, ids, stacked)
+    write_exported(dst, stacked, meta)
+    return meta
