@@ -107,10 +107,15 @@ def spearman(x, y) -> float:
     return float(np.clip(np.sum(rx * ry) / den, -1.0, 1.0))
 
 
-def cosine_distance_np(a: np.ndarray, b: np.ndarray, eps: float = 1e-8) -> np.ndarray:
-    """1 - cos(a, b) along the last axis in float64 (same definition as models.policy.cosine_distance)."""
+def cosine_distance_np(a: np.ndarray, b: np.ndarray, eps: float = 1e-8, members: int = 1) -> np.ndarray:
+    """1 - cos(a, b) along the last axis in float64 (same definition as models.policy.cosine_distance).
+    members N > 1: a, b are an IDM ensemble's embeddings [..., N*E]; the mean of the N members'
+    distances (as `PolicyEnsemble.distance`)."""
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
+    if members > 1:
+        split = lambda x: x.reshape(x.shape[:-1] + (members, x.shape[-1] // members))
+        return np.mean(cosine_distance_np(split(a), split(b), eps), axis=-1)
     num = np.sum(a * b, axis=-1)
     den = np.sqrt(np.sum(a * a, axis=-1) * np.sum(b * b, axis=-1))
     return 1.0 - num / np.maximum(den, eps)
@@ -241,13 +246,15 @@ def embed_frames(policy, params, table: FrameTable, frames: np.ndarray, queries,
 # ----------------------------------------------------------------------------------------------
 # analysis
 
-def curve_distances(curves: list[dict], frames: np.ndarray, emb_cur: np.ndarray, emb_goal: np.ndarray) -> list:
-    """D(t', g) for t' = t..g of each curve (arrays of length k + 1, index j = t' - t)."""
+def curve_distances(curves: list[dict], frames: np.ndarray, emb_cur: np.ndarray, emb_goal: np.ndarray,
+                    members: int = 1) -> list:
+    """D(t', g) for t' = t..g of each curve (arrays of length k + 1, index j = t' - t); members:
+    the ensemble size of the policy that made the embeddings (cosine_distance_np)."""
     out = []
     for c in curves:
         rows = np.searchsorted(frames, np.arange(c["anchor"], c["goal"] + 1))
         g_row = np.searchsorted(frames, c["goal"])
-        out.append(cosine_distance_np(emb_cur[rows], emb_goal[g_row][None]))
+        out.append(cosine_distance_np(emb_cur[rows], emb_goal[g_row][None], members=members))
     return out
 
 
@@ -410,7 +417,8 @@ def analyse(idm: str, bc: str | None, data: str, *, split: str = "validation", s
         if src == "raw":
             dists[name] = raw_curve_distances(curves, table, norms["raw"], progress=progress)
         elif src in embs:
-            dists[name] = curve_distances(curves, frames, embs[src][q_cur], embs[src][q_goal])
+            members = int(getattr(idm_policy if src == "idm" else bc_loaded[0], "size", 1))
+            dists[name] = curve_distances(curves, frames, embs[src][q_cur], embs[src][q_goal], members)
         else:
             continue
         summaries[name] = summarize(curves, dists[name])

@@ -38,9 +38,9 @@ from experiments.reporting import emit_report
 
 
 def goal_distance(policy, params, norm, pred_rgb, pred_depth, true_rgb, true_depth, batch: int = 256) -> np.ndarray:
-    """Mean cosine distance per sub-goal [K] between goal-query embeddings of predicted and true frames."""
+    """Mean distance (the policy's: cosine, or an ensemble's mean cosine) per sub-goal [K] between
+    goal-query embeddings of predicted and true frames."""
     from clover_jax.data.loaders import normalize_policy_frames
-    from clover_jax.models.policy import cosine_distance
 
     n, k = pred_rgb.shape[:2]
     flat = lambda x: x.reshape((n * k,) + x.shape[2:])
@@ -49,7 +49,7 @@ def goal_distance(policy, params, norm, pred_rgb, pred_depth, true_rgb, true_dep
     out = []
     for lo in range(0, n * k, batch):
         sl = slice(lo, lo + batch)
-        out.append(np.asarray(cosine_distance(embed(jnp.asarray(pr[sl]), jnp.asarray(pd[sl])),
+        out.append(np.asarray(policy.distance(embed(jnp.asarray(pr[sl]), jnp.asarray(pd[sl])),
                                               embed(jnp.asarray(tr[sl]), jnp.asarray(td[sl])))))
     return np.concatenate(out).reshape(n, k).mean(axis=0)
 

@@ -78,7 +78,6 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
     from clover_jax.envs.experts import ScriptedExpert
     from clover_jax.envs.rollout import rollout_subtask
     from clover_jax.envs.rotations import wrap_angle
-    from clover_jax.models.policy import cosine_distance
     from experiments.embedding_distance import spearman
 
     check_settings(len(chain_list), lead, ahead, steps, gains)
@@ -117,11 +116,11 @@ def measure(env, ctrl, chain_list: list, *, chain_seed: int = 0, lead: int = 20,
         p_goal = tcp_of(goal_b)
         step = jax.vmap((idm_env or env).step)
         off_goal = lambda st: (jnp.abs(wrap_angle(yaw_of(st) - yaw_of(goal_b))), jnp.abs(width_of(st) - width_of(goal_b)),
-                               cosine_distance(ctrl.embed(params, st.obs["rgb"], st.obs["depth"], "cur"), e_goal))
+                               ctrl.policy.distance(ctrl.embed(params, st.obs["rgb"], st.obs["depth"], "cur"), e_goal))
 
         def body(st, _):
             e_cur = ctrl.embed(params, st.obs["rgb"], st.obs["depth"], "cur")
-            before = (jnp.linalg.norm(tcp_of(st) - p_goal, axis=-1), cosine_distance(e_cur, e_goal))
+            before = (jnp.linalg.norm(tcp_of(st) - p_goal, axis=-1), ctrl.policy.distance(e_cur, e_goal))
             a = ctrl.policy.predict_action_from_embeddings(params, e_cur, e_goal, ctrl.gripper_close_threshold)
             a = jnp.concatenate([jnp.clip(a[:, :6] * gain_b[:, None], -1.0, 1.0), a[:, 6:]], axis=-1)
             st = step(st, a)
@@ -187,7 +186,6 @@ def attribute_final_distance(env, ctrl, final, goal) -> dict[str, np.ndarray]:
       "goal_query": D(e_goal(F), e_goal(G)), the goal query on both sides (0 at the goal).
     Returns {name: D [B]} (numpy)."""
     from clover_jax.envs import layout
-    from clover_jax.models.policy import cosine_distance
 
     params = ctrl.params["policy"]
     groups = env.qpos_groups()
@@ -196,13 +194,13 @@ def attribute_final_distance(env, ctrl, final, goal) -> dict[str, np.ndarray]:
     @jax.jit
     def run(final, goal):
         e_goal = ctrl.embed(params, goal.obs["rgb"], goal.obs["depth"], "goal")
-        d = lambda rgb, depth: cosine_distance(ctrl.embed(params, rgb, depth, "cur"), e_goal)
+        d = lambda rgb, depth: ctrl.policy.distance(ctrl.embed(params, rgb, depth, "cur"), e_goal)
         render = jax.vmap(env.render_qpos)
         q_f, q_g = final.data.qpos, goal.data.qpos
         out = {"final": d(final.obs["rgb"], final.obs["depth"]), "goal_floor": d(goal.obs["rgb"], goal.obs["depth"]),
                "rgb_final_depth_goal": d(final.obs["rgb"], goal.obs["depth"]),
                "rgb_goal_depth_final": d(goal.obs["rgb"], final.obs["depth"]),
-               "goal_query": cosine_distance(ctrl.embed(params, final.obs["rgb"], final.obs["depth"], "goal"), e_goal)}
+               "goal_query": ctrl.policy.distance(ctrl.embed(params, final.obs["rgb"], final.obs["depth"], "goal"), e_goal)}
         for name, idx in groups.items():
             out[f"goal_with_final_{name}"] = d(*render(goal, q_g.at[:, idx].set(q_f[:, idx])))
             out[f"final_with_goal_{name}"] = d(*render(final, q_f.at[:, idx].set(q_g[:, idx])))

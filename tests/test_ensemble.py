@@ -31,38 +31,43 @@ def test_an_ensemble_of_one_is_its_member(members):
     _, policy, params, batch = members
     ens = PolicyEnsemble(policy, 1)
     p1 = stack_params(params[:1])
-    e_cur, e_goal = ens.embed_both(p1, batch["rgb_cur"], batch["depth_cur"])
-    m_cur, m_goal = policy.embed_both(params[0], batch["rgb_cur"], batch["depth_cur"])
+    e_cur, e_goal = jax.jit(ens.embed_both)(p1, batch["rgb_cur"], batch["depth_cur"])
+    m_cur, m_goal = jax.jit(policy.embed_both)(params[0], batch["rgb_cur"], batch["depth_cur"])
     np.testing.assert_allclose(e_cur, m_cur, atol=1e-6)
     np.testing.assert_allclose(ens.distance(e_cur, e_goal), cosine_distance(m_cur, m_goal), atol=1e-6)
-    np.testing.assert_allclose(ens.predict_action(p1, batch), policy.predict_action(params[0], batch), atol=1e-5)
+    np.testing.assert_allclose(jax.jit(ens.predict_action)(p1, batch), jax.jit(policy.predict_action)(params[0], batch),
+                               atol=1e-5)
 
 
 def test_the_ensemble_averages_actions_and_gripper_probabilities_and_distances(members):
     _, policy, params, batch = members
     ens = PolicyEnsemble(policy, 2)
     ps = stack_params(params)
-    outs = [policy.apply(p, batch) for p in params]
-    got = ens.apply(ps, batch)
+    outs = [jax.jit(policy.apply)(p, batch) for p in params]
+    got = jax.jit(ens.apply)(ps, batch)
     np.testing.assert_allclose(got["action"], (outs[0]["action"] + outs[1]["action"]) / 2, atol=1e-5)
     p_open = (jax.nn.sigmoid(outs[0]["gripper_logit"]) + jax.nn.sigmoid(outs[1]["gripper_logit"])) / 2
     np.testing.assert_allclose(jax.nn.sigmoid(got["gripper_logit"]), p_open, atol=1e-5)
 
     # the ensemble's embedding is the members' side by side; its distance is their mean cosine distance
-    e_cur, _ = ens.embed_both(ps, batch["rgb_cur"], batch["depth_cur"])
-    e_goal = ens.embed(ps, batch["rgb_goal"], batch["depth_goal"], "goal")
-    mine = [(policy.embed(p, batch["rgb_cur"], batch["depth_cur"], "cur"),
-             policy.embed(p, batch["rgb_goal"], batch["depth_goal"], "goal")) for p in params]
+    e_cur, _ = jax.jit(ens.embed_both)(ps, batch["rgb_cur"], batch["depth_cur"])
+    e_goal = jax.jit(ens.embed, static_argnums=3)(ps, batch["rgb_goal"], batch["depth_goal"], "goal")
+    embed = jax.jit(policy.embed, static_argnums=3)
+    mine = [(embed(p, batch["rgb_cur"], batch["depth_cur"], "cur"), embed(p, batch["rgb_goal"], batch["depth_goal"], "goal"))
+            for p in params]
     e = mine[0][0].shape[-1]
     assert e_cur.shape == (8, 2 * e)
     np.testing.assert_allclose(e_cur[:, e:], mine[1][0], atol=1e-5)
     want = (cosine_distance(*mine[0]) + cosine_distance(*mine[1])) / 2
     np.testing.assert_allclose(ens.distance(e_cur, e_goal), want, atol=1e-5)
     assert not np.allclose(want, cosine_distance(e_cur, e_goal), atol=1e-4)  # not the cosine of the joined vectors
+    from experiments.embedding_distance import cosine_distance_np  # the offline analysis' float64 twin
+
+    np.testing.assert_allclose(cosine_distance_np(np.asarray(e_cur), np.asarray(e_goal), members=2), want, atol=1e-5)
 
     # acting from embeddings gives the full forward pass's action
-    np.testing.assert_allclose(ens.predict_action_from_embeddings(ps, e_cur, e_goal), ens.predict_action(ps, batch),
-                               atol=1e-4)
+    np.testing.assert_allclose(jax.jit(ens.predict_action_from_embeddings)(ps, e_cur, e_goal),
+                               jax.jit(ens.predict_action)(ps, batch), atol=1e-4)
     with pytest.raises(ValueError, match="hold 2 members, the ensemble was built for 3"):
         PolicyEnsemble(policy, 3).apply(ps, batch)
     with pytest.raises(ValueError, match="N\\*E columns"):
@@ -107,8 +112,13 @@ def test_an_exported_ensemble_rebuilds_from_its_folder_and_refuses_mismatched_me
     ens, ps, meta2 = load_model_from_checkpoint(str(tmp_path / "ens"))
     assert isinstance(ens, PolicyEnsemble) and ens.size == 2 and meta2["dataset_stats"]["seed"] == [0, 1]
     assert meta2["config"]["model"]["image_size"] == config.model.image_size
-    np.testing.assert_allclose(ens.predict_action(ps, batch), PolicyEnsemble(policy, 2).predict_action(
+    np.testing.assert_allclose(jax.jit(ens.predict_action)(ps, batch), jax.jit(PolicyEnsemble(policy, 2).predict_action)(
         stack_params(params), batch), atol=1e-6)
+
+    from clover_jax.models.planner import goal_embedder_from_checkpoint
+
+    with pytest.raises(ValueError, match="takes one IDM"):  # the planner's goal-embedding loss
+        goal_embedder_from_checkpoint(str(tmp_path / "ens"), {}, config.model.image_size)
 
     other = get_config("tiny")
     other.model.head_hidden = (16,)

@@ -150,9 +150,13 @@ def make_goal_embedder(policy, policy_params, policy_norm: dict, planner_norm: d
 
 def goal_embedder_from_checkpoint(path: str, planner_norm: dict, image_size: int) -> Callable[[jax.Array], jax.Array]:
     """make_goal_embedder for the IDM checkpoint folder `path`; its image size must be the planner's."""
+    from clover_jax.models.policy import Policy
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     policy, params, meta = load_model_from_checkpoint(resolve_checkpoint_dir(path, "embed_loss.policy_ckpt"))
+    if not isinstance(policy, Policy):
+        raise ValueError(f"embed_loss.policy_ckpt {path!r} holds a {type(policy).__name__}; the goal-embedding "
+                         "loss takes one IDM (its cosine distance)")
     if int(policy.image_size) != int(image_size):
         raise ValueError(f"embed_loss.policy_ckpt {path!r} takes {policy.image_size} px frames, the planner makes "
                          f"{image_size} px ones")
