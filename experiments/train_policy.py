@@ -25,13 +25,12 @@ import numpy as np
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.policy import PRESETS, get_config
 from clover_jax.data.synthetic import SyntheticMovingSquares
-from clover_jax.models.policy import build_policy, make_policy_loss
+from clover_jax.models.policy import BUILDER, build_policy, make_policy_loss
 from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_params
 from clover_jax.training.loop import MetricLogger, fit
 from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch
 from clover_jax.training.train_state import create_train_state, make_optimizer
 
-BUILDER = "clover_jax.models.policy:build_policy"
 EVAL_SEED_OFFSET = 1_000_003
 
 

@@ -13,7 +13,7 @@ from clover_jax.configs.policy import get_config
 from clover_jax.control.closed_loop import FeedbackController
 from clover_jax.data.synthetic import SyntheticMovingSquares
 from clover_jax.models.ensemble import PolicyEnsemble, export_ensemble, stack_params
-from clover_jax.models.policy import build_policy, cosine_distance
+from clover_jax.models.policy import BUILDER, build_policy, cosine_distance
 from clover_jax.training.checkpoint import (FORMAT, config_to_dict, load_model_from_checkpoint, param_shapes,
                                             write_exported)
 
@@ -96,7 +96,7 @@ def test_the_controller_with_an_ensemble_of_copies_acts_as_the_member(members):
 
 
 def _member_folder(path, config, params, **stats):
-    meta = {"format": FORMAT, "builder": "clover_jax.models.policy:build_policy", "config": config_to_dict(config),
+    meta = {"format": FORMAT, "builder": BUILDER, "config": config_to_dict(config),
             "param_shapes": param_shapes(params), "dataset_stats": {"depth_mean": 1.0, "seed": 0, **stats},
             "step": 7, "exported": True}
     write_exported(str(path), jax.device_get(params), meta)

@@ -35,8 +35,8 @@ Every control step, for a batch of B episodes at once:
      below that lower P(close)) and gripper_hold_width (the hysteresis holds only while the closed
      fingers stand on an object, opening above that width in metres).
 D is the policy's state distance (`policy.distance`): the cosine distance 1 - cos, or for an IDM
-ensemble (clover_jax.models.ensemble, beyond the paper) its members' mean. D_S and D_R are per-episode arrays in the loop state, so a
-threshold sweep is one batch of (episode, threshold) pairs.
+ensemble (clover_jax.models.ensemble, beyond the paper) its members' mean. D_S and D_R are
+per-episode arrays in the loop state, so a threshold sweep is one batch of (episode, threshold) pairs.
 
 The controller follows the batched protocol of `clover_jax.envs.rollout` (`batched = True`):
   init(params, task_ids int32 [B], states State [B], rng) -> LoopState

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from clover_jax.models.policy import BUILDER as POLICY_BUILDER
 from clover_jax.models.policy import Policy, _to_action, build_policy, cosine_distance
 
 BUILDER = "clover_jax.models.ensemble:build_policy_ensemble"
@@ -151,35 +152,42 @@ def _without(d: dict, keys) -> dict:
     return {k: v for k, v in d.items() if k not in keys}
 
 
-def ensemble_metadata(metas: list[dict], member_ids: list[dict], params) -> dict:
-    """The exported metadata of an ensemble of the members whose checkpoint metadata are `metas`.
-
-    The members must share builder, model section, control section and dataset statistics (bar
-    the loader seed): one architecture, trained on the same data, acting in one action space.
-    The config is the first member's with model.ensemble_size = N; `ensemble_members` names them."""
-    from clover_jax.training.checkpoint import FORMAT, param_shapes
-
+def check_members(metas: list[dict], names: list[str]) -> None:
+    """The members (checkpoint metadata `metas`, named `names` in errors) must be IDMs sharing the
+    model section, the control section and the dataset statistics bar PER_RUN_STATS: one
+    architecture, trained on the same data, acting in one action space. ValueError otherwise."""
     if not metas:
         raise ValueError("an ensemble needs at least one member")
     first = metas[0]
-    for i, m in enumerate(metas):
-        name = member_ids[i]["path"]
-        if m.get("builder") != "clover_jax.models.policy:build_policy" or m["config"]["model"].get("kind") != "idm":
+    for m, name in zip(metas, names):
+        if m.get("builder") != POLICY_BUILDER or m["config"]["model"].get("kind") != "idm":
             raise ValueError(f"ensemble member {name} is not an IDM checkpoint (builder {m.get('builder')!r})")
         for section in ("model", "control"):
             if m["config"][section] != first["config"][section]:
                 diff = sorted(k for k in set(m["config"][section]) | set(first["config"][section])
                               if m["config"][section].get(k) != first["config"][section].get(k))
-                raise ValueError(f"ensemble member {name} differs from {member_ids[0]['path']} in config.{section}: {diff}")
+                raise ValueError(f"ensemble member {name} differs from {names[0]} in config.{section}: {diff}")
         a, b = _without(m.get("dataset_stats") or {}, PER_RUN_STATS), _without(first.get("dataset_stats") or {}, PER_RUN_STATS)
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise ValueError(f"ensemble member {name} was trained on other data than {member_ids[0]['path']} "
+            raise ValueError(f"ensemble member {name} was trained on other data than {names[0]} "
                              f"(dataset_stats differ in {diff})")
+
+
+def ensemble_metadata(metas: list[dict], member_ids: list[dict], params) -> dict:
+    """The exported metadata of an ensemble of the members whose checkpoint metadata are `metas`
+    (checked by `check_members`) and whose stacked parameters are `params`. The config is the first
+    member's with model.ensemble_size = N; each PER_RUN_STATS entry becomes the list of the members'
+    values; `ensemble_members` names them."""
+    from clover_jax.training.checkpoint import FORMAT, param_shapes
+
+    check_members(metas, [m["path"] for m in member_ids])
+    first = metas[0]
     config = dict(first["config"])
     config["model"] = {**first["config"]["model"], "ensemble_size": len(metas)}
     stats = dict(first.get("dataset_stats") or {})
-    stats["seed"] = [(m.get("dataset_stats") or {}).get("seed") for m in metas]
+    for key in PER_RUN_STATS:
+        stats[key] = [(m.get("dataset_stats") or {}).get(key) for m in metas]
     return {"format": FORMAT, "builder": BUILDER, "config": config, "param_shapes": param_shapes(params),
             "dataset_stats": stats, "step": 0, "exported": True, "ensemble_members": member_ids}
 
@@ -194,17 +202,12 @@ def export_ensemble(members: list[str], dst: str) -> dict:
         raise ValueError(f"an ensemble needs at least two members, got {len(members)}")
     if len(set(os.path.abspath(m) for m in members)) != len(members):
         raise ValueError(f"ensemble members repeat: {members}")
-    metas, ids, trees = [], [], []
-    for path in members:
-        d = resolve_checkpoint_dir(path, "ensemble member")
-        meta = read_meta(d)
-        metas.append(meta)
-        ids.append({"path": os.path.abspath(d), "step": int(meta["step"]),
-                    "exported_from": meta.get("exported_from")})
-    ensemble_metadata(metas, ids, {})  # the compatibility checks, before loading any weights
-    for path in members:
-        _, params, _ = load_model_from_checkpoint(resolve_checkpoint_dir(path, "ensemble member"), use_ema=True)
-        trees.append(params)
+    dirs = [resolve_checkpoint_dir(path, "ensemble member") for path in members]
+    metas = [read_meta(d) for d in dirs]
+    check_members(metas, [os.path.abspath(d) for d in dirs])  # before loading any weights
+    ids = [{"path": os.path.abspath(d), "step": int(m["step"]), "exported_from": m.get("exported_from")}
+           for d, m in zip(dirs, metas)]
+    trees = [load_model_from_checkpoint(d, use_ema=True)[1] for d in dirs]
     stacked = jax.tree.map(np.asarray, stack_params(trees))
     meta = ensemble_metadata(metas, ids, stacked)
     write_exported(dst, stacked, meta)

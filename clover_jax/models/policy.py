@@ -39,6 +39,7 @@ from clover_jax.data.loaders import POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, c
 from clover_jax.models.vit import Conv3x3, MlpBlock, ViT
 
 QUERIES = ("cur", "goal")
+BUILDER = "clover_jax.models.policy:build_policy"  # what a policy checkpoint's metadata names as its builder
 
 
 def cosine_distance(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
