@@ -60,7 +60,7 @@ def measure(batch: int, steps: int, a) -> dict:
     else:
         from clover_jax.control.diffusion_planner import planner_from_checkpoint
 
-        planner = planner_from_checkpoint(a.planner_ckpt, loop="scan", num_steps=a.ddim_steps)
+        planner = planner_from_checkpoint(a.planner_ckpt, loop="scan", num_steps=a.ddim_steps, chunk=a.chunk)
     ctrl = controller_from_checkpoint(ckpt, planner, 8, d_s=0.02, d_r=1.0,
                                       max_plans_per_step=a.max_plans_per_step)
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
@@ -105,6 +105,7 @@ def main(argv=None):
     p.add_argument("--planner", default="oracle", choices=("oracle", "diffusion"))
     p.add_argument("--ddim_steps", type=int, default=5)
     p.add_argument("--max_plans_per_step", type=int, default=0)
+    p.add_argument("--chunk", type=int, default=0, help="diffusion planner: episodes per sampler micro-batch (0: all)")
     p.add_argument("--ckpt", default=defaults.IDM_CHECKPOINT)
     p.add_argument("--planner_ckpt", default=defaults.PLANNER_CHECKPOINT)
     p.add_argument("--no_oracle_memory", dest="oracle_memory", action="store_false",

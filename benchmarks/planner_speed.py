@@ -1,12 +1,15 @@
 """Visual planner speed: train steps/s, compile time and peak memory; plan sampling cost per episode.
 
   python -m benchmarks.planner_speed [--preset cpu] [--batches 1,16,64] [--steps 10,20] [--loops python,unroll,scan]
+                                     [--chunks 0,4]
   python -m benchmarks.planner_speed --preset paper --train_only --train_steps 2 --batch 2
 
 Sampling: one plan = K future frames, classifier-free guidance (conditional and null branch in one
 batched call), `steps` DDIM steps. Reported per episode: seconds per plan at each batch size B, so
 batching pays when B = 16 costs less per episode than B = 1. Loops: "python" (one jitted DDIM step
-called from Python), "unroll" (all steps traced into one program), "scan" (lax.scan). Random
+called from Python), "unroll" (all steps traced into one program), "scan" (lax.scan). Chunks: the
+sampler's micro-batch size (0: the whole batch in one call; c > 0: c episodes at a time under
+lax.map, traced loops only). Random
 weights: the cost does not depend on training. Numbers are for the machine this runs on; compare
 ratios from one run.
 """
@@ -60,7 +63,7 @@ def bench_train(config, planner, params, batch_size: int, steps: int) -> dict:
             "peak_rss_mb": round(_peak_rss_mb(), 1), "flow_weight": float(config.flow.weight)}
 
 
-def bench_sample(config, planner, params, b: int, steps: int, loop: str, repeats: int) -> dict:
+def bench_sample(config, planner, params, b: int, steps: int, loop: str, repeats: int, chunk: int = 0) -> dict:
     x = _inputs(config, b)
     keys = jax.random.split(jax.random.PRNGKey(0), b)
     g = float(config.sample.guidance)
@@ -68,7 +71,8 @@ def bench_sample(config, planner, params, b: int, steps: int, loop: str, repeats
         fn = lambda k: planner.sample(params, k, jnp.asarray(x["cond_rgbd"]), jnp.asarray(x["lang_tokens"]),
                                       jnp.asarray(x["lang_mask"]), num_steps=steps, guidance=g, loop="python")
     else:
-        jitted = jax.jit(lambda k, c, t, m: planner.sample(params, k, c, t, m, num_steps=steps, guidance=g, loop=loop))
+        jitted = jax.jit(lambda k, c, t, m: planner.sample(params, k, c, t, m, num_steps=steps, guidance=g, loop=loop,
+                                                           chunk=chunk))
         fn = lambda k: jitted(k, jnp.asarray(x["cond_rgbd"]), jnp.asarray(x["lang_tokens"]), jnp.asarray(x["lang_mask"]))
     t0 = time.perf_counter()
     jax.block_until_ready(fn(keys))
@@ -78,7 +82,7 @@ def bench_sample(config, planner, params, b: int, steps: int, loop: str, repeats
         out = fn(keys)
     jax.block_until_ready(out)
     dt = (time.perf_counter() - t0) / repeats
-    return {"batch": b, "ddim_steps": steps, "loop": loop, "compile_plus_first_s": round(first, 2),
+    return {"batch": b, "ddim_steps": steps, "loop": loop, "chunk": chunk, "compile_plus_first_s": round(first, 2),
             "plan_s": round(dt, 3), "s_per_episode": round(dt / b, 4)}
 
 
@@ -88,6 +92,7 @@ def main(argv=None):
     p.add_argument("--batches", default="1,16,64")
     p.add_argument("--steps", default="10,20")
     p.add_argument("--loops", default="python,unroll,scan")
+    p.add_argument("--chunks", default="0", help="sampler micro-batch sizes to time (0: whole batch; traced loops)")
     p.add_argument("--batch", type=int, default=None, help="train batch (default: the preset's)")
     p.add_argument("--train_steps", type=int, default=5)
     p.add_argument("--repeats", type=int, default=2)
@@ -117,9 +122,12 @@ def main(argv=None):
         for loop in [s for s in args.loops.split(",") if s]:
             for steps in [int(s) for s in args.steps.split(",") if s]:
                 for b in [int(s) for s in args.batches.split(",") if s]:
-                    r = bench_sample(config, planner, params, b, steps, loop, args.repeats)
-                    report["sample"].append(r)
-                    print(json.dumps(r), flush=True)
+                    for chunk in [int(s) for s in args.chunks.split(",") if s]:
+                        if chunk and (loop == "python" or chunk >= b):
+                            continue  # python loop: no micro-batches; chunk >= B is the whole batch
+                        r = bench_sample(config, planner, params, b, steps, loop, args.repeats, chunk)
+                        report["sample"].append(r)
+                        print(json.dumps(r), flush=True)
     report["peak_rss_mb"] = round(_peak_rss_mb(), 1)
     if args.out:
         with open(args.out, "w") as f:

@@ -121,7 +121,7 @@ def row_report(row, result: dict, chains: list, *, chain_seed: int | None, check
     extra = {"method": row.method, "d_s": row.d_s, "d_r": row.d_r if np.isfinite(row.d_r) else "off",
              "subgoal_timeout": row.timeout, "reach_query": row.reach_query, "d_s_relative": row.d_s_relative,
              "advance_on_pass": row.advance_on_pass, "min_dwell": row.min_dwell,
-             "gripper_settle": row.gripper_settle,
+             "gripper_settle": row.gripper_settle, "timeout_replans": row.timeout_replans,
              "subtasks_run": result["subtasks"],
              "chain_successes": [int(x) for x in result["num_successes"]]}
     if row.planner is not None:
@@ -278,7 +278,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
 
         planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
-                                          guidance=float(cfg.planner.guidance))
+                                          guidance=float(cfg.planner.guidance), chunk=int(cfg.planner.chunk))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "

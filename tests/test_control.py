@@ -160,6 +160,26 @@ def test_subgoal_timeout_advances(idm):
     np.testing.assert_array_equal(np.stack([h.index for h in hist])[:, 0], [0, 1, 1, 2])
 
 
+def test_timeout_replans_instead_of_advancing_when_switched_on(idm):
+    """D_S 0 is never met: at the 2-step timeout row 0 skips to the next sub-goal (the release's
+    rule), rows 1 and 2 keep it and plan afresh at the next step (then time out again)."""
+    ctrl = _controller(idm, d_s=0.0, d_r=10.0, subgoal_timeout=2)
+    st = fake_states(1)
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3),
+                   timeout_replans=jnp.asarray([False, True, True]))
+    act = jax.jit(partial(ctrl.act, ctrl.params))
+    idx, plans, flags = [], [], []
+    for _ in range(5):
+        _, ls = act(ls, st)
+        idx.append(np.asarray(ls.index)); plans.append(np.asarray(ls.num_plans)); flags.append(np.asarray(ls.replan))
+    np.testing.assert_array_equal(np.stack(idx)[:, 0], [0, 1, 1, 2, 2])
+    np.testing.assert_array_equal(np.stack(plans)[:, 0], [1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.stack(idx)[:, 1], [0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(np.stack(plans)[:, 1], [1, 1, 2, 2, 3])  # plans at steps 1, 3, 5
+    np.testing.assert_array_equal(np.stack(flags)[:, 1], [False, True, False, True, False])
+    assert FeedbackController(idm[0], idm[1], NORM, FakePlanner(), K, timeout_replans=True).timeout_replans
+
+
 class CopyPlanner:
     """Every sub-goal is the current frame (the goal-query reach distance is then 0)."""
 

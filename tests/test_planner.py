@@ -111,6 +111,26 @@ def test_ddim_loops_agree_and_per_episode_keys(tiny):
     np.testing.assert_allclose(np.asarray(solo)[0], outs[0][0], atol=1e-4)
 
 
+def test_chunked_sampling_equals_the_whole_batch(tiny):
+    """Micro-batches (lax.map over chunks, the batch padded to a multiple of the chunk) give every
+    episode the frames it gets in one call for the whole batch; bad chunk values are refused."""
+    config, planner, params = tiny
+    b = _batch(config, b=3, seed=2)
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    args = (params, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"])
+    whole = np.asarray(planner.sample(*args, num_steps=2, guidance=1.5, loop="scan"))
+    for chunk in (1, 2):  # 2 pads the batch of 3 to 4
+        out = np.asarray(jax.jit(lambda *a: planner.sample(*a, num_steps=2, guidance=1.5, loop="scan", chunk=chunk))(*args))
+        assert out.shape == whole.shape
+        np.testing.assert_allclose(out, whole, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(planner.sample(*args, num_steps=2, guidance=1.5, chunk=3)), whole, atol=1e-4)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="chunk"):
+            planner.sample(*args, num_steps=2, guidance=1.5, chunk=bad)
+    with pytest.raises(ValueError, match="traced sampler loop"):
+        planner.sample(*args, num_steps=2, guidance=1.5, loop="python", chunk=2)
+
+
 def test_condition_dropout_rate():
     diff = Diffusion(cond_drop=0.1)
     text = jnp.ones((20_000, 2, 3))

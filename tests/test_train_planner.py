@@ -92,6 +92,8 @@ def test_diffusion_planner_from_checkpoint(trained):
         DiffusionPlanner(planner.planner, planner.params, planner.norm, guidance=-1.0, encoder=HashEncoder())
     with pytest.raises(ValueError, match="num_steps"):
         DiffusionPlanner(planner.planner, planner.params, planner.norm, num_steps=10_000, encoder=HashEncoder())
+    with pytest.raises(ValueError, match="chunk"):
+        DiffusionPlanner(planner.planner, planner.params, planner.norm, chunk=-2, encoder=HashEncoder())
     with pytest.raises(ValueError, match="empty"):
         DiffusionPlanner(planner.planner, planner.params, planner.norm, encoder=HashEncoder(),
                          sentences=[""] + task_sentences()[1:])

@@ -75,6 +75,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # command (0: off): the fingers need steps to close, which the embedding barely sees
     c.control.gripper_settle = 0
     c.control.timeout = 10  # the "timeout" method: the official release's sub-goal timeout (steps)
+    # beyond the paper, off: a sub-goal still unreached at the timeout is unreachable, so the controller
+    # plans again from the current frame (the release skips to the next sub-goal instead)
+    c.control.timeout_replans = False
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     # the oracle planner's program memory (beyond the paper; clover_jax.control.oracle_planner): each
     # plan continues one shadow expert per episode, stepped on the visited states, instead of starting
@@ -101,6 +104,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.planner = ml_collections.ConfigDict()
     c.planner.ddim_steps = 5
     c.planner.guidance = 4.0
+    # episodes per sampler micro-batch (0: the planned rows in one call); XLA:CPU runs the UNet
+    # cheaper per episode in micro-batches of 2-4 than in one batch of 16-64 (benchmarks/planner_speed.py)
+    c.planner.chunk = 4
 
     c.sweep = ml_collections.ConfigDict()
     c.sweep.method = "clover_oracle"
@@ -117,6 +123,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.control.timeout = 3
         c.control.open_loop_dt = (2,)
         c.planner.ddim_steps = 2
+        c.planner.chunk = 0
         c.control.max_plans_per_step = 0
         c.sweep.d_s = (0.0, 5.0)
         c.sweep.d_r = (float("inf"),)
@@ -125,4 +132,5 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.batch = 250
         c.control.max_plans_per_step = 0
         c.planner.ddim_steps = 20
+        c.planner.chunk = 0  # an accelerator: one call for the batch
     return c

@@ -7,7 +7,10 @@ Every control step, for a batch of B episodes at once:
      with the policy's "goal" query; if max_k D(g(O_k), g(O_k+1)) > D_R the plan is unreachable and
      a replan is requested for the next step (this step still acts on it, as the release does).
   2. If D(g_cur(O_now), g_goal(O_sub)) < D_S the sub-goal index advances (optionally also after
-     `subgoal_timeout` steps on one sub-goal, the release's rule the paper does not mention).
+     `subgoal_timeout` steps on one sub-goal, the release's rule the paper does not mention; with
+     timeout_replans, beyond the paper and off by default, a sub-goal still unreached at the
+     timeout is treated as unreachable instead: no advance, a new plan from the current frame at
+     the next step, as D_R does for an inconsistent plan).
      Two switches beyond the paper change this reach test (both off by default, per episode):
      reach_query "goal" compares the current frame's *goal*-query embedding with the sub-goal's
      (0 when the frame equals the sub-goal; the paper's pair of queries has a floor above 0), and
@@ -69,8 +72,8 @@ class LoopState:
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
     thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
     reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool,
-    advance_on_pass bool, min_dwell int32, gripper_settle int32: the reach-test switches (module
-    docstring); grip_cmd float32: the controller's own last gripper command (+1 open / -1 close; at
+    advance_on_pass bool, min_dwell int32, gripper_settle int32, timeout_replans bool: the
+    reach-test switches (module docstring); grip_cmd float32: the controller's own last gripper command (+1 open / -1 close; at
     init the env's robot_obs record of the last executed one, else +1); since_grip_change int32:
     steps since that command last changed (GRIP_NEVER_CHANGED at init); plan_tool
     float32 [B,K,4]: the sub-goals' tool states (`tool_state`; zeros unless the planner gives them);
@@ -101,6 +104,7 @@ class LoopState:
     reach_mode: jax.Array
     d_s_relative: jax.Array
     advance_on_pass: jax.Array
+    timeout_replans: jax.Array
     min_dwell: jax.Array
     gripper_settle: jax.Array
     grip_cmd: jax.Array
@@ -155,7 +159,7 @@ class FeedbackController:
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
                  d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
-                 gripper_settle: int = 0, gripper_hold_width: float | None = None):
+                 gripper_settle: int = 0, gripper_hold_width: float | None = None, timeout_replans: bool = False):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -185,6 +189,7 @@ class FeedbackController:
         self.d_s_relative = check_reach_combination(reach_query, "d_s_relative", d_s_relative)
         self.advance_on_pass = check_reach_combination(reach_query, "advance_on_pass", advance_on_pass)
         self.min_dwell = check_min_dwell(min_dwell)
+        self.timeout_replans = bool(timeout_replans)
         self.gripper_settle = check_gripper_settle(gripper_settle)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
 
@@ -219,10 +224,10 @@ class FeedbackController:
     # ------------------------------------------------------------------ protocol
     def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
              reach_mode=None, d_s_relative=None, advance_on_pass=None, min_dwell=None,
-             gripper_settle=None) -> LoopState:
+             gripper_settle=None, timeout_replans=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
         reach_mode (int: `reach_query_code`) / d_s_relative (bool) / advance_on_pass (bool) /
-        min_dwell / gripper_settle: scalars or [B] arrays (default: the controller's), so one batch can hold several
+        min_dwell / gripper_settle / timeout_replans (bool): scalars or [B] arrays (default: the controller's), so one batch can hold several
         settings. rng: one key (split into B episode keys) or per-episode keys [B, 2]. A concrete
         reach_mode "tool" with a planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
@@ -244,6 +249,7 @@ class FeedbackController:
                                                     self._check_reach_mode(reach_mode), jnp.int32), (b,)),
             d_s_relative=flag(d_s_relative, self.d_s_relative),
             advance_on_pass=flag(advance_on_pass, self.advance_on_pass),
+            timeout_replans=flag(timeout_replans, self.timeout_replans),
             min_dwell=jnp.broadcast_to(jnp.asarray(self.min_dwell if min_dwell is None else min_dwell, jnp.int32), (b,)),
             gripper_settle=jnp.broadcast_to(jnp.asarray(self.gripper_settle if gripper_settle is None
                                                         else gripper_settle, jnp.int32), (b,)),
@@ -341,7 +347,9 @@ class FeedbackController:
         spent_now = ls.steps_on_subgoal + 1
         settled = ls.since_grip_change >= ls.gripper_settle
         reached = ((d < threshold) | passed) & (spent_now >= ls.min_dwell) & settled
-        advance = has_plan & (reached | ((ls.timeout > 0) & (spent_now >= ls.timeout)))
+        timed_out = has_plan & ~reached & (ls.timeout > 0) & (spent_now >= ls.timeout)
+        advance = (has_plan & reached) | (timed_out & ~ls.timeout_replans)
+        replan = ls.replan | (timed_out & ls.timeout_replans)  # acted on at the next step
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
         # the plan's goal embeddings are already at hand: act from them (equal to the full forward
@@ -363,7 +371,7 @@ class FeedbackController:
         since_grip = jnp.where(grip_changed, 0, jnp.minimum(ls.since_grip_change + 1, GRIP_NEVER_CHANGED))
         spent = jnp.minimum(ls.steps_on_subgoal + 1, SUBGOAL_HIST_BINS - 1)
         on_subgoal = jnp.where(advance, 0, ls.steps_on_subgoal + has_plan.astype(jnp.int32))
-        ls = ls.replace(index=index, steps_on_subgoal=on_subgoal, distance=d, motion_hist=motion_hist,
+        ls = ls.replace(index=index, steps_on_subgoal=on_subgoal, distance=d, motion_hist=motion_hist, replan=replan,
                         grip_cmd=action[:, 6].astype(jnp.float32), since_grip_change=since_grip,
                         motion_fresh=jnp.zeros_like(ls.motion_fresh),
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32),

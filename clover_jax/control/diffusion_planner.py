@@ -22,6 +22,7 @@ import numpy as np
 
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
 from clover_jax.envs import scene, tasks
+from clover_jax.models.planner import check_chunk
 
 
 def task_sentences(which: str = "validation", overrides: Mapping[str, str] | None = None) -> list[str]:
@@ -50,13 +51,14 @@ class DiffusionPlanner:
     """See the module docstring.
 
     planner/params: a VisualPlanner (clover_jax.models.planner) and its (EMA) parameters;
-    depth_norm: its checkpoint's dataset statistics (depth range); sentences: one per task
+    depth_norm: its checkpoint's dataset statistics (depth range); chunk: episodes sampled per
+    micro-batch (0: the whole batch at once; `VisualPlanner.sample`); sentences: one per task
     (TASK_NAMES order; default task_sentences()); encoder: `.encode(list[str])` -> dict(tokens,
     mask) (default: the project's MiniLM).
     """
 
     def __init__(self, planner: Any, params: Any, depth_norm: dict, *, num_steps: int = 10, guidance: float = 4.0,
-                 loop: str = "unroll", sentences: Sequence[str] | None = None, encoder: Any = None):
+                 loop: str = "unroll", chunk: int = 0, sentences: Sequence[str] | None = None, encoder: Any = None):
         self.planner, self.params = planner, params
         self.dataset_stats = dict(depth_norm or {})  # the checkpoint's, with its appearance signature
         self.norm = planner_depth_norm(depth_norm)
@@ -67,6 +69,7 @@ class DiffusionPlanner:
         if loop not in ("unroll", "scan"):
             raise ValueError(f"the controller traces the planner: loop must be 'unroll' or 'scan', got {loop!r}")
         self.num_steps, self.guidance, self.loop = int(num_steps), float(guidance), loop
+        self.chunk = check_chunk(chunk)
         self.num_frames, self.image_size = planner.num_frames, planner.image_size
         sentences = list(task_sentences() if sentences is None else sentences)
         if len(sentences) != len(tasks.TASK_NAMES):
@@ -103,7 +106,8 @@ class DiffusionPlanner:
                 raise ValueError(f"unknown task id(s) {bad.tolist()}; valid ids are 0..{len(tasks.TASK_NAMES) - 1}")
         cond = normalize_planner_frames(rgb, depth, self.norm)
         frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
-                                     num_steps=self.num_steps, guidance=self.guidance, loop=self.loop)
+                                     num_steps=self.num_steps, guidance=self.guidance, loop=self.loop,
+                                     chunk=self.chunk)
         out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
         return {"rgb": out_rgb, "depth": out_depth}
 

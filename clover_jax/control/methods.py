@@ -14,7 +14,7 @@ of its loop state, so all rows that share a planner run as one batch of (chain, 
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
 switches control.reach_query / control.d_s_relative / control.advance_on_pass / control.min_dwell /
-control.gripper_settle (`reach_settings`; clover_jax.control.closed_loop; off by default, beyond
+control.gripper_settle / control.timeout_replans (`reach_settings`; clover_jax.control.closed_loop; off by default, beyond
 the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
@@ -46,6 +46,7 @@ class MethodRow:
     d_s_relative: bool = False
     advance_on_pass: bool = False
     min_dwell: int = 1
+    timeout_replans: bool = False
     gripper_settle: int = 0
 
 
@@ -71,9 +72,11 @@ def parse_methods(text: str) -> list[str]:
 
 def reach_settings(control) -> dict:
     """The reach-test switches of the `control` config section as MethodRow fields
-    (reach_query, d_s_relative, advance_on_pass, min_dwell, gripper_settle); bad values are a ValueError."""
+    (reach_query, d_s_relative, advance_on_pass, min_dwell, gripper_settle, timeout_replans); bad values
+    are a ValueError."""
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
                  advance_on_pass=bool(control.advance_on_pass), min_dwell=check_min_dwell(control.min_dwell),
+                 timeout_replans=bool(control.timeout_replans),
                  gripper_settle=check_gripper_settle(control.gripper_settle))
     reach_query_code(reach["reach_query"])
     for switch in ("d_s_relative", "advance_on_pass"):
@@ -92,6 +95,8 @@ def describe_reach(control: dict) -> str:
         parts.append("advance once nearer the next sub-goal")
     if control.get("min_dwell", 1) > 1:
         parts.append(f"minimum dwell {control['min_dwell']} steps")
+    if control.get("timeout_replans"):
+        parts.append("a sub-goal unreached at the timeout is replanned, not skipped")
     if control.get("gripper_settle", 0) > 0:
         parts.append(f"no reach test within {control['gripper_settle']} steps of a gripper command change")
     return "Reach test (beyond the paper): " + ", ".join(parts) if parts else ""
@@ -136,13 +141,15 @@ def expand_methods(names: list[str], control) -> list[MethodRow]:
 def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray]:
     """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
     episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N],
-    "reach_mode": int32 [R*N] (closed_loop.reach_query_code), "d_s_relative", "advance_on_pass": bool
-    [R*N], "min_dwell", "gripper_settle": int32 [R*N]} (FeedbackController.init's arguments)."""
+    "reach_mode": int32 [R*N] (closed_loop.reach_query_code), "d_s_relative", "advance_on_pass",
+    "timeout_replans": bool [R*N], "min_dwell", "gripper_settle": int32 [R*N]} (FeedbackController.init's
+    arguments)."""
     rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
     return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
             "timeout": rep([r.timeout for r in rows], np.int32),
             "reach_mode": rep([reach_query_code(r.reach_query) for r in rows], np.int32),
             "d_s_relative": rep([r.d_s_relative for r in rows], bool),
             "advance_on_pass": rep([r.advance_on_pass for r in rows], bool),
+            "timeout_replans": rep([r.timeout_replans for r in rows], bool),
             "min_dwell": rep([r.min_dwell for r in rows], np.int32),
             "gripper_settle": rep([r.gripper_settle for r in rows], np.int32)}

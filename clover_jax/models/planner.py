@@ -3,7 +3,7 @@
 `build_planner(config)` -> `VisualPlanner` (the builder that checkpoints name), with pure functions:
   init(rng) -> params                      (UNet and flow head; the flow head only trains)
   denoise(params, x_t, cond, t, text, mask) -> v [B, K, H, W, 4] (the network outputs x0; v derived)
-  sample(params, rng, cond, text, mask, num_steps=, guidance=, loop=) -> frames [B, K, H, W, 4] in [-1, 1]
+  sample(params, rng, cond, text, mask, num_steps=, guidance=, loop=, chunk=) -> frames [B, K, H, W, 4] in [-1, 1]
 make_planner_loss(planner, config) -> loss_fn(params, batch, rng) for clover_jax.training.
 
 Batches are those of clover_jax.data.loaders.PlannerClipLoader: cond_rgbd [B, H, W, 4],
@@ -105,14 +105,47 @@ class VisualPlanner:
         which equals the min(SNR, gamma)-weighted x0 error."""
         return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask))
 
-    def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll"):
-        """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual)."""
+    def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll",
+               chunk: int = 0):
+        """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual).
+
+        chunk c > 0 (loops "unroll" / "scan" only) samples the episodes c at a time, one after the
+        other inside the same program (`lax.map` over micro-batches; the batch is padded to a
+        multiple of c and the padding dropped). With per-episode keys [B, 2] every episode's frames
+        are the same function of its own key either way (up to float rounding); one key [2] is
+        split into per-episode keys first, a different draw from the unchunked batch's. On XLA:CPU a whole batch of 16-64 episodes ran slower per episode than one
+        (the activations outgrow the caches), micro-batches of 2-4 ran faster (benchmarks/planner_speed.py
+        --chunks); on an accelerator leave it 0, one call for the batch."""
         self.check_inputs(cond, text, mask)
+        chunk = check_chunk(chunk)
+        b = cond.shape[0]
+        rng = jnp.asarray(rng)
+        per_episode = rng.ndim == 2 or (jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1)
+        if chunk and chunk < b:
+            if loop == "python":
+                raise ValueError("chunk > 0 needs a traced sampler loop ('unroll' or 'scan'), not 'python'")
+            keys = rng if per_episode else jax.random.split(rng, b)
+            if keys.shape[0] != b:
+                raise ValueError(f"per-episode keys must be [B={b}, 2], got {tuple(keys.shape)}")
+            n = -(-b // chunk)
+            pad = n * chunk - b
+            split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]).reshape((n, chunk) + x.shape[1:])
+            one = lambda a: self.sample(params, a[0], a[1], a[2], a[3], num_steps=num_steps, guidance=guidance,
+                                        loop=loop)
+            out = jax.lax.map(one, tuple(split(x) for x in (keys, cond, text, mask)))
+            return out.reshape((n * chunk,) + out.shape[2:])[:b]
         den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m)
         step_fn = functools.partial(self._python_step(float(guidance)), params) if loop == "python" else None
         x0 = self.diffusion.sample(den, rng, cond, text, mask, self.num_frames, num_steps=num_steps,
                                    guidance=guidance, loop=loop, step_fn=step_fn)
         return self.diffusion.to_frames(x0, cond)
+
+
+def check_chunk(chunk) -> int:
+    """The sampler's micro-batch size as an int >= 0 (0: the whole batch in one call)."""
+    if isinstance(chunk, bool) or int(chunk) != chunk or int(chunk) < 0:
+        raise ValueError(f"sampler chunk must be an integer >= 0 (0: one call for the whole batch), got {chunk!r}")
+    return int(chunk)
 
 
 def build_planner(config) -> VisualPlanner:
