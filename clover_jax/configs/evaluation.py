@@ -104,9 +104,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.planner = ml_collections.ConfigDict()
     c.planner.ddim_steps = 5
     c.planner.guidance = 4.0
-    # episodes per sampler micro-batch (0: the planned rows in one call); XLA:CPU runs the UNet
-    # cheaper per episode in micro-batches of 2-4 than in one batch of 16-64 (benchmarks/planner_speed.py)
-    c.planner.chunk = 4
+    # episodes per sampler micro-batch (0: the planned rows in one call). On a 2-core CPU chunks of 4
+    # were 0.70-0.85x the whole batch's cost per episode at 5 DDIM steps in two runs and level at 20
+    # (benchmarks/planner_speed.py --chunks): not a reliable gain, so off
+    c.planner.chunk = 0
 
     c.sweep = ml_collections.ConfigDict()
     c.sweep.method = "clover_oracle"
@@ -123,7 +124,6 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.control.timeout = 3
         c.control.open_loop_dt = (2,)
         c.planner.ddim_steps = 2
-        c.planner.chunk = 0
         c.control.max_plans_per_step = 0
         c.sweep.d_s = (0.0, 5.0)
         c.sweep.d_r = (float("inf"),)
@@ -132,5 +132,4 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         c.batch = 250
         c.control.max_plans_per_step = 0
         c.planner.ddim_steps = 20
-        c.planner.chunk = 0  # an accelerator: one call for the batch
     return c
