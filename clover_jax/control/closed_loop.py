@@ -70,7 +70,8 @@ class LoopState:
     plan_rgb uint8 [B,K,H,W,3], plan_depth float32 [B,K,H,W]: the current sub-goals (metres);
     plan_emb float32 [B,K,E]: their goal-query embeddings; index int32: current sub-goal (K = passed
     the last); steps_on_subgoal int32; replan bool: plan again at the next step; d_s, d_r float32:
-    thresholds; timeout int32: advance after this many steps on one sub-goal (0: never);
+    thresholds; timeout int32: advance (or, with timeout_replans, plan again) after this many steps
+    on one sub-goal (0: never);
     reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool,
     advance_on_pass bool, min_dwell int32, gripper_settle int32, timeout_replans bool: the
     reach-test switches (module docstring); grip_cmd float32: the controller's own last gripper command (+1 open / -1 close; at

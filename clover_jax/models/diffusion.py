@@ -57,6 +57,15 @@ def _bcast(a: jax.Array, x: jax.Array) -> jax.Array:
     return a.reshape(a.shape + (1,) * (x.ndim - a.ndim))
 
 
+def per_episode_keys(rng: jax.Array, b: int) -> bool:
+    """Whether `rng` holds one key per episode ([B, 2] raw keys or [B] typed keys) rather than one
+    key for the batch; per-episode keys of another length than B are a ValueError."""
+    per_episode = rng.ndim == 2 or (jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1)
+    if per_episode and rng.shape[0] != b:
+        raise ValueError(f"per-episode keys must be [B={b}, 2], got {tuple(rng.shape)}")
+    return per_episode
+
+
 class Diffusion:
     """Schedule + losses + sampler around a denoiser `apply(params, x_t, cond, t, text, mask)`.
 
@@ -178,9 +187,7 @@ class Diffusion:
         b = cond.shape[0]
         shape = (num_frames,) + cond.shape[1:]
         rng = jnp.asarray(rng)
-        if rng.ndim == 2 or (jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1):
-            if rng.shape[0] != b:
-                raise ValueError(f"per-episode keys must be [B={b}, 2], got {tuple(rng.shape)}")
+        if per_episode_keys(rng, b):
             x = jax.vmap(lambda k: self.noise(k, shape))(rng)
         else:
             x = self.noise(rng, (b,) + shape)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from clover_jax.data.augment import augment_clip_batch, check_augment, shift_examples
-from clover_jax.models.diffusion import Diffusion
+from clover_jax.models.diffusion import Diffusion, per_episode_keys
 from clover_jax.models.unet import VideoUNet
 
 
@@ -113,20 +113,17 @@ class VisualPlanner:
         other inside the same program (`lax.map` over micro-batches; the batch is padded to a
         multiple of c and the padding dropped). With per-episode keys [B, 2] every episode's frames
         are the same function of its own key either way (up to float rounding); one key [2] is
-        split into per-episode keys first, a different draw from the unchunked batch's. On XLA:CPU a whole batch of 16-64 episodes ran slower per episode than one
-        (the activations outgrow the caches), micro-batches of 2-4 ran faster (benchmarks/planner_speed.py
-        --chunks); on an accelerator leave it 0, one call for the batch."""
+        split into per-episode keys first, a different draw from the unchunked batch's. On a 2-core
+        CPU chunks of 4 cost 0.70-0.85x the whole batch's time per episode at 5 DDIM steps and the
+        same at 20 (benchmarks/planner_speed.py --chunks), so the evaluation leaves it 0."""
         self.check_inputs(cond, text, mask)
         chunk = check_chunk(chunk)
         b = cond.shape[0]
-        rng = jnp.asarray(rng)
-        per_episode = rng.ndim == 2 or (jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1)
         if chunk and chunk < b:
             if loop == "python":
                 raise ValueError("chunk > 0 needs a traced sampler loop ('unroll' or 'scan'), not 'python'")
-            keys = rng if per_episode else jax.random.split(rng, b)
-            if keys.shape[0] != b:
-                raise ValueError(f"per-episode keys must be [B={b}, 2], got {tuple(keys.shape)}")
+            rng = jnp.asarray(rng)
+            keys = rng if per_episode_keys(rng, b) else jax.random.split(rng, b)
             n = -(-b // chunk)
             pad = n * chunk - b
             split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]).reshape((n, chunk) + x.shape[1:])
