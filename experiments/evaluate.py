@@ -62,7 +62,7 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
                   track: bool = True, progress: bool = True) -> dict:
     """Run `rows` (MethodRows sharing `controller`) on `chains` as one batch of (chain, row)
     episodes. Returns {label: {num_successes [N], steps [N, L], failures [...], env_failures {...},
-    env_failure_chains {chain: {counter: count}} (the chains with a non-zero counter), plans, unreachable, transitions (totals over attempted subtasks), subtasks, subgoal_steps
+    env_failure_chains {chain: {counter: count}} (the chains with a non-zero counter), plans, unreachable, transitions, stalled (totals over attempted subtasks), subtasks, subgoal_steps
     [bins] (histogram)}}."""
     from clover_jax.envs.rollout import evaluate_chains
 
@@ -71,7 +71,7 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
     if any((row.planner is not None) != feedback for row in rows):
         raise ValueError("evaluate_rows: rows must all be feedback methods or all bc")
     total = n * r
-    per_ep = {k: np.zeros(total, np.int64) for k in ("plans", "unreachable", "transitions", "subtasks")}
+    per_ep = {k: np.zeros(total, np.int64) for k in ("plans", "unreachable", "transitions", "stalled", "subtasks")}
     env_fail = {k: np.zeros(total, np.int64) for k in ENV_FAILURE_COUNTERS}
     hist = None
 
@@ -86,7 +86,7 @@ def evaluate_rows(env, controller, rows: list, chains: list, *, seed: int, budge
         if feedback:
             cs = loop_state(jax.device_get(res.controller))
             for key, field in (("plans", "num_plans"), ("unreachable", "num_unreachable"),
-                               ("transitions", "num_transitions")):
+                               ("transitions", "num_transitions"), ("stalled", "num_stalled")):
                 per_ep[key][ep[live]] += np.asarray(getattr(cs, field))[first][live]
             h = np.asarray(cs.subgoal_steps)[first][live]
             hist = np.zeros((total, h.shape[-1]), np.int64) if hist is None else hist
@@ -122,11 +122,13 @@ def row_report(row, result: dict, chains: list, *, chain_seed: int | None, check
              "subgoal_timeout": row.timeout, "reach_query": row.reach_query, "d_s_relative": row.d_s_relative,
              "advance_on_pass": row.advance_on_pass, "min_dwell": row.min_dwell,
              "gripper_settle": row.gripper_settle, "timeout_replans": row.timeout_replans,
+             "stall_window": row.stall_window, "stall_eps": row.stall_eps,
              "subtasks_run": result["subtasks"],
              "chain_successes": [int(x) for x in result["num_successes"]]}
     if row.planner is not None:
         hist = result["subgoal_steps"]
         extra.update(plans_per_subtask=result["plans"] / sub, transitions_per_subtask=result["transitions"] / sub,
+                     stalls_per_subtask=result["stalled"] / sub,
                      unreachable_plan_share=result["unreachable"] / max(result["plans"], 1),
                      steps_per_subgoal_hist=[int(x) for x in hist])
     extra["failure_analysis"] = failure_table([(f["task"], f["mode"], f["wrong_object"]) for f in result["failures"]])

@@ -180,6 +180,50 @@ def test_timeout_replans_instead_of_advancing_when_switched_on(idm):
     assert FeedbackController(idm[0], idm[1], NORM, FakePlanner(), K, timeout_replans=True).timeout_replans
 
 
+def test_stall_window_gives_up_a_subgoal_whose_distance_stops_falling(idm):
+    """Fixed frames and plans: D is constant on each sub-goal, so it sets a new minimum only at the
+    sub-goal's first step. D_S 0 is never met and there is no timeout: row 0 (stall test off)
+    stays, row 1 (window 2) leaves each sub-goal at its 3rd step, row 2 (window 2, dwell 4) at its 4th."""
+    ctrl = _controller(idm, d_s=0.0, d_r=10.0)
+    st = fake_states(1)
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(3),
+                   stall_window=jnp.asarray([0, 2, 2]), min_dwell=jnp.asarray([1, 1, 4]))
+    act = jax.jit(partial(ctrl.act, ctrl.params))
+    idx = []
+    for _ in range(8):
+        _, ls = act(ls, st)
+        idx.append(np.asarray(ls.index))
+    idx = np.stack(idx)
+    np.testing.assert_array_equal(idx[:, 0], 0)
+    np.testing.assert_array_equal(idx[:, 1], [0, 0, 1, 1, 1, 2, 2, 2])
+    np.testing.assert_array_equal(idx[:, 2], [0, 0, 0, 1, 1, 1, 1, 2])
+    np.testing.assert_array_equal(ls.num_stalled, [0, 2, 2])
+    np.testing.assert_array_equal(ls.num_plans, 1)
+    # a distance below the minimum so far (by more than stall_eps) restarts the count: no stall
+    mid = ls.replace(index=jnp.zeros((B,), jnp.int32), steps_on_subgoal=jnp.full((B,), 3, jnp.int32),
+                     since_best=jnp.full((B,), 1, jnp.int32), stall_window=jnp.full((B,), 2, jnp.int32),
+                     min_dwell=jnp.ones((B,), jnp.int32),
+                     best_distance=jnp.asarray([5.0, 0.0, 5.0], jnp.float32),
+                     stall_eps=jnp.asarray([0.0, 0.0, 10.0], jnp.float32))
+    _, after = act(mid, st)
+    np.testing.assert_array_equal(after.index, [0, 1, 1])  # lowered / never lower / not by more than eps
+    np.testing.assert_array_equal(after.since_best, [0, 2, 2])
+    np.testing.assert_allclose(after.best_distance[0], after.distance[0])
+    for bad in ({"stall_window": -1}, {"stall_eps": -0.1}, {"stall_eps": float("nan")}):
+        with pytest.raises(ValueError, match="stall_"):
+            FeedbackController(idm[0], idm[1], NORM, FakePlanner(), K, **bad)
+    from clover_jax.configs.evaluation import get_config as eval_config
+    from clover_jax.control.methods import describe_reach, reach_settings
+
+    c = eval_config("cpu").control
+    c.stall_window = 3
+    assert reach_settings(c)["stall_window"] == 3
+    assert "for 3 steps" in describe_reach(c.to_dict())
+    c.stall_window = -2
+    with pytest.raises(ValueError, match="stall_window"):
+        reach_settings(c)
+
+
 class CopyPlanner:
     """Every sub-goal is the current frame (the goal-query reach distance is then 0)."""
 

@@ -78,6 +78,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # beyond the paper, off: a sub-goal still unreached at the timeout is unreachable, so the controller
     # plans again from the current frame (the release skips to the next sub-goal instead)
     c.control.timeout_replans = False
+    # beyond the paper, off: give a sub-goal up (as at the timeout) once its D has set no new minimum,
+    # lower by more than stall_eps, for stall_window steps in a row (after the minimum dwell; 0: off)
+    c.control.stall_window = 0
+    c.control.stall_eps = 0.002
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     # the oracle planner's program memory (beyond the paper; clover_jax.control.oracle_planner): each
     # plan continues one shadow expert per episode, stepped on the visited states, instead of starting

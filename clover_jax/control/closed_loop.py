@@ -11,6 +11,12 @@ Every control step, for a batch of B episodes at once:
      timeout_replans, beyond the paper and off by default, a sub-goal still unreached at the
      timeout is treated as unreachable instead: no advance, a new plan from the current frame at
      the next step, as D_R does for an inconsistent plan).
+     stall_window w (beyond the paper, 0: off) gives a sub-goal up early when its distance stops
+     falling: once D(now, sub-goal) has not set a new minimum on the sub-goal (lower by more than
+     stall_eps, in the reach test's units) for w steps in a row, and the minimum dwell is spent,
+     the sub-goal is treated as timed out (skipped, or replanned with timeout_replans). It is a
+     feedback reading of "waiting will not help": an arm that rests short of its sub-goal leaves
+     it as soon as it stalls, while one still closing in keeps the sub-goal up to the timeout.
      Two switches beyond the paper change this reach test (both off by default, per episode):
      reach_query "goal" compares the current frame's *goal*-query embedding with the sub-goal's
      (0 when the frame equals the sub-goal; the paper's pair of queries has a floor above 0), and
@@ -73,15 +79,17 @@ class LoopState:
     thresholds; timeout int32: advance (or, with timeout_replans, plan again) after this many steps
     on one sub-goal (0: never);
     reach_mode int32 (REACH_QUERIES index: 0 "cur", 1 "goal", 2 "tool"), d_s_relative bool,
-    advance_on_pass bool, min_dwell int32, gripper_settle int32, timeout_replans bool: the
-    reach-test switches (module docstring); grip_cmd float32: the controller's own last gripper command (+1 open / -1 close; at
+    advance_on_pass bool, min_dwell int32, gripper_settle int32, timeout_replans bool, stall_window
+    int32, stall_eps float32: the reach-test switches (module docstring); best_distance float32: the
+    lowest D on the current sub-goal so far (its stall test's minimum); since_best int32: steps since
+    that minimum was last lowered by more than stall_eps; grip_cmd float32: the controller's own last gripper command (+1 open / -1 close; at
     init the env's robot_obs record of the last executed one, else +1); since_grip_change int32:
     steps since that command last changed (GRIP_NEVER_CHANGED at init); plan_tool
     float32 [B,K,4]: the sub-goals' tool states (`tool_state`; zeros unless the planner gives them);
     step_dist float32 [B,K]: D(g(O_k-1), g(O_k)) of the current plan (goal query);
     distance float32: the reach test's D(now, sub-goal) at the last step; plan_consistency float32: max
     consecutive sub-goal distance of the current plan; counters int32: num_plans, num_unreachable
-    (plans rejected by D_R), num_transitions; subgoal_steps int32 [B, SUBGOAL_HIST_BINS]: how many
+    (plans rejected by D_R), num_transitions, num_stalled (sub-goals given up by the stall test); subgoal_steps int32 [B, SUBGOAL_HIST_BINS]: how many
     sub-goals were left after 1, 2, ... steps on them (last bin: that many or more; the paper's
     Fig. 5b histogram); rng [B, 2]: each episode's planner key (an episode's plans do not depend on
     its batch-mates); motion_hist float32 [B, max(d, 1), E]: the "cur" embeddings of the last d
@@ -108,6 +116,10 @@ class LoopState:
     timeout_replans: jax.Array
     min_dwell: jax.Array
     gripper_settle: jax.Array
+    stall_window: jax.Array
+    stall_eps: jax.Array
+    best_distance: jax.Array
+    since_best: jax.Array
     grip_cmd: jax.Array
     since_grip_change: jax.Array
     step_dist: jax.Array
@@ -116,6 +128,7 @@ class LoopState:
     num_plans: jax.Array
     num_unreachable: jax.Array
     num_transitions: jax.Array
+    num_stalled: jax.Array
     subgoal_steps: jax.Array
     rng: jax.Array
     motion_hist: jax.Array
@@ -160,7 +173,8 @@ class FeedbackController:
                  gripper_close_threshold: float = 0.4, max_plans_per_step: int = 0,
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
                  d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
-                 gripper_settle: int = 0, gripper_hold_width: float | None = None, timeout_replans: bool = False):
+                 gripper_settle: int = 0, gripper_hold_width: float | None = None, timeout_replans: bool = False,
+                 stall_window: int = 0, stall_eps: float = 0.002):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -191,6 +205,7 @@ class FeedbackController:
         self.advance_on_pass = check_reach_combination(reach_query, "advance_on_pass", advance_on_pass)
         self.min_dwell = check_min_dwell(min_dwell)
         self.timeout_replans = bool(timeout_replans)
+        self.stall_window, self.stall_eps = check_stall(stall_window, stall_eps)
         self.gripper_settle = check_gripper_settle(gripper_settle)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
 
@@ -225,10 +240,10 @@ class FeedbackController:
     # ------------------------------------------------------------------ protocol
     def init(self, params, task_ids: jax.Array, states, rng: jax.Array, d_s=None, d_r=None, timeout=None,
              reach_mode=None, d_s_relative=None, advance_on_pass=None, min_dwell=None,
-             gripper_settle=None, timeout_replans=None) -> LoopState:
+             gripper_settle=None, timeout_replans=None, stall_window=None, stall_eps=None) -> LoopState:
         """Fresh loop state (no plan yet: the first `act` plans). d_s / d_r / timeout /
         reach_mode (int: `reach_query_code`) / d_s_relative (bool) / advance_on_pass (bool) /
-        min_dwell / gripper_settle / timeout_replans (bool): scalars or [B] arrays (default: the controller's), so one batch can hold several
+        min_dwell / gripper_settle / timeout_replans (bool) / stall_window / stall_eps: scalars or [B] arrays (default: the controller's), so one batch can hold several
         settings. rng: one key (split into B episode keys) or per-episode keys [B, 2]. A concrete
         reach_mode "tool" with a planner that gives no tool positions is a ValueError."""
         rgb, _ = self._check_obs(states)
@@ -254,12 +269,16 @@ class FeedbackController:
             min_dwell=jnp.broadcast_to(jnp.asarray(self.min_dwell if min_dwell is None else min_dwell, jnp.int32), (b,)),
             gripper_settle=jnp.broadcast_to(jnp.asarray(self.gripper_settle if gripper_settle is None
                                                         else gripper_settle, jnp.int32), (b,)),
+            stall_window=jnp.broadcast_to(jnp.asarray(self.stall_window if stall_window is None
+                                                      else stall_window, jnp.int32), (b,)),
+            stall_eps=full(stall_eps, self.stall_eps),
+            best_distance=jnp.full((b,), jnp.inf, jnp.float32), since_best=zi,
             grip_cmd=(states.obs["robot_obs"][:, layout.GRIPPER_ACTION].astype(jnp.float32)
                       if "robot_obs" in states.obs else jnp.ones((b,), jnp.float32)),
             since_grip_change=jnp.full((b,), GRIP_NEVER_CHANGED, jnp.int32),
             step_dist=jnp.zeros((b, self.K), jnp.float32),
             distance=jnp.full((b,), jnp.nan, jnp.float32), plan_consistency=jnp.zeros((b,), jnp.float32),
-            num_plans=zi, num_unreachable=zi, num_transitions=zi,
+            num_plans=zi, num_unreachable=zi, num_transitions=zi, num_stalled=zi,
             subgoal_steps=jnp.zeros((b, SUBGOAL_HIST_BINS), jnp.int32),
             rng=rng if jnp.ndim(rng) == 2 else jax.random.split(rng, b),
             motion_hist=jnp.zeros((b, max(self.policy.motion_offset, 1), e), jnp.float32),
@@ -348,7 +367,13 @@ class FeedbackController:
         spent_now = ls.steps_on_subgoal + 1
         settled = ls.since_grip_change >= ls.gripper_settle
         reached = ((d < threshold) | passed) & (spent_now >= ls.min_dwell) & settled
-        timed_out = has_plan & ~reached & (ls.timeout > 0) & (spent_now >= ls.timeout)
+        # the stall test: steps since D last set a new minimum (by more than stall_eps) on this sub-goal
+        best = jnp.where(ls.steps_on_subgoal == 0, jnp.inf, ls.best_distance)
+        lowered = d < best - ls.stall_eps
+        since_best = jnp.where(lowered, 0, ls.since_best + 1)
+        stalled = (has_plan & ~reached & (ls.stall_window > 0) & (since_best >= ls.stall_window)
+                   & (spent_now >= ls.min_dwell))
+        timed_out = has_plan & ~reached & (((ls.timeout > 0) & (spent_now >= ls.timeout)) | stalled)
         advance = (has_plan & reached) | (timed_out & ~ls.timeout_replans)
         replan = ls.replan | (timed_out & ls.timeout_replans)  # acted on at the next step
         index = ls.index + advance.astype(jnp.int32)
@@ -376,6 +401,8 @@ class FeedbackController:
                         grip_cmd=action[:, 6].astype(jnp.float32), since_grip_change=since_grip,
                         motion_fresh=jnp.zeros_like(ls.motion_fresh),
                         num_transitions=ls.num_transitions + advance.astype(jnp.int32),
+                        best_distance=jnp.where(lowered, d, best), since_best=since_best,
+                        num_stalled=ls.num_stalled + stalled.astype(jnp.int32),
                         subgoal_steps=ls.subgoal_steps.at[rows, spent].add(advance.astype(jnp.int32)))
         return action, ls
 
@@ -420,6 +447,16 @@ def check_min_dwell(min_dwell) -> int:
     if int(min_dwell) < 1:
         raise ValueError(f"min_dwell must be >= 1 (1: off, D_S may fire at the first step), got {min_dwell}")
     return int(min_dwell)
+
+
+def check_stall(stall_window, stall_eps) -> tuple[int, float]:
+    """The stall test's (window >= 0 steps, 0: off; eps >= 0 in the reach test's units)."""
+    if int(stall_window) < 0:
+        raise ValueError(f"stall_window must be >= 0 steps (0: off), got {stall_window}")
+    eps = float(stall_eps)
+    if not eps >= 0:
+        raise ValueError(f"stall_eps must be a non-negative number, got {stall_eps}")
+    return int(stall_window), eps
 
 
 def check_gripper_hold_width(width, open_threshold) -> float | None:

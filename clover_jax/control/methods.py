@@ -14,7 +14,7 @@ of its loop state, so all rows that share a planner run as one batch of (chain, 
 through one compiled rollout (`expand_methods` -> `MethodRow`s; `row_settings` -> the arrays).
 The ablations (open_loop, no_replan, timeout) use `control.ablation_planner`. The reach-test
 switches control.reach_query / control.d_s_relative / control.advance_on_pass / control.min_dwell /
-control.gripper_settle / control.timeout_replans (`reach_settings`; clover_jax.control.closed_loop; off by default, beyond
+control.gripper_settle / control.timeout_replans / control.stall_window, control.stall_eps (`reach_settings`; clover_jax.control.closed_loop; off by default, beyond
 the paper) apply to every row that uses D_S.
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from clover_jax.control.closed_loop import (check_gripper_settle, check_min_dwell, check_reach_combination,
-                                           reach_query_code)
+                                           check_stall, reach_query_code)
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -48,6 +48,8 @@ class MethodRow:
     min_dwell: int = 1
     timeout_replans: bool = False
     gripper_settle: int = 0
+    stall_window: int = 0
+    stall_eps: float = 0.002
 
 
 def check_threshold(name: str, v) -> float:
@@ -72,12 +74,14 @@ def parse_methods(text: str) -> list[str]:
 
 def reach_settings(control) -> dict:
     """The reach-test switches of the `control` config section as MethodRow fields
-    (reach_query, d_s_relative, advance_on_pass, min_dwell, gripper_settle, timeout_replans); bad values
-    are a ValueError."""
+    (reach_query, d_s_relative, advance_on_pass, min_dwell, gripper_settle, timeout_replans, stall_window,
+    stall_eps); bad values are a ValueError."""
+    stall_window, stall_eps = check_stall(control.stall_window, control.stall_eps)
     reach = dict(reach_query=str(control.reach_query), d_s_relative=bool(control.d_s_relative),
                  advance_on_pass=bool(control.advance_on_pass), min_dwell=check_min_dwell(control.min_dwell),
                  timeout_replans=bool(control.timeout_replans),
-                 gripper_settle=check_gripper_settle(control.gripper_settle))
+                 gripper_settle=check_gripper_settle(control.gripper_settle),
+                 stall_window=stall_window, stall_eps=stall_eps)
     reach_query_code(reach["reach_query"])
     for switch in ("d_s_relative", "advance_on_pass"):
         check_reach_combination(reach["reach_query"], switch, reach[switch])
@@ -97,6 +101,9 @@ def describe_reach(control: dict) -> str:
         parts.append(f"minimum dwell {control['min_dwell']} steps")
     if control.get("timeout_replans"):
         parts.append("a sub-goal unreached at the timeout is replanned, not skipped")
+    if control.get("stall_window", 0) > 0:
+        parts.append(f"a sub-goal whose D set no new minimum (by > {control.get('stall_eps', 0.002)}) for "
+                     f"{control['stall_window']} steps is given up as at the timeout")
     if control.get("gripper_settle", 0) > 0:
         parts.append(f"no reach test within {control['gripper_settle']} steps of a gripper command change")
     return "Reach test (beyond the paper): " + ", ".join(parts) if parts else ""
@@ -142,7 +149,8 @@ def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray
     """Per-episode controller settings for chains x rows laid out row-major (row r's chains are
     episodes r*N .. r*N+N-1): {"d_s", "d_r": float32 [R*N], "timeout": int32 [R*N],
     "reach_mode": int32 [R*N] (closed_loop.reach_query_code), "d_s_relative", "advance_on_pass",
-    "timeout_replans": bool [R*N], "min_dwell", "gripper_settle": int32 [R*N]} (FeedbackController.init's
+    "timeout_replans": bool [R*N], "min_dwell", "gripper_settle", "stall_window": int32 [R*N],
+    "stall_eps": float32 [R*N]} (FeedbackController.init's
     arguments)."""
     rep = lambda v, dt: np.repeat(np.asarray(v, dt), num_chains)
     return {"d_s": rep([r.d_s for r in rows], np.float32), "d_r": rep([r.d_r for r in rows], np.float32),
@@ -152,4 +160,6 @@ def row_settings(rows: list[MethodRow], num_chains: int) -> dict[str, np.ndarray
             "advance_on_pass": rep([r.advance_on_pass for r in rows], bool),
             "timeout_replans": rep([r.timeout_replans for r in rows], bool),
             "min_dwell": rep([r.min_dwell for r in rows], np.int32),
-            "gripper_settle": rep([r.gripper_settle for r in rows], np.int32)}
+            "gripper_settle": rep([r.gripper_settle for r in rows], np.int32),
+            "stall_window": rep([r.stall_window for r in rows], np.int32),
+            "stall_eps": rep([r.stall_eps for r in rows], np.float32)}
