@@ -138,6 +138,7 @@ class LoopState:
 
 SUBGOAL_HIST_BINS = 41  # bin i: left after i steps (bin 0 unused), bin 40: after >= 40
 GRIP_NEVER_CHANGED = 1 << 20  # since_grip_change at init: no change seen, nothing to settle
+STALL_EPS = 0.002  # the stall test's default: how much lower than the minimum so far D must be to count
 
 
 def _where(mask, new, old):
@@ -174,7 +175,7 @@ class FeedbackController:
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
                  d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
                  gripper_settle: int = 0, gripper_hold_width: float | None = None, timeout_replans: bool = False,
-                 stall_window: int = 0, stall_eps: float = 0.002):
+                 stall_window: int = 0, stall_eps: float = STALL_EPS):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:

@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from clover_jax.control.closed_loop import (check_gripper_settle, check_min_dwell, check_reach_combination,
-                                           check_stall, reach_query_code)
+                                           check_stall, reach_query_code, STALL_EPS)
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
 PLANNERS = ("oracle", "diffusion")
@@ -49,7 +49,7 @@ class MethodRow:
     timeout_replans: bool = False
     gripper_settle: int = 0
     stall_window: int = 0
-    stall_eps: float = 0.002
+    stall_eps: float = STALL_EPS
 
 
 def check_threshold(name: str, v) -> float:
@@ -102,7 +102,7 @@ def describe_reach(control: dict) -> str:
     if control.get("timeout_replans"):
         parts.append("a sub-goal unreached at the timeout is replanned, not skipped")
     if control.get("stall_window", 0) > 0:
-        parts.append(f"a sub-goal whose D set no new minimum (by > {control.get('stall_eps', 0.002)}) for "
+        parts.append(f"a sub-goal whose D set no new minimum (by > {control['stall_eps']}) for "
                      f"{control['stall_window']} steps is given up as at the timeout")
     if control.get("gripper_settle", 0) > 0:
         parts.append(f"no reach test within {control['gripper_settle']} steps of a gripper command change")
