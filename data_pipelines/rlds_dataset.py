@@ -413,7 +413,9 @@ class RLDSWriter:
         """Write all `episodes` (fixed order) and mark the split complete; returns a summary dict.
 
         Episodes whose id is already in a completed shard must come first and in manifest order;
-        they are skipped without being encoded (the producer may also leave them out).
+        they are skipped without being encoded. The producer may leave any of them out (a resumed
+        generator restarts at a batch boundary, so it re-yields only the last few), but not
+        re-yield one after a later one.
         `total`: number of episodes expected in all (for the progress bar only).
         """
         if self.complete:
@@ -421,6 +423,7 @@ class RLDSWriter:
                                      f"({self.num_episodes_done} episodes); write to a new directory")
         done = self.done_episode_ids
         done_set, pos = set(done), 0
+        done_pos = {e: i for i, e in enumerate(done)}
         seen: set[str] = set(done)
         buffer: list[tuple[str, bytes, int]] = []
         n_new = steps_new = 0
@@ -433,13 +436,13 @@ class RLDSWriter:
         try:
             for ep in episodes:
                 eid = ep.get("episode_id")
-                if pos < len(done) and eid == done[pos]:
-                    pos += 1
-                    continue
                 if eid in done_set:
-                    raise DatasetFormatError(
-                        f"episode {eid!r} is already in a completed shard but arrived out of manifest order "
-                        f"(expected {done[pos] if pos < len(done) else 'a new episode'}): the producer's order changed")
+                    if done_pos[eid] < pos:
+                        raise DatasetFormatError(
+                            f"episode {eid!r} is already in a completed shard but arrived out of manifest order "
+                            f"(after {done[pos - 1]!r}): the producer's order changed")
+                    pos = done_pos[eid] + 1
+                    continue
                 if 0 < pos < len(done):
                     raise DatasetFormatError(f"the iterator repeated only {pos} of the {len(done)} completed episodes "
                                              f"before new episode {eid!r}: the producer's order changed")

@@ -7,7 +7,10 @@ With --data_path DIR it reads the RLDS demonstration dataset there (clover_jax.d
 without, the synthetic moving-squares source (clover_jax.data.synthetic) is used.
 Re-running with the same --workdir resumes from its latest checkpoint (same state, same data).
 --config.train.init_from=DIR starts a new run from the EMA parameters of another run of the same
-architecture (fresh optimizer and schedule), e.g. to fine-tune on added data.
+architecture (fresh optimizer and schedule), e.g. to fine-tune on added data; with
+--config.train.init_partial=True the architectures may differ in a few parameters (those are
+initialised fresh), and --config.train.trainable=PREFIX[,PREFIX] trains only the parameters under
+those paths (e.g. params/heads/gripper: a new gripper head on a frozen IDM).
 --stop_at_step N ends this process after step N without changing the schedule (as if killed
 right after a checkpoint); it is how the resume tests interrupt a run.
 Writes <workdir>/config.json, metrics.jsonl, tb/ (TensorBoard) and checkpoints/.
@@ -26,9 +29,9 @@ from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.policy import PRESETS, get_config
 from clover_jax.data.synthetic import SyntheticMovingSquares
 from clover_jax.models.policy import BUILDER, build_policy, make_policy_loss
-from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_params
+from clover_jax.training.checkpoint import Checkpointer, config_to_dict, partial_warm_start_params, warm_start_params
 from clover_jax.training.loop import MetricLogger, fit
-from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch
+from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch, trainable_mask
 from clover_jax.training.train_state import create_train_state, make_optimizer
 
 EVAL_SEED_OFFSET = 1_000_003
@@ -62,9 +65,18 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), config, builder=BUILDER,
                         dataset_stats=train_data.statistics(), max_to_keep=config.train.max_to_keep)
     resuming = ckpt.latest_step() is not None
+    if config.train.get("init_partial") and not config.train.get("init_from"):
+        raise ValueError("train.init_partial needs train.init_from (the checkpoint to take parameters from)")
     if config.train.get("init_from") and not resuming:
-        params = warm_start_params(config.train.init_from, config, BUILDER, params)
+        if config.train.get("init_partial"):
+            params, fresh = partial_warm_start_params(config.train.init_from, BUILDER, params)
+            print(f"left freshly initialised (not in {config.train.init_from} with this shape): {fresh}",
+                  file=sys.stderr)
+        else:
+            params = warm_start_params(config.train.init_from, config, BUILDER, params)
         print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
+    prefixes = [p.strip() for p in str(config.train.get("trainable", "")).split(",") if p.strip()]
+    trainable = trainable_mask(params, prefixes) if prefixes else None
     state = replicate(create_train_state(params, tx, state_rng), mesh)
     if resuming:
         state = ckpt.restore(state)
@@ -72,7 +84,7 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
 
     loss_fn = make_policy_loss(policy, config.loss, config.get("augment"))
     train_fn = make_train_fn(loss_fn, tx, ema_decay=config.ema.decay, ema_every=config.ema.every,
-                             ema_warmup=config.ema.warmup, schedule=schedule, mesh=mesh)
+                             ema_warmup=config.ema.warmup, schedule=schedule, mesh=mesh, trainable=trainable)
     eval_fn = make_eval_fn(make_policy_loss(policy, config.loss), mesh)  # no augmentation
     eval_batches = [eval_data.batch_at(i) for i in range(config.train.eval_batches)]
     last_eval: dict = {}

@@ -332,6 +332,19 @@ def test_kill_and_resume_is_byte_identical(tmp_path):
     assert w.num_episodes_done == 4
     w.write(synthetic_episodes(N_TRAIN, height=H, width=W, num_steps=T, start=w.num_episodes_done))
     assert _shards(skip) == a
+    # or re-yield only the last few done ones (generate.py restarts at a batch boundary of a later
+    # scene); a done episode after a later done one is a changed order and refused
+    tail = str(tmp_path / "tail")
+    with pytest.raises(RuntimeError, match="crashed"):
+        RLDSWriter(tail, "train", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(),
+                   progress=False).write(failing())
+    eps = list(synthetic_episodes(N_TRAIN, height=H, width=W, num_steps=T))
+    with pytest.raises(DatasetFormatError, match="out of manifest order"):
+        RLDSWriter(tail, "train", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(),
+                   progress=False).write([eps[3], eps[1]] + eps[4:])
+    RLDSWriter(tail, "train", height=H, width=W, episodes_per_shard=PER_SHARD, encoder=HashEncoder(),
+               progress=False).write(eps[2:])
+    assert _shards(tail) == a
 
 
 def test_errors(tmp_path, dataset):

@@ -411,6 +411,50 @@ def test_gripper_state_input_makes_only_the_gripper_read_the_current_embedding()
         build_policy(bc_config)
 
 
+def test_gripper_opening_input_reaches_only_the_gripper_head_and_is_required():
+    from clover_jax.data.loaders import gripper_opening
+    from clover_jax.envs.layout import GRIPPER_WIDTH, ROBOT_OBS_DIM
+
+    config = get_config("tiny")
+    config.model.gripper_opening_input = True
+    policy = build_policy(config)
+    assert policy.reads_opening
+    params = policy.init(jax.random.PRNGKey(4))
+    e = config.model.embed_dim
+    assert params["params"]["heads"]["gripper_fc0"]["kernel"].shape[0] == e + 1
+    assert params["params"]["heads"]["action_fc0"]["kernel"].shape[0] == e
+    rng = np.random.default_rng(1)
+    e_cur = jnp.asarray(rng.normal(size=(3, e)), jnp.float32)
+    e_goal = jnp.asarray(rng.normal(size=(3, e)), jnp.float32)
+    shut = policy.module.apply(params, e_cur, e_goal, None, jnp.zeros(3), method="from_embeddings")
+    wide = policy.module.apply(params, e_cur, e_goal, None, jnp.ones(3), method="from_embeddings")
+    np.testing.assert_allclose(shut["action"], wide["action"], rtol=1e-6, atol=1e-7)
+    assert float(jnp.min(jnp.abs(shut["gripper_logit"] - wide["gripper_logit"]))) > 1e-5
+    # the controller's path (embeddings) equals the full forward pass with the batch key
+    s = config.model.image_size
+    frames = {k: jnp.asarray(rng.normal(size=(3, s, s, c)), jnp.float32)
+              for k, c in (("rgb_cur", 3), ("depth_cur", 1), ("rgb_goal", 3), ("depth_goal", 1))}
+    ro = np.zeros((3, ROBOT_OBS_DIM), np.float32)
+    ro[:, GRIPPER_WIDTH] = [0.0, 0.047, 0.2]  # shut, on a block, beyond the maximum (clipped to 1)
+    opening = gripper_opening(jnp.asarray(ro))
+    np.testing.assert_allclose(opening, gripper_opening(ro), rtol=1e-6)
+    np.testing.assert_allclose(opening, [0.0, 0.5875, 1.0], rtol=1e-5)
+    out = policy.apply(params, {**frames, "gripper_open_cur": opening})
+    direct = policy.predict_action_from_embeddings(params, out["e_cur"], out["e_goal"], opening=opening)
+    np.testing.assert_allclose(direct, policy.predict_action(params, {**frames, "gripper_open_cur": opening}),
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="needs gripper_open_cur"):
+        policy.apply(params, frames)
+    with pytest.raises(ValueError, match="pass opening"):
+        policy.predict_action_from_embeddings(params, out["e_cur"], out["e_goal"])
+    with pytest.raises(ValueError, match="opening must have shape"):
+        policy.predict_action_from_embeddings(params, out["e_cur"], out["e_goal"], opening=jnp.ones(4))
+    bc_config = get_config("tiny")
+    bc_config.model.kind, bc_config.model.gripper_opening_input = "bc", True
+    with pytest.raises(ValueError, match="gripper_opening_input needs the IDM"):
+        build_policy(bc_config)
+
+
 @pytest.fixture(scope="module")
 def motion_idm():
     config = get_config("tiny")

@@ -234,6 +234,44 @@ def test_policy_warm_start_takes_the_ema_params_and_tolerates_a_later_switch_lef
     assert int(state.step) == 4
 
 
+def test_partial_warm_start_and_a_trainable_prefix_refit_only_the_gripper_head(runs, tmp_path):
+    """init_partial takes every parameter the checkpoint holds with the same shape (here all but
+    the gripper head's first kernel, widened by model.gripper_opening_input); train.trainable then
+    updates only the parameters under its prefixes."""
+    from clover_jax.training.checkpoint import partial_warm_start_params
+
+    src = os.path.join(runs["b"], "checkpoints")
+    config = _config()
+    config.model.gripper_opening_input = True
+    template = build_policy(config).init(jax.random.PRNGKey(3))
+    got, fresh = partial_warm_start_params(src, BUILDER, template)
+    assert fresh == ["params/heads/gripper_fc0/kernel"]
+    flat_src = dict(jax.tree_util.tree_flatten_with_path(runs["state_b16"].ema_params)[0])
+    for path, leaf in jax.tree_util.tree_flatten_with_path(jax.device_get(got))[0]:
+        if path in flat_src and flat_src[path].shape == leaf.shape:
+            np.testing.assert_array_equal(leaf, flat_src[path])
+    ft = _config()
+    ft.model.gripper_opening_input = True
+    ft.train.update(dict(num_steps=4, init_from=runs["b"], init_partial=True, trainable="params/heads/gripper"))
+    state, _ = run(ft, str(tmp_path / "refit"), progress=False, tensorboard=False)
+    start = jax.device_get(got)
+    moved = []
+    for (path, a), (_, b_) in zip(jax.tree_util.tree_flatten_with_path(start)[0],
+                                  jax.tree_util.tree_flatten_with_path(jax.device_get(state.params))[0]):
+        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        if not np.array_equal(a, b_):
+            moved.append(name)
+    assert moved and all(n.startswith("params/heads/gripper") for n in moved), moved
+    bad = _config()
+    bad.train.update(dict(num_steps=2, trainable="params/no_such_layer"))
+    with pytest.raises(ValueError, match="match no parameter"):
+        run(bad, str(tmp_path / "bad"), progress=False, tensorboard=False)
+    lone = _config()
+    lone.train.update(dict(num_steps=2, init_partial=True))
+    with pytest.raises(ValueError, match="init_partial needs train.init_from"):
+        run(lone, str(tmp_path / "lone"), progress=False, tensorboard=False)
+
+
 def test_missing_checkpoint_directory_is_a_clear_error(tmp_path):
     missing = str(tmp_path / "nope")
     with pytest.raises(FileNotFoundError, match="no checkpoint directory at .*nope"):

@@ -66,6 +66,9 @@ def _base() -> ml_collections.ConfigDict:
     # hand holds an object" (loaders.holding_target), trained with loss.hold_probe_weight
     c.model.gripper_state_input = False
     c.model.hold_probe = False
+    # beyond the paper's image-only IDM, off: the gripper head also reads the current gripper opening
+    # (robot_obs width / 0.08 m; the closed loop passes the env's, training the recorded one)
+    c.model.gripper_opening_input = False
 
     c.loss = ml_collections.ConfigDict()
     c.loss.action_loss = "huber"
@@ -108,6 +111,12 @@ def _base() -> ml_collections.ConfigDict:
     c.train.ckpt_every = 1000
     c.train.max_to_keep = 3
     c.train.init_from = ""  # a run/checkpoint of the same architecture to fine-tune from (its EMA params)
+    # init_from a checkpoint whose architecture differs in a few parameters: take every parameter
+    # whose path and shape it holds, leave the rest freshly initialised (listed on stderr)
+    c.train.init_partial = False
+    # comma-separated parameter path prefixes ("params/heads/gripper"): only those are trained, the
+    # rest stay as initialised / warm-started ("" = train everything)
+    c.train.trainable = ""
 
     c.augment = ml_collections.ConfigDict()
     c.augment.shift = 4  # pixels, same random shift for current and goal frame (0: off)

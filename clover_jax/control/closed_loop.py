@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from clover_jax.data.loaders import normalize_policy_frames, policy_depth_norm
+from clover_jax.data.loaders import gripper_opening, normalize_policy_frames, policy_depth_norm
 from clover_jax.envs import layout, scene
 from clover_jax.models.policy import Policy
 
@@ -389,9 +389,16 @@ class FeedbackController:
         closed = last_grip < 0 if self.gripper_open_threshold is not None else None
         if self.gripper_hold_width is not None:
             closed = closed & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
+        opening = None
+        if getattr(self.policy, "reads_opening", False):
+            if robot is None:
+                raise ValueError("this IDM's gripper head reads the gripper opening (model.gripper_opening_input): "
+                                 "the observations need robot_obs")
+            opening = gripper_opening(robot)
         action = self.policy.predict_action_from_embeddings(params["policy"], e_cur, ls.plan_emb[rows, goal],
                                                             self.gripper_close_threshold, closed,
-                                                            self.gripper_open_threshold, e_prev=e_prev)
+                                                            self.gripper_open_threshold, e_prev=e_prev,
+                                                            opening=opening)
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)
         grip_changed = (action[:, 6] < 0) != (ls.grip_cmd < 0)  # its own commands: blind to expert_assist

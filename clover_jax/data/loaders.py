@@ -602,7 +602,8 @@ class PolicyPairLoader(_IndexedLoader):
       goal_steps             float32 [B]           k, the goal's offset in steps
       gripper_open_cur, gripper_open_goal  float32 [B]  recorded gripper opening width of the
                              current / goal frame over its maximum (0 closed .. 1 open); targets of
-                             the optional gripper-state probe loss, never a policy input
+                             the optional gripper-state probe loss; the input of an IDM with
+                             model.gripper_opening_input (the current frame's only)
       tool_pose_cur, tool_pose_goal  float32 [B, POSE_TARGET_DIM]  tool_pose_target (pose read-out)
       holding_cur, holding_goal  float32 [B]  holding_target, 1 = the hand holds an object (holding
                              read-out); training-only targets like the two above
@@ -790,9 +791,11 @@ def tool_pose_target(robot_obs: np.ndarray) -> np.ndarray:
                            np.sin(2 * yaw)[..., None]], axis=-1).astype(np.float32)
 
 
-def gripper_opening(robot_obs: np.ndarray) -> np.ndarray:
-    """robot_obs [..., 15] -> gripper opening in [0, 1] [...]: width / GRIPPER_MAX_WIDTH, clipped."""
-    return np.clip(robot_obs[..., GRIPPER_WIDTH] / GRIPPER_MAX_WIDTH, 0.0, 1.0).astype(np.float32)
+def gripper_opening(robot_obs):
+    """robot_obs [..., 15] -> gripper opening in [0, 1] [...]: width / GRIPPER_MAX_WIDTH, clipped
+    (numpy or jax arrays; what an IDM with model.gripper_opening_input reads)."""
+    xp = _jnp() if _is_jax(robot_obs) else np
+    return xp.clip(robot_obs[..., GRIPPER_WIDTH] / GRIPPER_MAX_WIDTH, 0.0, 1.0).astype(xp.float32)
 
 
 HOLD_MIN_WIDTH = 0.02  # m: closed fingers stand further apart than this only on an object

@@ -115,7 +115,8 @@ class SyntheticMovingSquares:
         return {"rgb_cur": np.clip(rgb_cur, -1, 1).astype(f32), "depth_cur": norm(depth_cur),
                 "rgb_goal": np.clip(rgb_goal, -1, 1).astype(f32), "depth_goal": norm(depth_goal),
                 "rgb_prev": np.clip(rgb_prev, -1, 1).astype(f32), "depth_prev": norm(depth_prev),
-                "action": action, "lang_emb": lang.astype(f32), "goal_steps": np.ones(b, f32)}
+                "action": action, "lang_emb": lang.astype(f32), "goal_steps": np.ones(b, f32),
+                "gripper_open_cur": (open_prev > 0).astype(f32)}
 
     def batches_from(self, start_step: int = 0) -> Iterator[dict]:
         step = int(start_step)

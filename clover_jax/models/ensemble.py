@@ -63,6 +63,10 @@ class PolicyEnsemble:
     def motion_offset(self) -> int:
         return 0
 
+    @property
+    def reads_opening(self) -> bool:
+        return self.member.reads_opening
+
     # ------------------------------------------------------------------ parameters
     def init(self, rng: jax.Array):
         """Stacked parameters [N, ...] of N independently initialised members."""
@@ -124,12 +128,15 @@ class PolicyEnsemble:
                                        gripper_close_threshold: float = 0.4,
                                        gripper_closed: jax.Array | None = None,
                                        gripper_open_threshold: float | None = None,
-                                       e_prev: jax.Array | None = None) -> jax.Array:
-        """Policy.predict_action_from_embeddings with ensemble embeddings e_cur, e_goal [B,N*E]."""
+                                       e_prev: jax.Array | None = None,
+                                       opening: jax.Array | None = None) -> jax.Array:
+        """Policy.predict_action_from_embeddings with ensemble embeddings e_cur, e_goal [B,N*E]
+        (opening [B]: members with reads_opening only, the same for every member)."""
         if e_prev is not None:
             raise ValueError("an IDM ensemble takes no motion input (e_prev)")
         self._check_params(params)
-        outs = jax.vmap(lambda p, c, g: self.member.module.apply(p, c, g, None, method="from_embeddings"))(
+        opening = opening if self.reads_opening else None
+        outs = jax.vmap(lambda p, c, g: self.member.module.apply(p, c, g, None, opening, method="from_embeddings"))(
             params, self._split(e_cur), self._split(e_goal))
         return _to_action(self._average(outs), gripper_close_threshold, gripper_closed, gripper_open_threshold)
 

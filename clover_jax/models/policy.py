@@ -15,6 +15,9 @@ Feedback policy (IDM): error = e_goal - e_cur -> MLP heads: action [B,6] (tanh) 
   (the fingers are nearly invisible from the static camera), and so do a lift and an empty hand
   moving up. hold_probe (training only, off) adds one linear read-out of e_cur and e_goal onto
   "the hand holds an object" (loaders.holding_target), so that the embedding carries it.
+  With gripper_opening_input (beyond the paper's image-only IDM, off) the gripper head also reads
+  the current gripper opening (proprioception, robot_obs width / 0.08 m in [0, 1]): the fingers
+  that the static camera barely shows.
 BC baseline: the same backbone on the current frame only ("cur" query); its embedding is
   concatenated with a projection of the 384-d instruction embedding before the same heads.
 
@@ -36,6 +39,7 @@ import numpy as np
 import optax
 
 from clover_jax.data.loaders import POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, check_motion_offset
+from clover_jax.envs.layout import GRIPPER_MAX_WIDTH
 from clover_jax.models.vit import Conv3x3, MlpBlock, ViT
 
 QUERIES = ("cur", "goal")
@@ -195,6 +199,7 @@ class FeedbackPolicy(BackboneFields):
     pose_probe: bool = False
     gripper_state_input: bool = False
     hold_probe: bool = False
+    gripper_opening_input: bool = False
 
     def setup(self):
         self.encoder = StateEncoder(**_encoder_kwargs(self), num_queries=2)
@@ -225,7 +230,7 @@ class FeedbackPolicy(BackboneFields):
         tokens = self.encoder.tokens(rgb, depth)
         return self.encoder.aggregate(tokens, "cur"), self.encoder.aggregate(tokens, "goal")
 
-    def __call__(self, rgb_cur, depth_cur, rgb_goal, depth_goal, rgb_prev=None, depth_prev=None):
+    def __call__(self, rgb_cur, depth_cur, rgb_goal, depth_goal, rgb_prev=None, depth_prev=None, opening=None):
         self._check(rgb_cur, depth_cur, "_cur")
         self._check(rgb_goal, depth_goal, "_goal")
         if rgb_cur.shape[0] != rgb_goal.shape[0]:
@@ -245,7 +250,7 @@ class FeedbackPolicy(BackboneFields):
         e_cur = self.encoder.aggregate(tokens[:b], "cur")
         e_goal = self.encoder.aggregate(tokens[b:2 * b], "goal")
         e_prev = self.encoder.aggregate(tokens[2 * b:], "cur") if self.motion_offset else None
-        action, gripper = self._heads(e_cur, e_goal, e_prev)
+        action, gripper = self._heads(e_cur, e_goal, e_prev, opening)
         out = {"action": action, "gripper_logit": gripper, "e_cur": e_cur, "e_goal": e_goal,
                "e_goal_self": self.encoder.aggregate(tokens[:b], "goal")}
         if self.motion_offset:
@@ -261,11 +266,21 @@ class FeedbackPolicy(BackboneFields):
             out["holding_goal_logit"] = self.hold_readout(e_goal)[:, 0]
         return out
 
-    def _heads(self, e_cur, e_goal, e_prev):
+    def _heads(self, e_cur, e_goal, e_prev, opening=None):
         """(action [B,6], gripper logit [B]): both heads read _head_input; with gripper_state_input
-        the gripper head reads [_head_input, e_cur] instead."""
+        the gripper head also reads e_cur, with gripper_opening_input also 2 * opening - 1
+        (opening [B]: the current gripper opening in [0, 1], proprioception)."""
         x = self._head_input(e_cur, e_goal, e_prev)
-        return self.heads(x, jnp.concatenate([x, e_cur], axis=-1) if self.gripper_state_input else None)
+        extra = [e_cur] if self.gripper_state_input else []
+        if self.gripper_opening_input:
+            if opening is None:
+                raise ValueError("this IDM's gripper head reads the current gripper opening "
+                                 "(model.gripper_opening_input): pass opening [B] in [0, 1] (robot_obs width / "
+                                 f"{GRIPPER_MAX_WIDTH} m; the batch key gripper_open_cur)")
+            if opening.shape != x.shape[:1]:
+                raise ValueError(f"opening must have shape {x.shape[:1]} (one per row), got {opening.shape}")
+            extra.append(2.0 * opening.astype(x.dtype)[:, None] - 1.0)
+        return self.heads(x, jnp.concatenate([x] + extra, axis=-1) if extra else None)
 
     def _head_input(self, e_cur, e_goal, e_prev):
         """[B, E] (the error e_goal - e_cur), or [B, 2E] with the motion e_cur - e_prev."""
@@ -276,10 +291,10 @@ class FeedbackPolicy(BackboneFields):
                              "(model.motion_offset): e_prev, that frame's 'cur' embedding, is needed")
         return jnp.concatenate([e_goal - e_cur, e_cur - e_prev], axis=-1)
 
-    def from_embeddings(self, e_cur, e_goal, e_prev=None):
+    def from_embeddings(self, e_cur, e_goal, e_prev=None, opening=None):
         """The heads alone on precomputed embeddings [B,E] (cur query, goal query, and with
-        motion_offset the earlier frame's cur query)."""
-        action, gripper = self._heads(e_cur, e_goal, e_prev)
+        motion_offset the earlier frame's cur query; with gripper_opening_input the opening [B])."""
+        action, gripper = self._heads(e_cur, e_goal, e_prev, opening)
         return {"action": action, "gripper_logit": gripper}
 
 
@@ -328,6 +343,7 @@ class Policy:
     image_size: int
     lang_dim: int
     motion_offset: int = 0
+    reads_opening: bool = False  # model.gripper_opening_input: the gripper head reads the gripper opening
 
     def init(self, rng: jax.Array):
         """Parameters for this architecture (traced on a batch of 1 dummy frames, one jit compile)."""
@@ -335,16 +351,26 @@ class Policy:
         rgb = jnp.zeros((1, s, s, 3), jnp.float32)
         depth = jnp.zeros((1, s, s, 1), jnp.float32)
         if self.kind == "idm":
-            prev = (rgb, depth) if self.motion_offset else ()
-            return jax.jit(self.module.init)(rng, rgb, depth, rgb, depth, *prev)
+            prev = (rgb, depth) if self.motion_offset else (None, None)
+            opening = jnp.ones((1,), jnp.float32) if self.reads_opening else None
+            return jax.jit(self.module.init)(rng, rgb, depth, rgb, depth, *prev, opening)
         return jax.jit(self.module.init)(rng, rgb, depth, jnp.zeros((1, self.lang_dim), jnp.float32))
 
     def apply(self, params, batch: dict) -> dict:
-        """batch (see clover_jax.data.synthetic) -> outputs dict (action [B,6], gripper_logit [B], ...)."""
+        """batch (see clover_jax.data.synthetic) -> outputs dict (action [B,6], gripper_logit [B], ...).
+
+        An IDM with reads_opening also reads batch["gripper_open_cur"] [B], the current frame's
+        gripper opening in [0, 1] (`clover_jax.data.loaders.gripper_opening`)."""
         if self.kind == "idm":
-            prev = (batch.get("rgb_prev"), batch.get("depth_prev")) if self.motion_offset else ()
+            prev = (batch.get("rgb_prev"), batch.get("depth_prev")) if self.motion_offset else (None, None)
+            opening = None
+            if self.reads_opening:
+                if "gripper_open_cur" not in batch:
+                    raise ValueError("this IDM's gripper head reads the current gripper opening "
+                                     "(model.gripper_opening_input): the batch needs gripper_open_cur [B]")
+                opening = batch["gripper_open_cur"]
             return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["rgb_goal"], batch["depth_goal"],
-                                     *prev)
+                                     *prev, opening)
         return self.module.apply(params, batch["rgb_cur"], batch["depth_cur"], batch["lang_emb"])
 
     def embed(self, params, rgb: jax.Array, depth: jax.Array, which: str) -> jax.Array:
@@ -376,7 +402,8 @@ class Policy:
                                        gripper_close_threshold: float = 0.4,
                                        gripper_closed: jax.Array | None = None,
                                        gripper_open_threshold: float | None = None,
-                                       e_prev: jax.Array | None = None) -> jax.Array:
+                                       e_prev: jax.Array | None = None,
+                                       opening: jax.Array | None = None) -> jax.Array:
         """predict_action of the IDM from embeddings already computed with `embed` (e_cur with the
         "cur" query, e_goal with the "goal" query, [B,E]; with motion_offset > 0 also e_prev, the
         "cur" embedding of the frame motion_offset steps earlier): the controller embeds every
@@ -384,10 +411,12 @@ class Policy:
 
         Gripper hysteresis (optional): with gripper_closed bool [B] (the last command) and
         gripper_open_threshold <= gripper_close_threshold, a closed gripper opens only when
-        P(close) < gripper_open_threshold; an open one closes when P(close) > the close threshold."""
+        P(close) < gripper_open_threshold; an open one closes when P(close) > the close threshold.
+        opening [B] (reads_opening only): the current gripper opening in [0, 1]."""
         if self.kind != "idm":
             raise ValueError(f"predict_action_from_embeddings needs the IDM, this policy is {self.kind!r}")
-        out = self.module.apply(params, e_cur, e_goal, e_prev, method="from_embeddings")
+        out = self.module.apply(params, e_cur, e_goal, e_prev, opening if self.reads_opening else None,
+                                method="from_embeddings")
         return _to_action(out, gripper_close_threshold, gripper_closed, gripper_open_threshold)
 
 
@@ -425,22 +454,28 @@ def build_policy(config) -> Policy:
     pose_probe = bool(m.get("pose_probe", False))
     state_input = bool(m.get("gripper_state_input", False))
     hold_probe = bool(m.get("hold_probe", False))
+    opening_input = bool(m.get("gripper_opening_input", False))
     motion = check_motion_offset(m.get("motion_offset", 0), "model.motion_offset")
     if m.kind == "idm":
         module = FeedbackPolicy(**kwargs, gripper_probe=probe, motion_offset=motion, pose_probe=pose_probe,
-                                gripper_state_input=state_input, hold_probe=hold_probe)
+                                gripper_state_input=state_input, hold_probe=hold_probe,
+                                gripper_opening_input=opening_input)
     elif m.kind == "bc":
         for name, on in (("gripper_probe", probe), ("pose_probe", pose_probe), ("hold_probe", hold_probe)):
             if on:
                 raise ValueError(f"model.{name} needs the IDM (it probes the current and goal embeddings)")
         if state_input:
             raise ValueError("model.gripper_state_input needs the IDM (the BC heads read the current embedding already)")
+        if opening_input:
+            raise ValueError("model.gripper_opening_input needs the IDM (a switch of its gripper head)")
         if motion:
             raise ValueError("model.motion_offset needs the IDM (its heads read the motion beside the error)")
         module = BCPolicy(**kwargs, lang_dim=m.lang_dim)
     else:
         raise ValueError(f"unknown policy kind {m.kind!r}; expected 'idm' or 'bc'")
-    return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim, motion_offset=motion)
+    return Policy(module=module, kind=m.kind, image_size=m.image_size, lang_dim=m.lang_dim, motion_offset=motion,
+                  reads_opening=opening_input)
+
 
 
 

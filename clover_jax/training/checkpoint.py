@@ -24,6 +24,7 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
@@ -248,6 +249,46 @@ def warm_start_params(directory: str, config, builder: str, params_template):
         ema_params=ocp.args.StandardRestore(_abstract(params_template))))
     mngr.close()
     return _single_device_uncommitted(out["ema_params"])
+
+
+def partial_warm_start_params(directory: str, builder: str, params_template) -> tuple[Any, list[str]]:
+    """Like `warm_start_params`, for a run whose architecture differs from the checkpoint's in a
+    few parameters (a switch that widens one layer, say): every leaf of `params_template` whose
+    path and shape the checkpoint also holds is taken from its EMA parameters, the others keep the
+    template's (fresh) values. Returns (params, paths left fresh). The builder must match; a
+    checkpoint that shares no leaf, or a missing folder, is refused."""
+    directory = resolve_checkpoint_dir(directory, "warm start")
+    meta = read_meta(directory)
+    if meta.get("builder") != builder:
+        raise CheckpointMismatchError(f"cannot warm-start from {directory}: builder: checkpoint "
+                                      f"{meta.get('builder')!r} vs this run {builder!r}")
+    stored = meta.get("param_shapes") or {}
+    abstract: dict = {}
+    for path, shape in stored.items():
+        node = abstract
+        *parents, leaf = path.split("/")
+        for k in parents:
+            node = node.setdefault(k, {})
+        node[leaf] = jax.ShapeDtypeStruct(tuple(shape), np.float32)
+    mngr = _manager(directory, create=False)
+    out = mngr.restore(meta["step"], args=ocp.args.Composite(ema_params=ocp.args.StandardRestore(abstract)))
+    mngr.close()
+    flat_stored = {"/".join(str(getattr(k, "key", k)) for k in path): leaf
+                   for path, leaf in jax.tree_util.tree_flatten_with_path(out["ema_params"])[0]}
+    fresh: list[str] = []
+
+    def take(path, leaf):
+        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        got = flat_stored.get(name)
+        if got is None or tuple(got.shape) != tuple(leaf.shape):
+            fresh.append(name)
+            return leaf
+        return jnp.asarray(got, leaf.dtype)
+
+    params = jax.tree_util.tree_map_with_path(take, params_template)
+    if len(fresh) == len(jax.tree_util.tree_leaves(params_template)):
+        raise CheckpointMismatchError(f"cannot warm-start from {directory}: it shares no parameter with this run")
+    return _single_device_uncommitted(params), fresh
 
 
 def export_model(src: str, dst: str, step: int | None = None) -> str:

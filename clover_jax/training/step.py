@@ -53,17 +53,40 @@ def shard_batch(batch: dict, mesh: Mesh | None, stacked: bool = True):
     return jax.device_put(batch, NamedSharding(mesh, spec))
 
 
+def trainable_mask(params, prefixes) -> Any:
+    """bool tree like `params`: True where the leaf's path ("params/heads/gripper_fc0/kernel")
+    starts with one of `prefixes`; a prefix that matches no leaf raises ValueError."""
+    prefixes = tuple(prefixes)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(params)
+    names = ["/".join(str(getattr(k, "key", k)) for k in path) for path, _ in flat]
+    unused = [p for p in prefixes if not any(n.startswith(p) for n in names)]
+    if unused:
+        raise ValueError(f"train.trainable prefixes {unused} match no parameter (paths look like {names[0]!r})")
+    return jax.tree_util.tree_unflatten(treedef, [any(n.startswith(p) for p in prefixes) for n in names])
+
+
 def make_train_fn(loss_fn: LossFn, tx: optax.GradientTransformation, *, ema_decay: float, ema_every: int = 1,
-                  ema_warmup: bool = True, schedule: optax.Schedule | None = None, mesh: Mesh | None = None):
+                  ema_warmup: bool = True, schedule: optax.Schedule | None = None, mesh: Mesh | None = None,
+                  trainable: Any = None):
     """train(state, stacked_batch) -> (state, metrics stacked [S]); see the module docstring.
 
     Metrics add grad_norm and, when `schedule` is given, lr (the rate used for that step).
+    trainable (optional, a bool tree like the params, `trainable_mask`): only those leaves are
+    updated; the others are held fixed (stop_gradient, so no backward pass runs through them).
     """
+
+    def frozen_apart(params):
+        if trainable is None:
+            return params
+        return jax.tree.map(lambda p, t: p if t else jax.lax.stop_gradient(p), params, trainable)
 
     def one_step(state: TrainState, batch):
         rng, step_rng = jax.random.split(state.rng)
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, step_rng)
+        (loss, metrics), grads = jax.value_and_grad(lambda p, b, r: loss_fn(frozen_apart(p), b, r), has_aux=True)(
+            state.params, batch, step_rng)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        if trainable is not None:  # weight decay would still move frozen leaves
+            updates = jax.tree.map(lambda u, t: u if t else jnp.zeros_like(u), updates, trainable)
         params = optax.apply_updates(state.params, updates)
         step = state.step + 1
         ema = ema_update(state.ema_params, params, step, ema_decay, ema_every, ema_warmup)
