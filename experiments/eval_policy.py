@@ -237,6 +237,8 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
             if policy.motion_offset:
                 pv = previous_frames(table, t[idx_p], policy.motion_offset)
                 batch["rgb_prev"], batch["depth_prev"] = normalize_policy_frames(table.rgb[pv], table.depth[pv], norm)
+            if policy.reads_opening:
+                batch["gripper_open_cur"] = gripper_opening(table.robot_obs[t[idx_p]])
         else:
             batch["lang_emb"] = table.sentence_emb[table.seg_sentence[table.frame_seg[t[idx_p]]]]
         a, lg, w, ps = predict(params, jax.tree.map(jnp.asarray, batch))

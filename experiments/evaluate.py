@@ -287,7 +287,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
                              f"{planner.num_frames} frames")
         if planner.num_frames != c.num_subgoals:
             raise ValueError(f"control.num_subgoals must equal the planner's K = {planner.num_frames}")
-    return controller_from_checkpoint(cfg.idm_ckpt, planner, c.num_subgoals, env.config.appearance(), d_s=float(c.d_s),
+    return controller_from_checkpoint(cfg.idm_ckpt, planner, c.num_subgoals, env.config.appearance(),
+                                      release_ckpt=str(c.get("gripper_release_ckpt", "")), d_s=float(c.d_s),
                                       d_r=float(c.d_r), max_plans_per_step=int(c.max_plans_per_step), **grip)
 
 

@@ -9,7 +9,7 @@ Re-running with the same --workdir resumes from its latest checkpoint (same stat
 --config.train.init_from=DIR starts a new run from the EMA parameters of another run of the same
 architecture (fresh optimizer and schedule), e.g. to fine-tune on added data; with
 --config.train.init_partial=True the architectures may differ in a few parameters (those are
-initialised fresh), and --config.train.trainable=PREFIX[,PREFIX] trains only the parameters under
+initialised fresh; a dense kernel with inputs appended keeps its rows, zeros for the new ones), and --config.train.trainable=PREFIX[,PREFIX] trains only the parameters under
 those paths (e.g. params/heads/gripper: a new gripper head on a frozen IDM).
 --stop_at_step N ends this process after step N without changing the schedule (as if killed
 right after a checkpoint); it is how the resume tests interrupt a run.
@@ -69,9 +69,9 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
         raise ValueError("train.init_partial needs train.init_from (the checkpoint to take parameters from)")
     if config.train.get("init_from") and not resuming:
         if config.train.get("init_partial"):
-            params, fresh = partial_warm_start_params(config.train.init_from, BUILDER, params)
-            print(f"left freshly initialised (not in {config.train.init_from} with this shape): {fresh}",
-                  file=sys.stderr)
+            params, fresh, widened = partial_warm_start_params(config.train.init_from, BUILDER, params)
+            print(f"left freshly initialised (not in {config.train.init_from} with this shape): {fresh}; "
+                  f"widened with zero rows for new inputs: {widened}", file=sys.stderr)
         else:
             params = warm_start_params(config.train.init_from, config, BUILDER, params)
         print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)

@@ -224,6 +224,67 @@ def test_stall_window_gives_up_a_subgoal_whose_distance_stops_falling(idm):
         reach_settings(c)
 
 
+def test_an_idm_reading_the_gripper_opening_gets_the_envs_in_closed_loop():
+    """model.gripper_opening_input: the controller passes robot_obs' width to the gripper head.
+    Weights set so that the head reads only the opening (open when wide, closed when shut)."""
+    from clover_jax.envs.layout import GRIPPER_WIDTH, ROBOT_OBS_DIM
+
+    cfg = get_config("tiny")
+    cfg.model.gripper_opening_input = True
+    policy = build_policy(cfg)
+    params = policy.init(jax.random.PRNGKey(1))
+    heads = dict(params["params"]["heads"])
+    n_hidden = len(cfg.model.head_hidden)
+    for i in range(n_hidden):
+        k = jnp.zeros_like(heads[f"gripper_fc{i}"]["kernel"])
+        k = k.at[-1].set(1.0) if i == 0 else k + 1.0  # layer 0 reads only the opening's input
+        heads[f"gripper_fc{i}"] = {"kernel": k, "bias": jnp.full_like(heads[f"gripper_fc{i}"]["bias"], 1.0)}
+    heads["gripper_out"] = {"kernel": jnp.ones_like(heads["gripper_out"]["kernel"]),
+                            "bias": jnp.full_like(heads["gripper_out"]["bias"], -100.0)}
+    params = {"params": {**params["params"], "heads": heads}}
+    ctrl = FeedbackController(policy, params, NORM, FakePlanner(), K, d_s=0.0, d_r=10.0)
+    st = fake_states(2)
+    ro = np.zeros((B, ROBOT_OBS_DIM), np.float32)
+    ro[:, GRIPPER_WIDTH] = [0.0, 0.08, 0.2]  # shut, fully open, beyond the maximum (B = 3)
+    with_robot = FakeStates(obs={**st.obs, "robot_obs": jnp.asarray(ro)})
+    ls = ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), with_robot, jax.random.PRNGKey(0))
+    action, _ = jax.jit(partial(ctrl.act, ctrl.params))(ls, with_robot)
+    # shut: every hidden unit at its bias, logit far below 0 (close, -1); wide (and clipped): open
+    np.testing.assert_array_equal(np.asarray(action[:3, 6]), [-1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="needs robot_obs|need robot_obs"):
+        ctrl.act(ctrl.params, ctrl.init(ctrl.params, jnp.zeros((B,), jnp.int32), st, jax.random.PRNGKey(0)), st)
+
+    # the same head as the release IDM of a plain IDM with the same backbone: a closed gripper
+    # opens when the release head says so (wide), stays closed when shut; an open one follows the
+    # plain IDM's head
+    from clover_jax.envs.layout import GRIPPER_ACTION
+
+    plain = build_policy(get_config("tiny"))
+    plain_params = plain.init(jax.random.PRNGKey(5))
+    release_params = {"params": {**params["params"], "encoder": plain_params["params"]["encoder"]}}
+    base = FeedbackController(plain, plain_params, NORM, FakePlanner(), K, d_s=0.0, d_r=10.0)
+    rel = FeedbackController(plain, plain_params, NORM, FakePlanner(), K, d_s=0.0, d_r=10.0,
+                             release_policy=policy, release_params=release_params)
+    ro = np.zeros((B, ROBOT_OBS_DIM), np.float32)
+    ro[:, GRIPPER_WIDTH] = [0.0, 0.08, 0.08]
+    ro[:, GRIPPER_ACTION] = [-1.0, -1.0, 1.0]  # closed, closed, open
+    sts = FakeStates(obs={**st.obs, "robot_obs": jnp.asarray(ro)})
+    key = jax.random.PRNGKey(0)
+    a_base, _ = base.act(base.params, base.init(base.params, jnp.zeros((B,), jnp.int32), sts, key), sts)
+    a_rel, _ = rel.act(rel.params, rel.init(rel.params, jnp.zeros((B,), jnp.int32), sts, key), sts)
+    np.testing.assert_array_equal(np.asarray(a_rel[:2, 6]), [-1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(a_rel[2, 6]), np.asarray(a_base[2, 6]))
+    np.testing.assert_allclose(np.asarray(a_rel[:, :6]), np.asarray(a_base[:, :6]), rtol=1e-6)
+    with pytest.raises(ValueError, match="encoder weights differ"):
+        FeedbackController(plain, plain_params, NORM, FakePlanner(), K, release_policy=policy, release_params=params)
+    with pytest.raises(ValueError, match="must read the gripper opening"):
+        FeedbackController(plain, plain_params, NORM, FakePlanner(), K, release_policy=plain,
+                           release_params=plain_params)
+    with pytest.raises(ValueError, match="exclude each other"):
+        FeedbackController(plain, plain_params, NORM, FakePlanner(), K, gripper_open_threshold=0.1,
+                           release_policy=policy, release_params=release_params)
+
+
 class CopyPlanner:
     """Every sub-goal is the current frame (the goal-query reach distance is then 0)."""
 

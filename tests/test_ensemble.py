@@ -135,3 +135,15 @@ def test_an_exported_ensemble_rebuilds_from_its_folder_and_refuses_mismatched_me
     with pytest.raises(FileExistsError, match="not empty"):
         export_ensemble([a, b], str(tmp_path / "ens"))
     assert not os.path.exists(tmp_path / "bad1")  # refused before anything was written
+    # a member written back out is its own model folder again: the same weights and per-run stats
+    from clover_jax.models.ensemble import export_member
+
+    export_member(str(tmp_path / "ens"), 1, str(tmp_path / "member1"))
+    one, p1, m1 = load_model_from_checkpoint(str(tmp_path / "member1"))
+    assert not isinstance(one, PolicyEnsemble) and m1["dataset_stats"]["seed"] == 1
+    assert "ensemble_size" not in m1["config"]["model"]
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), p1, params[1])
+    with pytest.raises(ValueError, match="outside the ensemble of 2"):
+        export_member(str(tmp_path / "ens"), 2, str(tmp_path / "member2"))
+    with pytest.raises(ValueError, match="is not an IDM ensemble"):
+        export_member(a, 0, str(tmp_path / "member3"))

@@ -244,12 +244,25 @@ def test_partial_warm_start_and_a_trainable_prefix_refit_only_the_gripper_head(r
     config = _config()
     config.model.gripper_opening_input = True
     template = build_policy(config).init(jax.random.PRNGKey(3))
-    got, fresh = partial_warm_start_params(src, BUILDER, template)
-    assert fresh == ["params/heads/gripper_fc0/kernel"]
+    got, fresh, widened = partial_warm_start_params(src, BUILDER, template)
+    assert fresh == [] and widened == ["params/heads/gripper_fc0/kernel"]
     flat_src = dict(jax.tree_util.tree_flatten_with_path(runs["state_b16"].ema_params)[0])
     for path, leaf in jax.tree_util.tree_flatten_with_path(jax.device_get(got))[0]:
-        if path in flat_src and flat_src[path].shape == leaf.shape:
-            np.testing.assert_array_equal(leaf, flat_src[path])
+        old = flat_src[path]
+        if old.shape == leaf.shape:
+            np.testing.assert_array_equal(leaf, old)
+        else:  # the widened kernel: the stored rows, then a zero row for the opening
+            np.testing.assert_array_equal(leaf[:-1], old)
+            np.testing.assert_array_equal(leaf[-1], 0.0)
+    # so the widened IDM acts exactly as the checkpoint's, whatever the opening
+    base = build_policy(_config())
+    rng = np.random.default_rng(0)
+    e = _config().model.embed_dim
+    e_cur, e_goal = (jnp.asarray(rng.normal(size=(2, e)), jnp.float32) for _ in range(2))
+    want = base.module.apply(runs["state_b16"].ema_params, e_cur, e_goal, method="from_embeddings")
+    have = build_policy(config).module.apply(got, e_cur, e_goal, None, jnp.asarray([0.0, 1.0]),
+                                             method="from_embeddings")
+    np.testing.assert_allclose(have["gripper_logit"], want["gripper_logit"], rtol=1e-5, atol=1e-6)
     ft = _config()
     ft.model.gripper_opening_input = True
     ft.train.update(dict(num_steps=4, init_from=runs["b"], init_partial=True, trainable="params/heads/gripper"))
@@ -262,6 +275,10 @@ def test_partial_warm_start_and_a_trainable_prefix_refit_only_the_gripper_head(r
         if not np.array_equal(a, b_):
             moved.append(name)
     assert moved and all(n.startswith("params/heads/gripper") for n in moved), moved
+    for (path, a), (_, e) in zip(jax.tree_util.tree_flatten_with_path(start)[0],
+                                 jax.tree_util.tree_flatten_with_path(jax.device_get(state.ema_params))[0]):
+        if not "/".join(str(getattr(k, "key", k)) for k in path).startswith("params/heads/gripper"):
+            np.testing.assert_array_equal(e, a)  # frozen leaves: their EMA is exact too
     bad = _config()
     bad.train.update(dict(num_steps=2, trainable="params/no_such_layer"))
     with pytest.raises(ValueError, match="match no parameter"):

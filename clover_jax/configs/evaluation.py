@@ -93,6 +93,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # > 0 (metres; needs the hysteresis): it holds only while the fingers' opening is above this width,
     # i.e. while they stand on an object; closed fingers that met nothing open at the close threshold
     c.control.gripper_hold_width = -1.0
+    # beyond the paper, "" = off: an IDM checkpoint whose gripper head reads the gripper opening
+    # (model.gripper_opening_input), refit on idm_ckpt's frozen backbone: while the gripper is closed
+    # it decides the release, idm_ckpt's own head decides when to close (FeedbackController)
+    c.control.gripper_release_ckpt = ""
     # plan at most this many episodes per step (0: all that need it, batch-independent). On the CPU one
     # oracle plan for 16 episodes costs ~25 control steps (benchmarks/closed_loop_speed.py), so the
     # default caps it; an episode then may wait a step or two for a plan (holding still meanwhile)

@@ -162,6 +162,10 @@ class FeedbackController:
     applies only while the gripper's opening (robot_obs, metres) is above this width, i.e. while
     closed fingers stand on an object. Closed fingers that met nothing (opening near 0) open at
     gripper_close_threshold again, so a premature close on the approach can be undone.
+    release_policy / release_params (beyond the paper, None: off): a second IDM whose gripper head
+    reads the gripper opening (model.gripper_opening_input) on the same frozen backbone (its
+    encoder weights must equal `params`'): while the last command is "close" it decides when the
+    gripper opens; the main IDM's head decides when an open gripper closes.
     reach_query ("cur": the paper's pair, "goal": the goal query on both sides, "tool": the oracle's
     tool-state distance, for a planner whose `gives_tool_state` is true) and d_s_relative: the default reach
     test of `init` (module docstring).
@@ -175,7 +179,8 @@ class FeedbackController:
                  gripper_open_threshold: float | None = None, reach_query: str = "cur",
                  d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
                  gripper_settle: int = 0, gripper_hold_width: float | None = None, timeout_replans: bool = False,
-                 stall_window: int = 0, stall_eps: float = STALL_EPS):
+                 stall_window: int = 0, stall_eps: float = STALL_EPS, release_policy: Any = None,
+                 release_params: Any = None):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -209,6 +214,9 @@ class FeedbackController:
         self.stall_window, self.stall_eps = check_stall(stall_window, stall_eps)
         self.gripper_settle = check_gripper_settle(gripper_settle)
         self._planner_memory = bool(getattr(planner, "has_memory", False))
+        self.release_policy = check_release_policy(release_policy, release_params, params, self.gripper_open_threshold)
+        if self.release_policy is not None:
+            self.params["release"] = release_params
 
     def _check_reach_mode(self, reach_mode):
         """A concrete reach_mode array must name known codes, and "tool" only with tool positions."""
@@ -390,7 +398,7 @@ class FeedbackController:
         if self.gripper_hold_width is not None:
             closed = closed & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
         opening = None
-        if getattr(self.policy, "reads_opening", False):
+        if self.policy.reads_opening:
             if robot is None:
                 raise ValueError("this IDM's gripper head reads the gripper opening (model.gripper_opening_input): "
                                  "the observations need robot_obs")
@@ -399,6 +407,13 @@ class FeedbackController:
                                                             self.gripper_close_threshold, closed,
                                                             self.gripper_open_threshold, e_prev=e_prev,
                                                             opening=opening)
+        if self.release_policy is not None:  # while closed, the opening-aware head decides the release
+            if robot is None:
+                raise ValueError("the release head reads the gripper opening: the observations need robot_obs")
+            release = self.release_policy.predict_action_from_embeddings(
+                params["release"], e_cur, ls.plan_emb[rows, goal], self.gripper_close_threshold,
+                opening=gripper_opening(robot))
+            action = action.at[:, 6].set(jnp.where(last_grip < 0, release[:, 6], action[:, 6]))
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)
         grip_changed = (action[:, 6] < 0) != (ls.grip_cmd < 0)  # its own commands: blind to expert_assist
@@ -480,6 +495,28 @@ def check_gripper_hold_width(width, open_threshold) -> float | None:
     return width
 
 
+def check_release_policy(release_policy, release_params, params, gripper_open_threshold):
+    """The release head's IDM (see FeedbackController) or None; refused unless both are given, it
+    reads the gripper opening, its encoder weights equal the main IDM's (so the main IDM's
+    embeddings are its own) and no gripper hysteresis is set (one release rule at a time)."""
+    if release_policy is None and release_params is None:
+        return None
+    if release_policy is None or release_params is None:
+        raise ValueError("release_policy and release_params go together")
+    if not getattr(release_policy, "reads_opening", False):
+        raise ValueError("the release IDM must read the gripper opening (model.gripper_opening_input)")
+    if gripper_open_threshold is not None:
+        raise ValueError("a release IDM and a gripper hysteresis (gripper_open_threshold) exclude each other")
+    enc = lambda p: jax.tree_util.tree_leaves(p["params"]["encoder"])
+    a, b = enc(params), enc(release_params)
+    # equal up to float32 rounding (an EMA of a frozen weight may move it by an ulp)
+    if len(a) != len(b) or not all(x.shape == y.shape and bool(np.allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-6))
+                                   for x, y in zip(a, b)):
+        raise ValueError("the release IDM's encoder weights differ from the main IDM's: it must be a refit of the "
+                         "gripper head on the same frozen backbone (train.trainable=params/heads/gripper)")
+    return release_policy
+
+
 def check_gripper_settle(gripper_settle) -> int:
     """The gripper settle time as an int >= 0 (0: off)."""
     if int(gripper_settle) < 0:
@@ -500,15 +537,20 @@ def env_config_from_checkpoint(path: str, what: str = "checkpoint", **overrides)
 
 
 def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, look: scene.Appearance | None = None,
-                               **kwargs) -> FeedbackController:
+                               release_ckpt: str = "", **kwargs) -> FeedbackController:
     """A FeedbackController around the IDM checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to FeedbackController. With `look`
-    (the env's `config.appearance()`), a checkpoint trained on frames that look otherwise is refused."""
+    (the env's `config.appearance()`), a checkpoint trained on frames that look otherwise is refused.
+    release_ckpt: an IDM checkpoint for FeedbackController's release_policy ("" = none)."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "checkpoint")
     policy, params, meta = load_model_from_checkpoint(d)
     scene.check_appearance(meta.get("dataset_stats"), f"IDM checkpoint {d!r}", look)
+    if release_ckpt:
+        rd = resolve_checkpoint_dir(release_ckpt, "gripper release checkpoint")
+        kwargs["release_policy"], kwargs["release_params"], rmeta = load_model_from_checkpoint(rd)
+        scene.check_appearance(rmeta.get("dataset_stats"), f"gripper release checkpoint {rd!r}", look)
     kwargs.setdefault("gripper_close_threshold", float(meta["config"]["control"]["gripper_close_threshold"]))
     return FeedbackController(policy, params, meta.get("dataset_stats") or {}, planner, num_subgoals, **kwargs)
 

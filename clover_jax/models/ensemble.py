@@ -219,3 +219,33 @@ def export_ensemble(members: list[str], dst: str) -> dict:
     meta = ensemble_metadata(metas, ids, stacked)
     write_exported(dst, stacked, meta)
     return meta
+
+
+def export_member(src: str, index: int, dst: str) -> dict:
+    """Write member `index` of the exported ensemble folder `src` as a model folder of its own
+    (`dst`, new or empty): its parameters, the members' shared config without ensemble_size, and
+    its own PER_RUN_STATS values. Returns its metadata. A folder that is no ensemble, or an index
+    outside it, is refused."""
+    from clover_jax.training.checkpoint import (load_model_from_checkpoint, param_shapes, read_meta,
+                                                resolve_checkpoint_dir, write_exported)
+
+    src = resolve_checkpoint_dir(src, "ensemble")
+    meta = read_meta(src)
+    if meta.get("builder") != BUILDER:
+        raise ValueError(f"{os.path.abspath(src)} is not an IDM ensemble (builder {meta.get('builder')!r})")
+    size = int(meta["config"]["model"]["ensemble_size"])
+    if not 0 <= int(index) < size:
+        raise ValueError(f"member index {index} is outside the ensemble of {size} in {os.path.abspath(src)}")
+    _, params, _ = load_model_from_checkpoint(src)
+    member = jax.tree.map(lambda x: np.asarray(x[int(index)]), params)
+    config = dict(meta["config"])
+    config["model"] = _without(meta["config"]["model"], ("ensemble_size",))
+    stats = dict(meta.get("dataset_stats") or {})
+    for key in PER_RUN_STATS:
+        stats[key] = stats[key][int(index)] if isinstance(stats.get(key), list) else stats.get(key)
+    origin = (meta.get("ensemble_members") or [{}] * size)[int(index)]
+    out = {"format": meta["format"], "builder": POLICY_BUILDER, "config": config, "param_shapes": param_shapes(member),
+           "dataset_stats": stats, "step": int(origin.get("step", 0)), "exported": True,
+           "exported_from": f"{os.path.abspath(src)} (ensemble member {int(index)}: {origin.get('path', '?')})"}
+    write_exported(dst, member, out)
+    return out

@@ -251,12 +251,14 @@ def warm_start_params(directory: str, config, builder: str, params_template):
     return _single_device_uncommitted(out["ema_params"])
 
 
-def partial_warm_start_params(directory: str, builder: str, params_template) -> tuple[Any, list[str]]:
+def partial_warm_start_params(directory: str, builder: str, params_template) -> tuple[Any, list[str], list[str]]:
     """Like `warm_start_params`, for a run whose architecture differs from the checkpoint's in a
     few parameters (a switch that widens one layer, say): every leaf of `params_template` whose
-    path and shape the checkpoint also holds is taken from its EMA parameters, the others keep the
-    template's (fresh) values. Returns (params, paths left fresh). The builder must match; a
-    checkpoint that shares no leaf, or a missing folder, is refused."""
+    path and shape the checkpoint also holds is taken from its EMA parameters; a dense kernel
+    [n + m, k] where the checkpoint holds [n, k] (m inputs appended) takes the stored rows and
+    zeros for the m new ones (so the model starts computing what the checkpoint computed); the
+    others keep the template's (fresh) values. Returns (params, paths left fresh, paths widened).
+    The builder must match; a checkpoint that shares no leaf, or a missing folder, is refused."""
     directory = resolve_checkpoint_dir(directory, "warm start")
     meta = read_meta(directory)
     if meta.get("builder") != builder:
@@ -277,9 +279,17 @@ def partial_warm_start_params(directory: str, builder: str, params_template) -> 
                    for path, leaf in jax.tree_util.tree_flatten_with_path(out["ema_params"])[0]}
     fresh: list[str] = []
 
+    widened: list[str] = []
+
     def take(path, leaf):
         name = "/".join(str(getattr(k, "key", k)) for k in path)
         got = flat_stored.get(name)
+        if (got is not None and got.ndim == 2 and leaf.ndim == 2 and got.shape[1] == leaf.shape[1]
+                and got.shape[0] < leaf.shape[0] and name.endswith("kernel")):
+            # a dense layer given more inputs (appended last): the stored rows, zeros for the new
+            # inputs, so the layer computes what it computed before until training moves them
+            widened.append(name)
+            return jnp.zeros(leaf.shape, leaf.dtype).at[:got.shape[0]].set(jnp.asarray(got, leaf.dtype))
         if got is None or tuple(got.shape) != tuple(leaf.shape):
             fresh.append(name)
             return leaf
@@ -288,7 +298,7 @@ def partial_warm_start_params(directory: str, builder: str, params_template) -> 
     params = jax.tree_util.tree_map_with_path(take, params_template)
     if len(fresh) == len(jax.tree_util.tree_leaves(params_template)):
         raise CheckpointMismatchError(f"cannot warm-start from {directory}: it shares no parameter with this run")
-    return _single_device_uncommitted(params), fresh
+    return _single_device_uncommitted(params), fresh, widened
 
 
 def export_model(src: str, dst: str, step: int | None = None) -> str:

@@ -90,6 +90,8 @@ def make_train_fn(loss_fn: LossFn, tx: optax.GradientTransformation, *, ema_deca
         params = optax.apply_updates(state.params, updates)
         step = state.step + 1
         ema = ema_update(state.ema_params, params, step, ema_decay, ema_every, ema_warmup)
+        if trainable is not None:  # d * p + (1 - d) * p is p only up to rounding: frozen leaves keep theirs
+            ema = jax.tree.map(lambda e, old, t: e if t else old, ema, state.ema_params, trainable)
         metrics = dict(metrics)
         metrics["loss"] = loss
         metrics["grad_norm"] = optax.tree.norm(grads)
