@@ -275,6 +275,11 @@ def test_an_idm_reading_the_gripper_opening_gets_the_envs_in_closed_loop():
     np.testing.assert_array_equal(np.asarray(a_rel[:2, 6]), [-1.0, 1.0])
     np.testing.assert_array_equal(np.asarray(a_rel[2, 6]), np.asarray(a_base[2, 6]))
     np.testing.assert_allclose(np.asarray(a_rel[:, :6]), np.asarray(a_base[:, :6]), rtol=1e-6)
+    # gated on a held object: closed fingers that met nothing (row 0) follow the plain head again
+    gated = FeedbackController(plain, plain_params, NORM, FakePlanner(), K, d_s=0.0, d_r=10.0, gripper_hold_width=0.02,
+                               release_policy=policy, release_params=release_params)
+    a_gated, _ = gated.act(gated.params, gated.init(gated.params, jnp.zeros((B,), jnp.int32), sts, key), sts)
+    np.testing.assert_array_equal(np.asarray(a_gated[:, 6]), [np.asarray(a_base[0, 6]), 1.0, np.asarray(a_base[2, 6])])
     with pytest.raises(ValueError, match="encoder weights differ"):
         FeedbackController(plain, plain_params, NORM, FakePlanner(), K, release_policy=policy, release_params=params)
     with pytest.raises(ValueError, match="must read the gripper opening"):
@@ -517,7 +522,7 @@ def test_gripper_hold_width_gates_the_hysteresis_on_a_held_object(idm):
         grips[hold] = np.asarray(a[:, 6])
     np.testing.assert_array_equal(grips[None], [-1.0, -1.0, 1.0])
     np.testing.assert_array_equal(grips[0.02], [-1.0, 1.0, 1.0])
-    with pytest.raises(ValueError, match="set gripper_open_threshold too"):
+    with pytest.raises(ValueError, match="set gripper_open_threshold or a release IDM too"):
         FeedbackController(policy, params, NORM, FakePlanner(), K, gripper_hold_width=0.02)
     for bad in (0.0, -0.01, 0.08):
         with pytest.raises(ValueError, match="gripper_hold_width must be in"):

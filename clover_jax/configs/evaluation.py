@@ -90,8 +90,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)
-    # > 0 (metres; needs the hysteresis): it holds only while the fingers' opening is above this width,
-    # i.e. while they stand on an object; closed fingers that met nothing open at the close threshold
+    # > 0 (metres; needs the hysteresis or gripper_release_ckpt): it holds only while the fingers' opening
+    # is above this width, i.e. while they stand on an object; closed fingers that met nothing open at
+    # the close threshold
     c.control.gripper_hold_width = -1.0
     # beyond the paper, "" = off: an IDM checkpoint whose gripper head reads the gripper opening
     # (model.gripper_opening_input), refit on idm_ckpt's frozen backbone: while the gripper is closed

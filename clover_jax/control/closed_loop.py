@@ -164,8 +164,9 @@ class FeedbackController:
     gripper_close_threshold again, so a premature close on the approach can be undone.
     release_policy / release_params (beyond the paper, None: off): a second IDM whose gripper head
     reads the gripper opening (model.gripper_opening_input) on the same frozen backbone (its
-    encoder weights must equal `params`'): while the last command is "close" it decides when the
-    gripper opens; the main IDM's head decides when an open gripper closes.
+    encoder weights must equal `params`'): while the last command is "close" (and, with
+    gripper_hold_width, the fingers stand further apart than that) it decides when the gripper
+    opens; the main IDM's head decides the rest.
     reach_query ("cur": the paper's pair, "goal": the goal query on both sides, "tool": the oracle's
     tool-state distance, for a planner whose `gives_tool_state` is true) and d_s_relative: the default reach
     test of `init` (module docstring).
@@ -203,7 +204,8 @@ class FeedbackController:
             raise ValueError(f"gripper_open_threshold must be in [0, gripper_close_threshold = "
                              f"{gripper_close_threshold}] (None: no hysteresis), got {gripper_open_threshold}")
         self.gripper_open_threshold = None if gripper_open_threshold is None else float(gripper_open_threshold)
-        self.gripper_hold_width = check_gripper_hold_width(gripper_hold_width, self.gripper_open_threshold)
+        self.gripper_hold_width = check_gripper_hold_width(gripper_hold_width, self.gripper_open_threshold,
+                                                           release=release_policy is not None)
         self.max_plans_per_step = int(max_plans_per_step)
         self.gives_tool_state = bool(getattr(planner, "gives_tool_state", False))
         self.reach_mode = reach_query_code(reach_query, self.gives_tool_state)
@@ -395,7 +397,7 @@ class FeedbackController:
             raise ValueError("gripper hysteresis needs robot_obs in the observations (the last gripper command)")
         last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
         closed = last_grip < 0 if self.gripper_open_threshold is not None else None
-        if self.gripper_hold_width is not None:
+        if self.gripper_hold_width is not None and closed is not None:
             closed = closed & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
         opening = None
         if self.policy.reads_opening:
@@ -413,7 +415,10 @@ class FeedbackController:
             release = self.release_policy.predict_action_from_embeddings(
                 params["release"], e_cur, ls.plan_emb[rows, goal], self.gripper_close_threshold,
                 opening=gripper_opening(robot))
-            action = action.at[:, 6].set(jnp.where(last_grip < 0, release[:, 6], action[:, 6]))
+            held = last_grip < 0
+            if self.gripper_hold_width is not None:  # only while the closed fingers stand on an object
+                held = held & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
+            action = action.at[:, 6].set(jnp.where(held, release[:, 6], action[:, 6]))
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)
         grip_changed = (action[:, 6] < 0) != (ls.grip_cmd < 0)  # its own commands: blind to expert_assist
@@ -482,16 +487,17 @@ def check_stall(stall_window, stall_eps) -> tuple[int, float]:
     return int(stall_window), eps
 
 
-def check_gripper_hold_width(width, open_threshold) -> float | None:
-    """The hysteresis' hold gate in metres, None (off) or in (0, GRIPPER_MAX_WIDTH); it gates the
-    hysteresis, so it needs gripper_open_threshold."""
+def check_gripper_hold_width(width, open_threshold, release: bool = False) -> float | None:
+    """The hold gate in metres, None (off) or in (0, GRIPPER_MAX_WIDTH); it gates the hysteresis
+    or the release head, so it needs gripper_open_threshold or a release IDM."""
     if width is None:
         return None
     width = float(width)
     if not 0.0 < width < layout.GRIPPER_MAX_WIDTH:
         raise ValueError(f"gripper_hold_width must be in (0, {layout.GRIPPER_MAX_WIDTH}) m (None: off), got {width}")
-    if open_threshold is None:
-        raise ValueError("gripper_hold_width gates the gripper hysteresis; set gripper_open_threshold too")
+    if open_threshold is None and not release:
+        raise ValueError("gripper_hold_width gates the gripper hysteresis or the release head; set "
+                         "gripper_open_threshold or a release IDM too")
     return width
 
 
