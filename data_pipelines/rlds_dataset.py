@@ -422,7 +422,7 @@ class RLDSWriter:
             raise DatasetFormatError(f"split {self.split!r} in {self.path!r} is already complete "
                                      f"({self.num_episodes_done} episodes); write to a new directory")
         done = self.done_episode_ids
-        done_set, pos = set(done), 0
+        pos = 0
         done_pos = {e: i for i, e in enumerate(done)}
         seen: set[str] = set(done)
         buffer: list[tuple[str, bytes, int]] = []
@@ -436,7 +436,7 @@ class RLDSWriter:
         try:
             for ep in episodes:
                 eid = ep.get("episode_id")
-                if eid in done_set:
+                if eid in done_pos:
                     if done_pos[eid] < pos:
                         raise DatasetFormatError(
                             f"episode {eid!r} is already in a completed shard but arrived out of manifest order "

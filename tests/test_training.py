@@ -238,7 +238,7 @@ def test_partial_warm_start_and_a_trainable_prefix_refit_only_the_gripper_head(r
     """init_partial takes every parameter the checkpoint holds with the same shape (here all but
     the gripper head's first kernel, widened by model.gripper_opening_input); train.trainable then
     updates only the parameters under its prefixes."""
-    from clover_jax.training.checkpoint import partial_warm_start_params
+    from clover_jax.training.checkpoint import leaf_name, partial_warm_start_params
 
     src = os.path.join(runs["b"], "checkpoints")
     config = _config()
@@ -271,13 +271,13 @@ def test_partial_warm_start_and_a_trainable_prefix_refit_only_the_gripper_head(r
     moved = []
     for (path, a), (_, b_) in zip(jax.tree_util.tree_flatten_with_path(start)[0],
                                   jax.tree_util.tree_flatten_with_path(jax.device_get(state.params))[0]):
-        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        name = leaf_name(path)
         if not np.array_equal(a, b_):
             moved.append(name)
     assert moved and all(n.startswith("params/heads/gripper") for n in moved), moved
     for (path, a), (_, e) in zip(jax.tree_util.tree_flatten_with_path(start)[0],
                                  jax.tree_util.tree_flatten_with_path(jax.device_get(state.ema_params))[0]):
-        if not "/".join(str(getattr(k, "key", k)) for k in path).startswith("params/heads/gripper"):
+        if not leaf_name(path).startswith("params/heads/gripper"):
             np.testing.assert_array_equal(e, a)  # frozen leaves: their EMA is exact too
     bad = _config()
     bad.train.update(dict(num_steps=2, trainable="params/no_such_layer"))

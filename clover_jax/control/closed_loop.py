@@ -396,28 +396,25 @@ class FeedbackController:
         if robot is None and self.gripper_open_threshold is not None:
             raise ValueError("gripper hysteresis needs robot_obs in the observations (the last gripper command)")
         last_grip = robot[:, layout.GRIPPER_ACTION] if robot is not None else jnp.ones((b,), jnp.float32)
-        closed = last_grip < 0 if self.gripper_open_threshold is not None else None
-        if self.gripper_hold_width is not None and closed is not None:
-            closed = closed & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
         opening = None
-        if self.policy.reads_opening:
+        if self.policy.reads_opening or self.release_policy is not None:
             if robot is None:
-                raise ValueError("this IDM's gripper head reads the gripper opening (model.gripper_opening_input): "
-                                 "the observations need robot_obs")
+                raise ValueError("a gripper head here reads the gripper opening (model.gripper_opening_input or the "
+                                 "release IDM): the observations need robot_obs")
             opening = gripper_opening(robot)
+        # the hold gate (hysteresis or release head): the closed fingers stand on an object
+        on_object = robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width if self.gripper_hold_width is not None else None
+        closed = last_grip < 0 if self.gripper_open_threshold is not None else None
+        if on_object is not None and closed is not None:
+            closed = closed & on_object
         action = self.policy.predict_action_from_embeddings(params["policy"], e_cur, ls.plan_emb[rows, goal],
                                                             self.gripper_close_threshold, closed,
                                                             self.gripper_open_threshold, e_prev=e_prev,
                                                             opening=opening)
         if self.release_policy is not None:  # while closed, the opening-aware head decides the release
-            if robot is None:
-                raise ValueError("the release head reads the gripper opening: the observations need robot_obs")
             release = self.release_policy.predict_action_from_embeddings(
-                params["release"], e_cur, ls.plan_emb[rows, goal], self.gripper_close_threshold,
-                opening=gripper_opening(robot))
-            held = last_grip < 0
-            if self.gripper_hold_width is not None:  # only while the closed fingers stand on an object
-                held = held & (robot[:, layout.GRIPPER_WIDTH] > self.gripper_hold_width)
+                params["release"], e_cur, ls.plan_emb[rows, goal], self.gripper_close_threshold, opening=opening)
+            held = last_grip < 0 if on_object is None else (last_grip < 0) & on_object
             action = action.at[:, 6].set(jnp.where(held, release[:, 6], action[:, 6]))
         hold = jnp.concatenate([jnp.zeros((b, 6), action.dtype), last_grip[:, None].astype(action.dtype)], axis=-1)
         action = jnp.where(has_plan[:, None], action, hold)

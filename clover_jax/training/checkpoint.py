@@ -50,10 +50,15 @@ def config_to_dict(config) -> dict:
     return _jsonable(config)
 
 
+def leaf_name(path) -> str:
+    """A pytree key path -> "a/b/kernel", the name param_shapes, warm starts and train.trainable use."""
+    return "/".join(str(getattr(k, "key", k)) for k in path)
+
+
 def param_shapes(params) -> dict:
     """{"a/b/kernel": [shape...]} for every leaf of a parameter tree."""
     flat = jax.tree_util.tree_flatten_with_path(params)[0]
-    return {"/".join(str(getattr(k, "key", k)) for k in path): list(leaf.shape) for path, leaf in flat}
+    return {leaf_name(path): list(leaf.shape) for path, leaf in flat}
 
 
 def _diff(a: Any, b: Any, prefix: str) -> list[str]:
@@ -275,14 +280,12 @@ def partial_warm_start_params(directory: str, builder: str, params_template) -> 
     mngr = _manager(directory, create=False)
     out = mngr.restore(meta["step"], args=ocp.args.Composite(ema_params=ocp.args.StandardRestore(abstract)))
     mngr.close()
-    flat_stored = {"/".join(str(getattr(k, "key", k)) for k in path): leaf
-                   for path, leaf in jax.tree_util.tree_flatten_with_path(out["ema_params"])[0]}
+    flat_stored = {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(out["ema_params"])[0]}
     fresh: list[str] = []
-
     widened: list[str] = []
 
     def take(path, leaf):
-        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        name = leaf_name(path)
         got = flat_stored.get(name)
         if (got is not None and got.ndim == 2 and leaf.ndim == 2 and got.shape[1] == leaf.shape[1]
                 and got.shape[0] < leaf.shape[0] and name.endswith("kernel")):

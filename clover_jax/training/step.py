@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from clover_jax.training.checkpoint import leaf_name
 from clover_jax.training.train_state import TrainState, ema_update
 
 LossFn = Callable[[Any, dict, jax.Array], tuple]
@@ -58,7 +59,7 @@ def trainable_mask(params, prefixes) -> Any:
     starts with one of `prefixes`; a prefix that matches no leaf raises ValueError."""
     prefixes = tuple(prefixes)
     flat, treedef = jax.tree_util.tree_flatten_with_path(params)
-    names = ["/".join(str(getattr(k, "key", k)) for k in path) for path, _ in flat]
+    names = [leaf_name(path) for path, _ in flat]
     unused = [p for p in prefixes if not any(n.startswith(p) for n in names)]
     if unused:
         raise ValueError(f"train.trainable prefixes {unused} match no parameter (paths look like {names[0]!r})")
