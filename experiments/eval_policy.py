@@ -15,6 +15,8 @@ Figures (JSON on stdout and in --out):
   action_mse          mean over pairs and the 6 dims of (pred - recorded)^2 (actions in [-1, 1])
   action_mse_per_dim  the same per dim (x, y, z, roll, pitch, yaw)
   gripper_acc         sign of the gripper logit == recorded gripper command (open = +1)
+  gripper_acc_goal_label  the same sign test against the command in force at the goal frame
+                      (what an IDM trained with data.gripper_label "goal" learns)
   gripper_acc_at_threshold  the controller's rule (close when 1 - sigmoid > control threshold)
   per_k               action_mse and gripper_acc per goal offset k
   gripper_by_context  gripper_acc (controller rule) split by what the recorded command does over
@@ -52,8 +54,8 @@ import time
 
 import numpy as np
 
-from clover_jax.data.loaders import (POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, FrameTable, gripper_opening,
-                                     normalize_policy_frames, previous_frames, tool_pose_target)
+from clover_jax.data.loaders import (POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, FrameTable, goal_gripper_label,
+                                     gripper_opening, normalize_policy_frames, previous_frames, tool_pose_target)
 from clover_jax.envs import scene as scene_lib
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
@@ -268,6 +270,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "action_mse": float(err2.mean()),
         "action_mse_per_dim": {nm: float(v) for nm, v in zip(DIM_NAMES, err2.mean(0))},
         "gripper_acc": float(acc.mean()),
+        "gripper_acc_goal_label": float(((pred_l > 0) == (goal_gripper_label(table, t, g) > 0)).mean()),
         "gripper_acc_at_threshold": float(acc_thr.mean()), "gripper_close_threshold": threshold,
         "gripper_by_context": gripper_breakdown(table, t, g, pred_open),
         "gripper_hysteresis": gripper_hysteresis(table, t, p_close),

@@ -188,6 +188,29 @@ def test_policy_pairs(table):
         np.testing.assert_array_equal(b[k], b2[k])
 
 
+def test_goal_gripper_label_is_the_command_in_force_at_the_goal_frame(table):
+    ld = PolicyPairLoader(table, 64, seed=3, k_max=5, gripper_label="goal", hold_fraction=0.3)
+    step_ld = PolicyPairLoader(table, 64, seed=3, k_max=5, hold_fraction=0.3)
+    differs = 0
+    for step in range(6):
+        rows, ep = ld.sample_ids(step)
+        t, hold = ld.anchors[rows], ld.hold_mask(rows, ep)
+        g = t + np.where(hold, 0, ld.goal_offsets(rows, ep))
+        b, b_step = ld.batch_at(step), step_ld.batch_at(step)
+        np.testing.assert_array_equal(b["action"][:, :6], b_step["action"][:, :6])  # the arm is untouched
+        # the last command before the goal frame (the env records it in the goal frame's robot_obs)
+        np.testing.assert_array_equal(b["action"][~hold, 6], table.action[g[~hold] - 1, 6])
+        np.testing.assert_array_equal(b["action"][hold, 6], table.action[t[hold], 6])  # goal == current
+        differs += int(np.sum(b["action"][:, 6] != b_step["action"][:, 6]))
+        for key in b:
+            if key != "action":
+                np.testing.assert_array_equal(b[key], b_step[key])
+    assert differs > 0  # pairs that straddle a recorded switch were drawn
+    assert ld.statistics()["gripper_label"] == "goal" and step_ld.statistics()["gripper_label"] == "step"
+    with pytest.raises(ValueError, match="gripper_label must be one of"):
+        PolicyPairLoader(table, 8, gripper_label="future")
+
+
 def test_tool_pose_target_by_hand():
     from clover_jax.envs.env import HOME_TCP
 

@@ -244,6 +244,8 @@ def test_eval_policy_report_matches_a_direct_computation(dataset, checkpoints, k
     mse = float(np.mean((np.asarray(out["action"]) - table.action[t, :6]) ** 2))
     acc = float(np.mean((np.asarray(out["gripper_logit"]) > 0) == (table.action[t, 6] > 0)))
     assert rep["action_mse"] == pytest.approx(mse, rel=1e-4) and rep["gripper_acc"] == pytest.approx(acc)
+    goal_cmd = table.action[np.maximum(g - 1, t), 6]  # the command in force at the goal frame
+    assert rep["gripper_acc_goal_label"] == pytest.approx(float(np.mean((np.asarray(out["gripper_logit"]) > 0) == (goal_cmd > 0))))
     assert 0 <= rep["gripper_acc"] <= 1 and set(rep["per_k"]) == {"1", "2", "3", "4", "5"}
     assert sum(v["n"] for v in rep["per_k"].values()) == len(t)
     assert rep["baselines"]["zero_action_mse"] == pytest.approx(float(np.mean(table.action[t, :6] ** 2)), rel=1e-5)

@@ -144,6 +144,9 @@ def _base() -> ml_collections.ConfigDict:
     # (comma-separated, e.g. "rotate_") are drawn task_repeat times per epoch (training split only)
     c.data.repeat_tasks = ""
     c.data.task_repeat = 1
+    # the gripper's training label: "step", the command recorded at the current frame (the paper's
+    # recipe), or "goal", the command in force at the goal frame (beyond the paper, off)
+    c.data.gripper_label = "step"
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

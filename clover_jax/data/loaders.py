@@ -597,7 +597,9 @@ class PolicyPairLoader(_IndexedLoader):
 
       rgb_cur, rgb_goal      float32 [B, H, W, 3] in [-1, 1]
       depth_cur, depth_goal  float32 [B, H, W, 1]  (depth - depth_mean) / depth_std
-      action                 float32 [B, 7]        action at the current frame (as recorded)
+      action                 float32 [B, 7]        action at the current frame (as recorded); with
+                             gripper_label "goal" its gripper entry is the command in force at the
+                             goal frame instead (`goal_gripper_label`)
       lang_emb               float32 [B, 384]      stored language_embedding of the segment
       goal_steps             float32 [B]           k, the goal's offset in steps
       gripper_open_cur, gripper_open_goal  float32 [B]  recorded gripper opening width of the
@@ -615,8 +617,9 @@ class PolicyPairLoader(_IndexedLoader):
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
                  extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
                  motion_offset: int = 0, held_goal_repeat: int = 1, held_goal_gain: float = 0.0,
-                 repeat_tasks: tuple = (), task_repeat: int = 1):
+                 repeat_tasks: tuple = (), task_repeat: int = 1, gripper_label: str = "step"):
         super().__init__(table, batch_size, seed, prefetch)
+        self.gripper_label = check_gripper_label(gripper_label)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
         self.motion_offset = check_motion_offset(motion_offset)
@@ -672,6 +675,7 @@ class PolicyPairLoader(_IndexedLoader):
                 "held_goal_repeat": self.held_goal_repeat, "held_goal_pairs": int(self.held.sum()),
                 "held_goal_gain": self.held_goal_gain,
                 "repeat_tasks": list(self.repeat_tasks), "task_repeat": self.task_repeat,
+                "gripper_label": self.gripper_label,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -720,6 +724,8 @@ class PolicyPairLoader(_IndexedLoader):
         if self.held_goal_gain:
             action[held, :6] = self._tool_pose_label(t[held], g[held], self.held_goal_gain)
         action[hold, :6] = 0.0
+        if self.gripper_label == "goal":
+            action[:, 6] = goal_gripper_label(tb, t, g)
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
         out = {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
@@ -735,6 +741,29 @@ class PolicyPairLoader(_IndexedLoader):
             p = previous_frames(tb, t, self.motion_offset)
             out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
         return out
+
+
+GRIPPER_LABELS = ("step", "goal")
+
+
+def check_gripper_label(value) -> str:
+    """`value` if it names a gripper label of PolicyPairLoader (GRIPPER_LABELS), else a ValueError."""
+    if value not in GRIPPER_LABELS:
+        raise ValueError(f"gripper_label must be one of {list(GRIPPER_LABELS)} ('step': the command recorded at the "
+                         f"current frame; 'goal': the command in force at the goal frame), got {value!r}")
+    return str(value)
+
+
+def goal_gripper_label(table: FrameTable, t: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """float32 [P]: the gripper command in force at goal frames g [P] of pairs anchored at t [P]
+    (g >= t, same segment): the last command of the window t .. g - 1, action[g - 1, 6]; a pair with
+    g == t keeps action[t, 6]. Over the k steps before a recorded switch it already says the
+    switched state, so a gripper head that also reads the opening is not trained to switch at one
+    exact frame (beyond the paper's recipe, which labels with the current frame's command)."""
+    t, g = np.asarray(t), np.asarray(g)
+    if np.any(g < t):
+        raise ValueError("goal_gripper_label: a goal frame comes before its current frame")
+    return table.action[np.maximum(g - 1, t), 6].astype(np.float32)
 
 
 def check_task_repeat(repeat_tasks, task_repeat) -> tuple[tuple, int]:
@@ -835,4 +864,5 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
                             held_goal_gain=float(config.data.get("held_goal_gain", 0.0)),
                             repeat_tasks=str(config.data.get("repeat_tasks", "")) if ds_split == "train" else (),
                             task_repeat=int(config.data.get("task_repeat", 1)) if ds_split == "train" else 1,
+                            gripper_label=str(config.data.get("gripper_label", "step")),
                             motion_offset=int(config.model.get("motion_offset", 0)))
