@@ -30,6 +30,11 @@ Figures (JSON on stdout and in --out):
                       error on the recorded opening (0 closed .. 1 open) of the current and the
                       goal frame, and how often "opening > 0.5" is right, overall and for
                       frames whose recorded opening is above / below 0.5
+  empty_grasp         (IDMs whose gripper head reads the opening only) the same pairs with the
+                      current opening replaced by EMPTY_GRASP_PROBE_OPENING (fingers closed on
+                      nothing, a state demonstrations never show): the share on which the
+                      controller's rule opens the gripper (a retry), overall and on the pairs whose
+                      goal frame shows a held block (data.empty_grasp_fraction trains it)
   pose_probe          (IDMs trained with the tool-pose probe only) the probes' held-out R^2 per
                       target dim (clover_jax.data.loaders.tool_pose_target: x, y, z, yaw,
                       cos 2 yaw, sin 2 yaw) for the current and the goal frame, and the probes'
@@ -55,7 +60,7 @@ import time
 import numpy as np
 
 from clover_jax.data.loaders import (POSE_TARGET_DIM, POSE_YAW, POSE_YAW_SCALE, FrameTable, goal_gripper_label,
-                                     gripper_opening, normalize_policy_frames, previous_frames, tool_pose_target)
+                                     gripper_opening, holding_target, normalize_policy_frames, previous_frames, tool_pose_target)
 from clover_jax.envs import scene as scene_lib
 from clover_jax.training.checkpoint import resolve_checkpoint_dir
 from experiments.embedding_distance import depth_normalisation
@@ -222,6 +227,8 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     pred_l = np.empty((n,), np.float32)
     pred_w = np.empty((2, n), np.float32)
     pred_pose = np.empty((2, n, POSE_TARGET_DIM), np.float32) if pose_probe else None
+    empty_probe = policy.kind == "idm" and bool(policy.reads_opening)
+    pred_l_empty = np.empty((n,), np.float32) if empty_probe else None
     starts = range(0, n, bs)
     if progress:
         from tqdm import tqdm
@@ -250,6 +257,9 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
             pred_w[j, idx] = np.asarray(wj)[:len(idx)]
         for j, pj in enumerate(ps):
             pred_pose[j, idx] = np.asarray(pj)[:len(idx)]
+        if empty_probe:
+            batch["gripper_open_cur"] = np.full(len(idx_p), EMPTY_GRASP_PROBE_OPENING, np.float32)
+            pred_l_empty[idx] = np.asarray(predict(params, jax.tree.map(jnp.asarray, batch))[1])[:len(idx)]
     if not (np.all(np.isfinite(pred_a)) and np.all(np.isfinite(pred_l))):
         raise FloatingPointError(f"{d}: the policy produced non-finite outputs on {split} pairs")
 
@@ -279,6 +289,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
                                  "gripper_acc": float(acc[k == kk].mean())} for kk in np.unique(k)},
         **({"gripper_probe": probe_report(table, t, g, pred_w)} if probe else {}),
         **({"pose_probe": pose_probe_report(table, t, g, pred_pose)} if pose_probe else {}),
+        **({"empty_grasp": empty_grasp_report(table, g, pred_l_empty, threshold)} if empty_probe else {}),
         "baselines": {
             "zero_action_mse": float((target[:, :6] ** 2).mean()),
             "train_mean_action_mse": float(((target[:, :6] - mean_a) ** 2).mean()),
@@ -287,6 +298,22 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
         "wall_s": round(time.time() - t0, 2),
     }
     return report
+
+
+EMPTY_GRASP_PROBE_OPENING = 0.05  # opening (width / max width) of fingers closed on nothing
+
+
+def empty_grasp_report(table, g, logit_empty, threshold) -> dict:
+    """How often the controller's rule opens the gripper when the current opening says "closed on
+    nothing" (logit_empty [P], the gripper logits of the pairs with goal frames g [P] so probed)."""
+    from clover_jax.models.policy import gripper_closes
+
+    p_close = 1.0 - 1.0 / (1.0 + np.exp(-logit_empty.astype(np.float64)))
+    opens = ~gripper_closes(p_close, threshold)
+    goal_holds = holding_target(table.robot_obs[g]) > 0
+    return {"opening": EMPTY_GRASP_PROBE_OPENING, "open_rate": float(opens.mean()),
+            "open_rate_goal_holding": float(opens[goal_holds].mean()) if goal_holds.any() else None,
+            "num_goal_holding": int(goal_holds.sum())}
 
 
 def parse_args(argv):

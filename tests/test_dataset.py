@@ -211,6 +211,35 @@ def test_goal_gripper_label_is_the_command_in_force_at_the_goal_frame(table):
         PolicyPairLoader(table, 8, gripper_label="future")
 
 
+def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
+    from clover_jax.data.loaders import EMPTY_GRASP_MAX_OPENING, GRIPPER_OPEN
+
+    ld = PolicyPairLoader(table, 64, seed=3, k_max=5, empty_grasp_fraction=0.25)
+    plain = PolicyPairLoader(table, 64, seed=3, k_max=5)
+    n_empty = 0
+    for step in range(6):
+        rows, ep = ld.sample_ids(step)
+        empty = ld.empty_grasp_mask(rows, ep)
+        b, b0 = ld.batch_at(step), plain.batch_at(step)
+        n_empty += int(empty.sum())
+        assert np.all(b["gripper_open_cur"][empty] < EMPTY_GRASP_MAX_OPENING)
+        assert np.all(b["gripper_open_cur"][empty] >= 0.0)
+        np.testing.assert_array_equal(b["action"][empty, 6], GRIPPER_OPEN)
+        np.testing.assert_array_equal(b["holding_cur"][empty], 0.0)
+        # the arm label, the frames and every other pair are untouched
+        np.testing.assert_array_equal(b["action"][:, :6], b0["action"][:, :6])
+        np.testing.assert_array_equal(b["action"][~empty], b0["action"][~empty])
+        np.testing.assert_array_equal(b["gripper_open_cur"][~empty], b0["gripper_open_cur"][~empty])
+        for key in ("rgb_cur", "rgb_goal", "depth_cur", "depth_goal", "gripper_open_goal", "holding_goal"):
+            np.testing.assert_array_equal(b[key], b0[key])
+    assert 0.1 * 6 * 64 < n_empty < 0.4 * 6 * 64
+    assert ld.statistics()["empty_grasp_fraction"] == 0.25
+    assert not plain.empty_grasp_mask(*plain.sample_ids(0)).any()
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="empty_grasp_fraction must be in"):
+            PolicyPairLoader(table, 8, empty_grasp_fraction=bad)
+
+
 def test_tool_pose_target_by_hand():
     from clover_jax.envs.env import HOME_TCP
 

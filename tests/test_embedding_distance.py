@@ -42,9 +42,11 @@ def dataset(tmp_path_factory):
     return path
 
 
-def _train(dataset, workdir, kind, probe=False):
+def _train(dataset, workdir, kind, probe=False, opening=False, empty_grasp=0.0):
     c = get_config("tiny")
     c.model.kind = kind
+    c.model.gripper_opening_input = opening
+    c.data.empty_grasp_fraction = empty_grasp
     c.model.gripper_probe = c.model.pose_probe = probe
     c.loss.gripper_probe_weight = c.loss.pose_probe_weight = 0.5 if probe else 0.0
     c.data.path = dataset
@@ -327,6 +329,35 @@ def test_eval_policy_reports_the_probes_of_a_probe_trained_idm(dataset, tmp_path
     pp = rep["pose_probe"]
     assert set(pp["r2_goal"]) == {"x", "y", "z", "yaw", "cos2yaw", "sin2yaw"}
     assert all(np.isfinite(v) for v in pp["r2_cur"].values()) and pp["yaw_change_mae_rad_if_zero"] >= 0
+
+
+def test_empty_grasp_training_end_to_end_and_its_offline_probe(dataset, tmp_path):
+    """An opening-reading IDM trained with empty-grasp pairs records the share in its checkpoint;
+    eval_policy probes it with the opening of a hand closed on nothing."""
+    from experiments.eval_policy import EMPTY_GRASP_PROBE_OPENING, evaluate
+
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
+
+    ckpt = _train(dataset, str(tmp_path / "egrasp"), "idm", opening=True, empty_grasp=0.3)
+    _, _, meta = load_model_from_checkpoint(resolve_checkpoint_dir(ckpt, "ckpt"))
+    assert meta["dataset_stats"]["empty_grasp_fraction"] == 0.3
+    rep = evaluate(ckpt, dataset, split="validation", scene="D", batch_size=16, progress=False)
+    eg = rep["empty_grasp"]
+    assert eg["opening"] == EMPTY_GRASP_PROBE_OPENING and 0.0 <= eg["open_rate"] <= 1.0
+    assert eg["num_goal_holding"] >= 0
+
+
+def test_empty_grasp_report_by_hand():
+    from experiments.eval_policy import empty_grasp_report
+
+    robot = np.zeros((4, 15), np.float32)
+    robot[:, 6] = [0.08, 0.047, 0.047, 0.0]  # open, on a block, on a block, shut on nothing
+    robot[:, 14] = [1.0, -1.0, -1.0, -1.0]  # the last gripper command
+    table = SimpleNamespace(robot_obs=robot)
+    g = np.array([0, 1, 2, 3])
+    logits = np.array([3.0, 3.0, -3.0, -3.0], np.float32)  # open, open, close, close
+    rep = empty_grasp_report(table, g, logits, 0.4)
+    assert rep["open_rate"] == 0.5 and rep["num_goal_holding"] == 2 and rep["open_rate_goal_holding"] == 0.5
 
 
 def test_pose_probe_report_by_hand():

@@ -36,7 +36,11 @@ action; `held_goal_repeat` r lists those anchors r times per epoch. No hold pair
 relabelling applies to them. With `held_goal_gain` g > 0 their arm label is recomputed from what
 the frames show instead: g * (the goal's tool pose - the current tool pose) / the action scales
 (the angle wrapped), clipped to [-1, 1]; the recorded label counts from the env's commanded
-target, which the frames do not show.
+target, which the frames do not show. With `empty_grasp_fraction` f > 0 (beyond the paper's
+recipe; for an IDM whose gripper head reads the opening) a share f of the pairs say the fingers
+have closed on nothing: their current opening is drawn in [0, EMPTY_GRASP_MAX_OPENING) and their
+gripper label is "open", the retry a hand that missed its block must make. Demonstrations never
+show that state, so without it such a head learns to keep a missed grasp shut forever.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -617,9 +621,13 @@ class PolicyPairLoader(_IndexedLoader):
                  stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
                  extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
                  motion_offset: int = 0, held_goal_repeat: int = 1, held_goal_gain: float = 0.0,
-                 repeat_tasks: tuple = (), task_repeat: int = 1, gripper_label: str = "step"):
+                 repeat_tasks: tuple = (), task_repeat: int = 1, gripper_label: str = "step",
+                 empty_grasp_fraction: float = 0.0):
         super().__init__(table, batch_size, seed, prefetch)
         self.gripper_label = check_gripper_label(gripper_label)
+        if not (np.isfinite(empty_grasp_fraction) and 0.0 <= float(empty_grasp_fraction) < 1.0):
+            raise ValueError(f"empty_grasp_fraction must be in [0, 1) (0: off), got {empty_grasp_fraction!r}")
+        self.empty_grasp_fraction = float(empty_grasp_fraction)
         if k_max < 1:
             raise ValueError(f"k_max must be >= 1, got {k_max}")
         self.motion_offset = check_motion_offset(motion_offset)
@@ -675,7 +683,7 @@ class PolicyPairLoader(_IndexedLoader):
                 "held_goal_repeat": self.held_goal_repeat, "held_goal_pairs": int(self.held.sum()),
                 "held_goal_gain": self.held_goal_gain,
                 "repeat_tasks": list(self.repeat_tasks), "task_repeat": self.task_repeat,
-                "gripper_label": self.gripper_label,
+                "gripper_label": self.gripper_label, "empty_grasp_fraction": self.empty_grasp_fraction,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -701,6 +709,13 @@ class PolicyPairLoader(_IndexedLoader):
         if self.hold_fraction == 0.0:
             return np.zeros(len(rows), bool)
         return (self._uniform(rows, epochs, 2) < self.hold_fraction) & ~self.held[rows]
+
+    def empty_grasp_mask(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+        """bool per sample: an empty-grasp pair (fingers closed on nothing, label "open"), with
+        probability empty_grasp_fraction."""
+        if self.empty_grasp_fraction == 0.0:
+            return np.zeros(len(rows), bool)
+        return self._uniform(rows, epochs, 3) < self.empty_grasp_fraction
 
     def _tool_pose_label(self, t: np.ndarray, g: np.ndarray, gain: float) -> np.ndarray:
         """Arm labels [P, 6] from the recorded tool poses of frames t and goals g [P]: gain x (goal -
@@ -737,6 +752,12 @@ class PolicyPairLoader(_IndexedLoader):
                "tool_pose_goal": tool_pose_target(tb.robot_obs[g]),
                "holding_cur": holding_target(tb.robot_obs[t]),
                "holding_goal": holding_target(tb.robot_obs[g])}
+        empty = self.empty_grasp_mask(rows, epochs)
+        if empty.any():
+            out["gripper_open_cur"][empty] = (EMPTY_GRASP_MAX_OPENING * self._uniform(rows, epochs, 4)[empty]
+                                              ).astype(np.float32)
+            out["holding_cur"][empty] = 0.0
+            action[empty, 6] = GRIPPER_OPEN
         if self.motion_offset:
             p = previous_frames(tb, t, self.motion_offset)
             out["rgb_prev"], out["depth_prev"] = normalize_policy_frames(tb.rgb[p], tb.depth[p], self.norm)
@@ -744,6 +765,10 @@ class PolicyPairLoader(_IndexedLoader):
 
 
 GRIPPER_LABELS = ("step", "goal")
+GRIPPER_OPEN = 1.0  # the gripper entry of an action: > 0 opens, < 0 closes
+# openings (width / GRIPPER_MAX_WIDTH) of fingers closed on nothing in an empty-grasp pair: below
+# HOLD_MIN_WIDTH (0.02 m, 0.25), far below a closed hand on a block (~0.56-0.62)
+EMPTY_GRASP_MAX_OPENING = 0.2
 
 
 def check_gripper_label(value) -> str:
@@ -865,4 +890,6 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
                             repeat_tasks=str(config.data.get("repeat_tasks", "")) if ds_split == "train" else (),
                             task_repeat=int(config.data.get("task_repeat", 1)) if ds_split == "train" else 1,
                             gripper_label=str(config.data.get("gripper_label", "step")),
+                            empty_grasp_fraction=float(config.data.get("empty_grasp_fraction", 0.0))
+                            if ds_split == "train" else 0.0,
                             motion_offset=int(config.model.get("motion_offset", 0)))
