@@ -212,16 +212,20 @@ def test_goal_gripper_label_is_the_command_in_force_at_the_goal_frame(table):
 
 
 def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
-    from clover_jax.data.loaders import EMPTY_GRASP_MAX_OPENING, GRIPPER_OPEN
+    from clover_jax.data.loaders import EMPTY_GRASP_MAX_OPENING, GRIPPER_OPEN, holding_target
 
-    ld = PolicyPairLoader(table, 64, seed=3, k_max=5, empty_grasp_fraction=0.25)
+    ld = PolicyPairLoader(table, 64, seed=3, k_max=5, empty_grasp_fraction=0.5)
     plain = PolicyPairLoader(table, 64, seed=3, k_max=5)
-    n_empty = 0
-    for step in range(6):
+    n_empty = n_holding = 0
+    for step in range(8):
         rows, ep = ld.sample_ids(step)
-        empty = ld.empty_grasp_mask(rows, ep)
+        g = ld.anchors[rows] + ld.goal_offsets(rows, ep)
+        goal_holds = holding_target(table.robot_obs[g]) > 0
+        empty = ld.empty_grasp_mask(rows, ep, g)
+        assert not np.any(empty & ~goal_holds)  # only pairs whose goal holds a block
         b, b0 = ld.batch_at(step), plain.batch_at(step)
         n_empty += int(empty.sum())
+        n_holding += int(goal_holds.sum())
         assert np.all(b["gripper_open_cur"][empty] < EMPTY_GRASP_MAX_OPENING)
         assert np.all(b["gripper_open_cur"][empty] >= 0.0)
         np.testing.assert_array_equal(b["action"][empty, 6], GRIPPER_OPEN)
@@ -232,9 +236,10 @@ def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
         np.testing.assert_array_equal(b["gripper_open_cur"][~empty], b0["gripper_open_cur"][~empty])
         for key in ("rgb_cur", "rgb_goal", "depth_cur", "depth_goal", "gripper_open_goal", "holding_goal"):
             np.testing.assert_array_equal(b[key], b0[key])
-    assert 0.1 * 6 * 64 < n_empty < 0.4 * 6 * 64
-    assert ld.statistics()["empty_grasp_fraction"] == 0.25
-    assert not plain.empty_grasp_mask(*plain.sample_ids(0)).any()
+    assert n_holding > 20 and 0.25 * n_holding < n_empty < 0.75 * n_holding
+    assert ld.statistics()["empty_grasp_fraction"] == 0.5
+    rows, ep = plain.sample_ids(0)
+    assert not plain.empty_grasp_mask(rows, ep, plain.anchors[rows] + plain.goal_offsets(rows, ep)).any()
     for bad in (-0.1, 1.0, float("nan")):
         with pytest.raises(ValueError, match="empty_grasp_fraction must be in"):
             PolicyPairLoader(table, 8, empty_grasp_fraction=bad)

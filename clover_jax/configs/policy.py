@@ -147,8 +147,9 @@ def _base() -> ml_collections.ConfigDict:
     # the gripper's training label: "step", the command recorded at the current frame (the paper's
     # recipe), or "goal", the command in force at the goal frame (beyond the paper, off)
     c.data.gripper_label = "step"
-    # beyond the paper, off: share of pairs whose current opening says "closed on nothing" with the
-    # gripper label "open" (a retry; for model.gripper_opening_input; training split only)
+    # beyond the paper, off: share of the pairs whose goal holds a block that get a current opening
+    # saying "closed on nothing" and the gripper label "open" (a retry; for
+    # model.gripper_opening_input; training split only)
     c.data.empty_grasp_fraction = 0.0
     c.data.num_distractors = 2
 

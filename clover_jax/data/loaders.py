@@ -37,10 +37,12 @@ relabelling applies to them. With `held_goal_gain` g > 0 their arm label is reco
 the frames show instead: g * (the goal's tool pose - the current tool pose) / the action scales
 (the angle wrapped), clipped to [-1, 1]; the recorded label counts from the env's commanded
 target, which the frames do not show. With `empty_grasp_fraction` f > 0 (beyond the paper's
-recipe; for an IDM whose gripper head reads the opening) a share f of the pairs say the fingers
-have closed on nothing: their current opening is drawn in [0, EMPTY_GRASP_MAX_OPENING) and their
-gripper label is "open", the retry a hand that missed its block must make. Demonstrations never
-show that state, so without it such a head learns to keep a missed grasp shut forever.
+recipe; for an IDM whose gripper head reads the opening) a share f of the pairs whose goal frame
+shows a held block say the fingers have closed on nothing instead: their current opening is drawn
+in [0, EMPTY_GRASP_MAX_OPENING) and their gripper label is "open", the retry a hand that missed or
+dropped its block must make. Demonstrations never show that state (the expert shuts its hand on
+nothing only for pushes, sliders, the drawer and buttons, whose goals hold nothing), so without it
+such a head learns to keep a missed grasp shut forever.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -710,12 +712,13 @@ class PolicyPairLoader(_IndexedLoader):
             return np.zeros(len(rows), bool)
         return (self._uniform(rows, epochs, 2) < self.hold_fraction) & ~self.held[rows]
 
-    def empty_grasp_mask(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+    def empty_grasp_mask(self, rows: np.ndarray, epochs: np.ndarray, g: np.ndarray) -> np.ndarray:
         """bool per sample: an empty-grasp pair (fingers closed on nothing, label "open"), with
-        probability empty_grasp_fraction."""
+        probability empty_grasp_fraction among the pairs whose goal frames g [P] hold a block."""
         if self.empty_grasp_fraction == 0.0:
             return np.zeros(len(rows), bool)
-        return self._uniform(rows, epochs, 3) < self.empty_grasp_fraction
+        goal_holds = holding_target(self.table.robot_obs[g]) > 0
+        return (self._uniform(rows, epochs, 3) < self.empty_grasp_fraction) & goal_holds
 
     def _tool_pose_label(self, t: np.ndarray, g: np.ndarray, gain: float) -> np.ndarray:
         """Arm labels [P, 6] from the recorded tool poses of frames t and goals g [P]: gain x (goal -
@@ -752,7 +755,7 @@ class PolicyPairLoader(_IndexedLoader):
                "tool_pose_goal": tool_pose_target(tb.robot_obs[g]),
                "holding_cur": holding_target(tb.robot_obs[t]),
                "holding_goal": holding_target(tb.robot_obs[g])}
-        empty = self.empty_grasp_mask(rows, epochs)
+        empty = self.empty_grasp_mask(rows, epochs, g)
         if empty.any():
             out["gripper_open_cur"][empty] = (EMPTY_GRASP_MAX_OPENING * self._uniform(rows, epochs, 4)[empty]
                                               ).astype(np.float32)
