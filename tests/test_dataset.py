@@ -212,7 +212,8 @@ def test_goal_gripper_label_is_the_command_in_force_at_the_goal_frame(table):
 
 
 def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
-    from clover_jax.data.loaders import EMPTY_GRASP_MAX_OPENING, GRIPPER_OPEN, holding_target
+    from clover_jax.data.loaders import EMPTY_GRASP_MAX_OPENING, GRIPPER_OPEN, HOLD_MIN_WIDTH
+    from clover_jax.envs.layout import GRIPPER_WIDTH
 
     ld = PolicyPairLoader(table, 64, seed=3, k_max=5, empty_grasp_fraction=0.5)
     plain = PolicyPairLoader(table, 64, seed=3, k_max=5)
@@ -220,9 +221,9 @@ def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
     for step in range(8):
         rows, ep = ld.sample_ids(step)
         g = ld.anchors[rows] + ld.goal_offsets(rows, ep)
-        goal_holds = holding_target(table.robot_obs[g]) > 0
+        goal_holds = table.robot_obs[g, GRIPPER_WIDTH] > HOLD_MIN_WIDTH
         empty = ld.empty_grasp_mask(rows, ep, g)
-        assert not np.any(empty & ~goal_holds)  # only pairs whose goal holds a block
+        assert not np.any(empty & ~goal_holds)  # only pairs whose goal shows the fingers apart
         b, b0 = ld.batch_at(step), plain.batch_at(step)
         n_empty += int(empty.sum())
         n_holding += int(goal_holds.sum())

@@ -38,11 +38,12 @@ the frames show instead: g * (the goal's tool pose - the current tool pose) / th
 (the angle wrapped), clipped to [-1, 1]; the recorded label counts from the env's commanded
 target, which the frames do not show. With `empty_grasp_fraction` f > 0 (beyond the paper's
 recipe; for an IDM whose gripper head reads the opening) a share f of the pairs whose goal frame
-shows a held block say the fingers have closed on nothing instead: their current opening is drawn
-in [0, EMPTY_GRASP_MAX_OPENING) and their gripper label is "open", the retry a hand that missed or
-dropped its block must make. Demonstrations never show that state (the expert shuts its hand on
-nothing only for pushes, sliders, the drawer and buttons, whose goals hold nothing), so without it
-such a head learns to keep a missed grasp shut forever.
+shows the fingers apart (on a block or open: wider than HOLD_MIN_WIDTH) say the fingers have
+closed on nothing instead: their current opening is drawn in [0, EMPTY_GRASP_MAX_OPENING) and
+their gripper label is "open", the retry a hand that missed or dropped its block must make.
+Demonstrations rarely show that state (the expert shuts its hand on nothing for pushes, sliders,
+the drawer and buttons, whose goals show the hand shut too), so without it such a head learns to
+keep a missed grasp shut forever.
 
 Normalisation (statistics of the *train* split by default, cached in ``stats-<split>.json``):
   * RGB: uint8 / 127.5 - 1, in [-1, 1].
@@ -714,11 +715,12 @@ class PolicyPairLoader(_IndexedLoader):
 
     def empty_grasp_mask(self, rows: np.ndarray, epochs: np.ndarray, g: np.ndarray) -> np.ndarray:
         """bool per sample: an empty-grasp pair (fingers closed on nothing, label "open"), with
-        probability empty_grasp_fraction among the pairs whose goal frames g [P] hold a block."""
+        probability empty_grasp_fraction among the pairs whose goal frames g [P] show the fingers
+        apart (wider than HOLD_MIN_WIDTH: on a block or open)."""
         if self.empty_grasp_fraction == 0.0:
             return np.zeros(len(rows), bool)
-        goal_holds = holding_target(self.table.robot_obs[g]) > 0
-        return (self._uniform(rows, epochs, 3) < self.empty_grasp_fraction) & goal_holds
+        goal_apart = self.table.robot_obs[g, GRIPPER_WIDTH] > HOLD_MIN_WIDTH
+        return (self._uniform(rows, epochs, 3) < self.empty_grasp_fraction) & goal_apart
 
     def _tool_pose_label(self, t: np.ndarray, g: np.ndarray, gain: float) -> np.ndarray:
         """Arm labels [P, 6] from the recorded tool poses of frames t and goals g [P]: gain x (goal -
