@@ -148,9 +148,8 @@ def _base() -> ml_collections.ConfigDict:
     # recipe), or "goal", the command in force at the goal frame (beyond the paper, off)
     c.data.gripper_label = "step"
     # beyond the paper, off: share of the pairs whose goal shows the fingers apart (on a block or
-    # open) that get a current opening
-    # saying "closed on nothing" and the gripper label "open" (a retry; for
-    # model.gripper_opening_input; training split only)
+    # open) that get a current opening saying "closed on nothing" and the gripper label "open" (a
+    # retry; for model.gripper_opening_input; training split only)
     c.data.empty_grasp_fraction = 0.0
     c.data.num_distractors = 2
 
