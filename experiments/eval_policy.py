@@ -267,7 +267,7 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     err2 = (pred_a - target[:, :6]) ** 2
     open_t = target[:, 6] > 0
     acc = (pred_l > 0) == open_t
-    p_close = 1.0 - 1.0 / (1.0 + np.exp(-pred_l.astype(np.float64)))
+    p_close = close_probability(pred_l)
     pred_open = ~gripper_closes(p_close, threshold)
     acc_thr = pred_open == open_t
     k = g - t
@@ -300,6 +300,11 @@ def evaluate(ckpt: str, data: str, *, split: str = "validation", scene: str | No
     return report
 
 
+def close_probability(logits: np.ndarray) -> np.ndarray:
+    """P(close) = 1 - sigmoid(gripper logit) [P], float64 (what the controller's rule thresholds)."""
+    return 1.0 - 1.0 / (1.0 + np.exp(-np.asarray(logits, np.float64)))
+
+
 EMPTY_GRASP_PROBE_OPENING = 0.05  # opening (width / max width) of fingers closed on nothing
 
 
@@ -308,8 +313,7 @@ def empty_grasp_report(table, g, logit_empty, threshold) -> dict:
     nothing" (logit_empty [P], the gripper logits of the pairs with goal frames g [P] so probed)."""
     from clover_jax.models.policy import gripper_closes
 
-    p_close = 1.0 - 1.0 / (1.0 + np.exp(-logit_empty.astype(np.float64)))
-    opens = ~gripper_closes(p_close, threshold)
+    opens = ~gripper_closes(close_probability(logit_empty), threshold)
     goal_holds = holding_target(table.robot_obs[g]) > 0
     return {"opening": EMPTY_GRASP_PROBE_OPENING, "open_rate": float(opens.mean()),
             "open_rate_goal_holding": float(opens[goal_holds].mean()) if goal_holds.any() else None,

@@ -217,16 +217,16 @@ def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
 
     ld = PolicyPairLoader(table, 64, seed=3, k_max=5, empty_grasp_fraction=0.5)
     plain = PolicyPairLoader(table, 64, seed=3, k_max=5)
-    n_empty = n_holding = 0
+    n_empty = n_apart = 0
     for step in range(8):
         rows, ep = ld.sample_ids(step)
         g = ld.anchors[rows] + ld.goal_offsets(rows, ep)
-        goal_holds = table.robot_obs[g, GRIPPER_WIDTH] > HOLD_MIN_WIDTH
+        goal_apart = table.robot_obs[g, GRIPPER_WIDTH] > HOLD_MIN_WIDTH
         empty = ld.empty_grasp_mask(rows, ep, g)
-        assert not np.any(empty & ~goal_holds)  # only pairs whose goal shows the fingers apart
+        assert not np.any(empty & ~goal_apart)  # only pairs whose goal shows the fingers apart
         b, b0 = ld.batch_at(step), plain.batch_at(step)
         n_empty += int(empty.sum())
-        n_holding += int(goal_holds.sum())
+        n_apart += int(goal_apart.sum())
         assert np.all(b["gripper_open_cur"][empty] < EMPTY_GRASP_MAX_OPENING)
         assert np.all(b["gripper_open_cur"][empty] >= 0.0)
         np.testing.assert_array_equal(b["action"][empty, 6], GRIPPER_OPEN)
@@ -237,7 +237,7 @@ def test_empty_grasp_pairs_say_closed_on_nothing_and_open(table):
         np.testing.assert_array_equal(b["gripper_open_cur"][~empty], b0["gripper_open_cur"][~empty])
         for key in ("rgb_cur", "rgb_goal", "depth_cur", "depth_goal", "gripper_open_goal", "holding_goal"):
             np.testing.assert_array_equal(b[key], b0[key])
-    assert n_holding > 20 and 0.25 * n_holding < n_empty < 0.75 * n_holding
+    assert n_apart > 20 and 0.25 * n_apart < n_empty < 0.75 * n_apart
     assert ld.statistics()["empty_grasp_fraction"] == 0.5
     rows, ep = plain.sample_ids(0)
     assert not plain.empty_grasp_mask(rows, ep, plain.anchors[rows] + plain.goal_offsets(rows, ep)).any()

@@ -612,7 +612,8 @@ class PolicyPairLoader(_IndexedLoader):
       gripper_open_cur, gripper_open_goal  float32 [B]  recorded gripper opening width of the
                              current / goal frame over its maximum (0 closed .. 1 open); targets of
                              the optional gripper-state probe loss; the input of an IDM with
-                             model.gripper_opening_input (the current frame's only)
+                             model.gripper_opening_input (the current frame's only; redrawn for
+                             empty-grasp pairs)
       tool_pose_cur, tool_pose_goal  float32 [B, POSE_TARGET_DIM]  tool_pose_target (pose read-out)
       holding_cur, holding_goal  float32 [B]  holding_target, 1 = the hand holds an object (holding
                              read-out); training-only targets like the two above
