@@ -275,7 +275,10 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         # the expert's future as the demonstrations recorded it: in their action space
         data_cfg = env_config_from_checkpoint(cfg.idm_ckpt, "idm_ckpt")
         expert_env = env if env.config == data_cfg else PlayTableEnv(cfg.scene, data_cfg)
-        planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride, memory=bool(c.oracle_memory))
+        from clover_jax.envs.experts import ScriptedExpert
+
+        planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride, memory=bool(c.oracle_memory),
+                                expert=ScriptedExpert(expert_env, regrasp_on_miss=bool(c.oracle_regrasp)))
     else:
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
 

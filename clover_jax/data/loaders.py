@@ -69,7 +69,7 @@ import numpy as np
 
 from clover_jax.data.rlds_format import (PAIR_GOALS, ROBOT_OBS_DIM, DatasetFormatError, open_split, read_json,
                                          write_json_atomic)
-from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_MAX_WIDTH, GRIPPER_WIDTH, TCP_EULER, TCP_POS
+from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_MAX_WIDTH, GRIPPER_WIDTH, HOLD_MIN_WIDTH, TCP_EULER, TCP_POS
 
 STATS_VERSION = 3
 DEPTH_PERCENTILES = (0.1, 1.0, 5.0, 50.0, 95.0, 99.0, 99.9)
@@ -856,9 +856,6 @@ def gripper_opening(robot_obs):
     (numpy or jax arrays; what an IDM with model.gripper_opening_input reads)."""
     xp = _jnp() if _is_jax(robot_obs) else np
     return xp.clip(robot_obs[..., GRIPPER_WIDTH] / GRIPPER_MAX_WIDTH, 0.0, 1.0).astype(xp.float32)
-
-
-HOLD_MIN_WIDTH = 0.02  # m: closed fingers stand further apart than this only on an object
 
 
 def holding_target(robot_obs: np.ndarray) -> np.ndarray:

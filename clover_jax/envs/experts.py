@@ -11,6 +11,14 @@ A phase advances when the tcp is within `tolerance` of its waypoint (after at le
 `min_steps`) or after `max_steps`. When the plan ends without the task oracle reporting
 success, the expert re-plans from the current state (a retry), so a slipped grasp is recovered.
 
+Early regrasp (`ScriptedExpert(env, regrasp_on_miss=True)`, off by default, so the demonstrations
+are unchanged): in a task that grasps a block (lift, rotate, unstack, push_into_drawer), once the
+grasp's close phase is over and while the program still holds the gripper closed, fingers shut on
+nothing (closer than layout.HOLD_MIN_WIDTH) mean the grasp missed: the expert re-plans at once
+instead of finishing the lift (or the turn) with an empty hand. It matters most where someone else
+moves the arm: the oracle planner's shadow expert then shows the approach again as soon as the
+policy's grasp misses, not only after the empty lift ends.
+
 Programs (per task family):
     lift:      above block -> down -> close -> up
     place:     (holding) over target -> down -> open -> up
@@ -78,8 +86,12 @@ def _finish(rows):
 class ScriptedExpert:
     """Experts for one env (scene): `init(task_id, state)`, `act(expert_state, state)`."""
 
-    def __init__(self, env: env_lib.PlayTableEnv):
+    def __init__(self, env: env_lib.PlayTableEnv, regrasp_on_miss: bool = False):
         self.env = env
+        self.regrasp_on_miss = bool(regrasp_on_miss)
+        # per task: does its program grasp a block (where fingers shut on nothing mean a miss)?
+        self._grasps_block = jnp.asarray([n.startswith(("lift_", "rotate_")) or n in ("unstack_block", "push_into_drawer")
+                                          for n in tasks.TASK_NAMES])
         m = env.mj_model
         self._geom = {n: m.geom(n).id for n in ("door_handle", "drawer_handle", "button_cap", "switch_knob")}
         self._half = jnp.asarray(env._block_half)
@@ -303,11 +315,26 @@ class ScriptedExpert:
         plan_done = at_final & (jnp.linalg.norm(tcp - w[:3]) < w[TOL]) & (steps >= 5)
         success = tasks.task_success(es.task_id, es.start_info, self.env.oracle_info(state))
         retry = plan_done & ~success
+        if self.regrasp_on_miss:
+            retry = retry | (self._grasp_missed(es, info) & ~success)
         new_plan = jax.lax.cond(retry, lambda: self.plan(es.task_id, state), lambda: es.plan)
         phase = jnp.where(retry, 0, phase)
         steps = jnp.where(retry, 0, steps)
         es = es.replace(plan=new_plan, phase=phase, phase_steps=steps, replans=es.replans + retry.astype(jnp.int32))
         return action, es
+
+    def _grasp_missed(self, es: ExpertState, info) -> jax.Array:
+        """bool []: a block-grasping task's program is past a grasp's close phase (a CLOSE phase right
+        after an OPEN one), every phase since has kept the gripper closed, and the fingers stand
+        closer than HOLD_MIN_WIDTH: they closed on nothing."""
+        grip = es.plan[:, GRIP]
+        idx = jnp.arange(N_PHASES)
+        onset = (grip == CLOSE) & (jnp.roll(grip, 1) == OPEN) & (idx > 0)
+        last_onset = jnp.max(jnp.where(onset & (idx <= es.phase), idx, -1))
+        closed_since = jnp.all(jnp.where((idx >= last_onset) & (idx <= es.phase), grip == CLOSE, True))
+        carrying = (last_onset >= 0) & (es.phase > last_onset) & closed_since
+        empty = info["robot_obs"][layout.GRIPPER_WIDTH] < layout.HOLD_MIN_WIDTH
+        return self._grasps_block[es.task_id] & carrying & empty
 
     @staticmethod
     def _plan_end(plan):

@@ -29,6 +29,9 @@ TCP_POS = slice(0, 3)
 TCP_EULER = slice(3, 6)
 GRIPPER_WIDTH = 6
 GRIPPER_MAX_WIDTH = 0.08  # both fingers fully open (scene.FINGER_RANGE each)
+# closed fingers stand further apart than this (m) only on an object: on a block ~0.045-0.05, on
+# nothing they close to ~0
+HOLD_MIN_WIDTH = 0.02
 ARM_JOINTS = slice(7, 14)
 GRIPPER_ACTION = 14
 ROBOT_OBS_DIM = 15
