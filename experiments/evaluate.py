@@ -278,7 +278,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.envs.experts import ScriptedExpert
 
         planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride, memory=bool(c.oracle_memory),
-                                expert=ScriptedExpert(expert_env, regrasp_on_miss=bool(c.oracle_regrasp)))
+                                expert=ScriptedExpert(expert_env, regrasp_on_miss=bool(c.oracle_regrasp)),
+                                replan_on_retry=bool(c.oracle_replan_on_retry))
     else:
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
 

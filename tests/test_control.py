@@ -97,6 +97,41 @@ def test_a_planner_with_memory_gets_the_memory_of_every_state_before_the_plan(id
     assert plain.init(plain.params, jnp.zeros((B,), jnp.int32), fake_states(0), jax.random.PRNGKey(0)).planner_memory is None
 
 
+class FakeRequestingPlanner(FakeMemoryPlanner):
+    """Asks for a new plan when its memory has seen exactly 2 states (episode 0 only)."""
+
+    requests_plans = True
+
+    def plan_requested(self, before, after):
+        return (after["seen"] == 2) & (jnp.arange(after["seen"].shape[0]) == 0)
+
+
+def test_a_planners_request_replans_that_episode_at_the_next_step(idm):
+    """A plan request (the oracle's replan_on_retry) sets the episode's replan flag: episode 0 gets
+    a new plan at step 3 from memory 2, the others keep their first plan; no request, no replan."""
+    policy, params = idm
+    hist = {}
+    for name, planner in (("asks", FakeRequestingPlanner()), ("silent", FakeMemoryPlanner())):
+        c = FeedbackController(policy, params, NORM, planner, K)
+        hist[name] = _run(c, 4, d_s=-1.0, d_r=10.0)[1]  # D_S < 0: no sub-goal is ever reached
+    np.testing.assert_array_equal([h.num_plans for h in hist["asks"]], [[1, 1, 1]] * 2 + [[2, 1, 1]] * 2)
+    np.testing.assert_array_equal(hist["asks"][-1].plan_rgb[:, 0, 0, 0, 0], [2, 0, 0])
+    np.testing.assert_array_equal([h.num_plans for h in hist["silent"]], [[1, 1, 1]] * 4)
+    assert hist["asks"][1].replan[0] and not hist["asks"][2].replan[0]
+
+
+def test_oracle_plan_requests_need_memory_and_follow_the_shadow_experts_retries():
+    from clover_jax.control.oracle_planner import OraclePlanner
+
+    env, expert = types.SimpleNamespace(camera=object()), types.SimpleNamespace()
+    with pytest.raises(ValueError, match="memory=True"):
+        OraclePlanner(env, expert=expert, replan_on_retry=True)
+    planner = OraclePlanner(env, expert=expert, memory=True, replan_on_retry=True)
+    assert planner.requests_plans and not OraclePlanner(env, expert=expert, memory=True).requests_plans
+    before, after = (types.SimpleNamespace(replans=jnp.asarray(r)) for r in ([0, 1, 2], [1, 1, 2]))
+    np.testing.assert_array_equal(planner.plan_requested(before, after), [True, False, False])
+
+
 @pytest.fixture(scope="module")
 def ctrl(idm):
     """One controller (one compiled act) for the tests that only vary D_S / D_R (loop-state arrays)."""

@@ -28,7 +28,8 @@ PRESETS = ("tiny", "cpu", "paper")
 
 # control settings whose default changed after reports were written: a report that lacks the key
 # ran at the value here (the behaviour before the key existed), not at today's default
-CONTROL_BEFORE_KEY_EXISTED = {"oracle_memory": False, "oracle_regrasp": False}
+CONTROL_BEFORE_KEY_EXISTED = {"oracle_memory": False, "oracle_regrasp": False,
+                              "oracle_replan_on_retry": False}
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
@@ -90,6 +91,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # beyond the paper: the oracle's expert re-plans as soon as a grasp closes on nothing (clover_jax.envs.experts,
     # regrasp_on_miss), so its sub-goals show the approach again; False: it re-plans only after the empty lift
     c.control.oracle_regrasp = False
+    # beyond the paper (needs oracle_memory): a new plan at the next step whenever a shadow expert starts its
+    # program over (clover_jax.control.oracle_planner, replan_on_retry); False: the plan in force runs out first
+    c.control.oracle_replan_on_retry = False
     c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)

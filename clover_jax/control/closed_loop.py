@@ -37,6 +37,8 @@ Every control step, for a batch of B episodes at once:
      position now - the expert's at the sub-goal| + |gripper opening now - the expert's| (the
      plan's "tool_state"), D_S then in metres.
      It tells what a reach test that sees the robot's true state would give this policy.
+     A planner with memory that sets `requests_plans` (the oracle's replan_on_retry, a diagnostic
+     beyond the paper) may also ask for a new plan at the next step (`plan_requested`).
   3. The policy predicts the action for (O_now, O_sub), O_sub = sub-goal min(index, K - 1), from
      the embeddings already computed (the current frame's "cur" query, the plan's "goal" query).
      The gripper closes when P(close) > gripper_close_threshold; two switches beyond the paper
@@ -359,8 +361,12 @@ class FeedbackController:
             need &= jnp.asarray(active)
         ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(params, l, states, e_now_goal, need),
                           lambda l: l, ls)
+        requested = jnp.zeros_like(need)
         if ls.planner_memory is not None:  # the planner's memory sees the state the episode is in now
-            ls = ls.replace(planner_memory=self.planner.update_memory(ls.planner_memory, states))
+            memory = self.planner.update_memory(ls.planner_memory, states)
+            if getattr(self.planner, "requests_plans", False):  # its program changed: the plan is stale
+                requested = self.planner.plan_requested(ls.planner_memory, memory)
+            ls = ls.replace(planner_memory=memory)
 
         b = rgb.shape[0]
         rows = jnp.arange(b)
@@ -386,7 +392,7 @@ class FeedbackController:
                    & (spent_now >= ls.min_dwell))
         timed_out = has_plan & ~reached & (((ls.timeout > 0) & (spent_now >= ls.timeout)) | stalled)
         advance = (has_plan & reached) | (timed_out & ~ls.timeout_replans)
-        replan = ls.replan | (timed_out & ls.timeout_replans)  # acted on at the next step
+        replan = ls.replan | (timed_out & ls.timeout_replans) | requested  # acted on at the next step
         index = ls.index + advance.astype(jnp.int32)
         goal = jnp.minimum(index, self.K - 1)
         # the plan's goal embeddings are already at hand: act from them (equal to the full forward

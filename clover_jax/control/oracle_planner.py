@@ -37,6 +37,14 @@ the controller uses for a planner with memory:
 
 A planner whose `has_memory` is false or absent (the diffusion planner, this one with
 memory=False) is called without it.
+
+Plan requests (`replan_on_retry=True`, beyond the paper, off; needs memory): when a shadow expert
+starts its program over (its lift ended without success, or with the expert's regrasp_on_miss a
+grasp closed on nothing), the frames of the plan in force show a future that program no longer
+follows. The planner then asks the controller for a new plan at the next step:
+
+    requests_plans = True
+    plan_requested(memory_before, memory_after) -> bool [B]
 """
 from __future__ import annotations
 
@@ -56,14 +64,17 @@ class OraclePlanner:
     gives_tool_state = True
 
     def __init__(self, env: PlayTableEnv, num_frames: int = 8, stride: int = 5, expert: ScriptedExpert | None = None,
-                 memory: bool = False):
+                 memory: bool = False, replan_on_retry: bool = False):
         if env.camera is None:
             raise ValueError("OraclePlanner needs an env with a camera (EnvConfig(image_size=...))")
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
+        if replan_on_retry and not memory:
+            raise ValueError("replan_on_retry needs memory=True: the shadow experts' retries are what it reacts to")
         self.env, self.num_frames, self.stride = env, int(num_frames), int(stride)
         self.expert = expert or ScriptedExpert(env)
         self.has_memory = bool(memory)
+        self.requests_plans = bool(replan_on_retry)
 
     def init_memory(self, task_ids: jax.Array, states: State):
         """The shadow experts' programs [B], started at the subtask's first states."""
@@ -72,6 +83,10 @@ class OraclePlanner:
     def update_memory(self, memory, states: State):
         """The shadow experts stepped on the states the episodes visit now (actions discarded)."""
         return jax.vmap(self.expert.act)(memory, states)[1]
+
+    def plan_requested(self, memory_before, memory_after) -> jax.Array:
+        """bool [B]: the shadow expert started its program over on this step (a retry)."""
+        return memory_after.replans > memory_before.replans
 
     def plan(self, params, task_ids: jax.Array, states: State, rng: jax.Array | None = None, memory=None) -> dict:
         """Batched: task_ids [B], states [B] -> rgb [B, K, H, W, 3], depth [B, K, H, W], tool_state
