@@ -28,8 +28,7 @@ PRESETS = ("tiny", "cpu", "paper")
 
 # control settings whose default changed after reports were written: a report that lacks the key
 # ran at the value here (the behaviour before the key existed), not at today's default
-CONTROL_BEFORE_KEY_EXISTED = {"oracle_memory": False, "oracle_regrasp": False,
-                              "oracle_replan_on_retry": False}
+CONTROL_BEFORE_KEY_EXISTED = {"oracle_memory": False}
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
