@@ -606,3 +606,30 @@ def test_repeat_tasks_lists_the_pairs_of_matching_segments_that_many_times(table
     absent = next(t for t in TASK_NAMES if not any(s.startswith(t) for s in table.seg_task))
     with pytest.raises(DatasetFormatError, match="no segment's task starts with"):
         PolicyPairLoader(table, 8, repeat_tasks=absent, task_repeat=2)
+
+
+def test_retrieval_baseline_finds_a_clip_in_its_own_table_through_a_desk_colour_change(table):
+    """eval_planner --retrieval: a clip queried against the table it came from retrieves itself
+    (its plan is its own future), also after a uniform colour shift (the desk colour drops out of
+    the features); clips_at checks its rows; a task without training clips is an error."""
+    from experiments.eval_planner import retrieval_features, retrieval_plans
+
+    ld = PlannerClipLoader(table, 6, seed=3, num_frames=3, stride=2, encoder=HashEncoder())
+    rows, _ = ld.sample_ids(0)
+    clips = ld.clips_at(rows)
+    np.testing.assert_array_equal(clips["frames_rgbd"], ld.batch_at(0)["frames_rgbd"])
+    tasks_of = [table.seg_task[s] for s in table.frame_seg[ld.anchors[rows]]]
+    plans, got = retrieval_plans(clips, tasks_of, ld)
+    feats = retrieval_features(ld.clips_at(np.arange(ld.num_anchors))["cond_rgbd"])
+    same = [np.all(feats[r] == feats[q]) for r, q in zip(got, rows)]  # a twin start frame may be found instead
+    assert all(same)
+    exact = got == rows
+    assert exact.any()
+    np.testing.assert_allclose(plans[exact], clips["frames_rgbd"][exact], atol=1e-6)
+    shifted = dict(clips, cond_rgbd=clips["cond_rgbd"] + np.float32(0.1) * np.array([1, -1, 1, 0], np.float32))
+    np.testing.assert_allclose(retrieval_features(shifted["cond_rgbd"]), retrieval_features(clips["cond_rgbd"]),
+                               atol=1e-5)
+    with pytest.raises(ValueError, match="no training clip of task"):
+        retrieval_plans(clips, ["not_a_task"] * len(rows), ld)
+    with pytest.raises(ValueError, match="anchor rows"):
+        ld.clips_at(np.array([ld.num_anchors]))

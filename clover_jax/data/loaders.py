@@ -584,6 +584,13 @@ class PlannerClipLoader(_IndexedLoader):
                 "num_frames": self.num_frames, "stride": self.stride, "depth_range": [self.depth_lo, self.depth_hi],
                 **self.norm, "image_size": self.table.height, "seed": self.seed, "dataset": self.stats}
 
+    def clips_at(self, rows: np.ndarray) -> dict:
+        """The clips of anchor rows `rows` [N] (indices into `anchors`), as a batch dict."""
+        rows = np.asarray(rows, np.int64)
+        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= self.num_anchors)):
+            raise ValueError(f"anchor rows must be a 1-D array in [0, {self.num_anchors}), got shape {rows.shape}")
+        return self._gather(rows, np.zeros_like(rows))
+
     def _rgbd(self, idx: np.ndarray) -> np.ndarray:
         return normalize_planner_frames(self.table.rgb[idx], self.table.depth[idx], self.norm)
 
