@@ -15,7 +15,9 @@ against open loop of another; A may equal B), labelled "MA:MB".
 A and B may each be a comma-separated list of reports, one per chain seed (A1,A2 B1,B2): report i
 of A is paired with report i of B (same scene, chain seed, budget), and the paired chains of all
 seeds are joined into one bootstrap; a chain seed listed twice is refused (it would count the
-same chains twice).
+same chains twice). `same_host` says whether every report records the same machine and library
+versions (`experiments.reporting.host_description`; None when a report predates the record):
+across machines the per-chain results carry extra noise from contact dynamics.
 """
 from __future__ import annotations
 
@@ -75,7 +77,9 @@ def compare(a, b, methods: list[str] | None = None, pairs: list[tuple[str, str]]
             raise ValueError(f"no method in both reports (A: {list(a_reps[0]['methods'])}, B: {list(b_reps[0]['methods'])})")
         rows = [(m, m, m) for m in common]
     chain_seed = a_reps[0]["config"]["chain_seed"] if len(a_reps) == 1 else [s for s, _ in seeds]
-    out = {"scene": a_reps[0]["config"]["scene"], "chain_seed": chain_seed, "methods": {}}
+    hosts = [r.get("host") for r in a_reps + b_reps]
+    same_host = None if any(h is None for h in hosts) else all(h == hosts[0] for h in hosts)
+    out = {"scene": a_reps[0]["config"]["scene"], "chain_seed": chain_seed, "same_host": same_host, "methods": {}}
     for label, ma, mb in rows:
         sa, sb = [], []
         for ra, rb in zip(a_reps, b_reps):
@@ -122,6 +126,8 @@ def main(argv=None):
     res.update(a=args.a, b=args.b)
     for m, d in res["methods"].items():
         print(format_paired(m, d), file=sys.stderr)
+    if res["same_host"] is False:
+        print("note: the reports come from different machines or library versions (see their 'host')", file=sys.stderr)
     emit_report(res, args.out)
 
 

@@ -34,7 +34,7 @@ from clover_jax.configs import evaluation as eval_configs
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.control import methods as methods_lib
 from clover_jax.control.expert_assist import EXPERT_CHANNELS, check_source, loop_state
-from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
+from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report, host_description
 
 
 def _finite_json(x):
@@ -444,7 +444,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
             "methods": reports, "reference": ref, "paired_vs_reference": paired,
             "action_space": action_space(env.config), "data_action_space": action_space(data_cfg),
             "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls, "videos": videos,
-            "device": str(jax.devices()[0].platform)}
+            "device": str(jax.devices()[0].platform), "host": host_description()}
 
 
 if __name__ == "__main__":

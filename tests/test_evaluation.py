@@ -372,6 +372,14 @@ def test_compare_evaluations_pairs_the_common_chains(tmp_path):
         ce.compare([a, a], [b, b])
     with pytest.raises(ValueError, match="chain_seed"):
         ce.compare([a, a1], [b1, b])
+    # the machine: unknown when a report predates the record, else whether all reports share it
+    from experiments.reporting import host_description
+
+    here = host_description()
+    assert set(here) == {"cpu", "cores", "python", "jax", "jaxlib", "mujoco"} and here["jax"] and here["cores"] >= 1
+    assert res["same_host"] is None
+    assert ce.compare(dict(a, host=here), dict(b, host=here))["same_host"] is True
+    assert ce.compare(dict(a, host=here), dict(b, host={**here, "cpu": "another CPU"}))["same_host"] is False
 
 
 def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():
