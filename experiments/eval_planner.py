@@ -11,12 +11,11 @@ normalised with each planner checkpoint's own depth range. Methods: every planne
 `true_one_ahead` (sub-goal k = the true frame k + 1: a plan that runs one stride ahead; its action
 agreement says how much of the IDM's steering survives a goal that is right but too far; there is
 no frame K + 1, so its sub-goal K is the truth itself and scores perfectly: read it for k < K).
-With --retrieval (a diagnostic beyond the paper, no generative model): `retrieval` is the future of
-the training clip of the same task whose conditioning frame is nearest (`retrieval_features`: depth
-and the RGB's deviation from its own median colour, so the desk's colour drops out), its change
-against its own conditioning frame added to this clip's conditioning frame. It says how far "the
-demonstrations' motion from the most similar start" steers the IDM: how predictable the future is
-from one frame and the task at this data size.
+With --retrieval (a diagnostic beyond the paper, no generative model): `retrieval` is the plan of
+`clover_jax.control.retrieval_planner.RetrievalPlanner` over the train split: the change of the
+training clip of the same task whose conditioning frame is nearest, added to this clip's
+conditioning frame. It says how predictable the future is from one frame and the task at this
+data size, without learning.
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
 true frame k: whether a plan carries the motion the policy needs. Change metrics: the mean RGB change
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
@@ -92,42 +91,6 @@ def _idm_action(policy, params, norm, cur_rgb, cur_depth, goal_rgb, goal_depth):
     rc, dc = normalize_policy_frames(cur_rgb, cur_depth, norm)
     rg, dg = normalize_policy_frames(goal_rgb, goal_depth, norm)
     return policy.predict_action(params, {"rgb_cur": rc, "depth_cur": dc, "rgb_goal": rg, "depth_goal": dg})
-
-
-def retrieval_features(rgbd: np.ndarray, pool: int = 2) -> np.ndarray:
-    """Nearest-neighbour features of planner frames [N, H, W, 4] (normalised, [-1, 1]) -> [N, F]:
-    depth and RGB minus each frame's per-channel median (the desk colour, which differs between
-    scenes), average-pooled `pool` x `pool`."""
-    n, h, w, _ = rgbd.shape
-    x = rgbd.astype(np.float32).copy()
-    x[..., :3] -= np.median(x[..., :3].reshape(n, -1, 3), axis=1)[:, None, None, :]
-    x = x[:, : h - h % pool, : w - w % pool]
-    x = x.reshape(n, h // pool, pool, w // pool, pool, 4).mean(axis=(2, 4))
-    return x.reshape(n, -1)
-
-
-def retrieval_plans(clips: dict, tasks_of_clips: list, train_loader, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """For each clip the nearest training clip of the same task by `retrieval_features` of the
-    conditioning frames; returns (plans [N, K, H, W, 4] = clip's conditioning frame + the neighbour's
-    change, clipped to [-1, 1]; the neighbours' anchor rows [N]). Raises ValueError when a task has
-    no training clip."""
-    table = train_loader.table
-    anchor_task = np.asarray(table.seg_task, dtype=object)[table.frame_seg[train_loader.anchors]]
-    cond = clips["cond_rgbd"]
-    query = retrieval_features(cond)
-    rows = np.empty(len(cond), np.int64)
-    for task in sorted(set(tasks_of_clips)):
-        cand = np.flatnonzero(anchor_task == task)
-        if cand.size == 0:
-            raise ValueError(f"no training clip of task {task!r} to retrieve from")
-        feats = np.concatenate([retrieval_features(train_loader.clips_at(cand[lo:lo + chunk])["cond_rgbd"])
-                                for lo in range(0, cand.size, chunk)])
-        mine = [i for i, t in enumerate(tasks_of_clips) if t == task]
-        d = ((query[mine, None, :] - feats[None]) ** 2).sum(-1)
-        rows[mine] = cand[np.argmin(d, axis=1)]
-    nb = train_loader.clips_at(rows)
-    plans = np.clip(cond[:, None] + (nb["frames_rgbd"] - nb["cond_rgbd"][:, None]), -1.0, 1.0)
-    return plans, rows
 
 
 def score(pred_rgb, pred_depth, true_rgb, true_depth, policy=None, cond_rgb=None, cond_depth=None) -> dict:
@@ -217,16 +180,21 @@ def main(argv=None):
                 report["methods"]["true_one_ahead"] = score(ahead(t_rgb), ahead(t_d), t_rgb, t_d, policy,
                                                             cond_rgb=c_rgb, cond_depth=c_d)
             if a.retrieval:
-                train_table = FrameTable.load(a.data, "train", height=size, width=size)
-                train_loader = PlannerClipLoader(train_table, 1, num_frames=planner.num_frames, stride=loader.stride,
-                                                 stats=stats["dataset"])
+                from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner
+                from clover_jax.envs import tasks as tasks_lib
+
+                ret = RetrievalPlanner(FrameTable.load(a.data, "train", height=size, width=size),
+                                       num_frames=planner.num_frames, stride=loader.stride, stats=stats["dataset"],
+                                       require_all_tasks=False)
                 rows, _ = loader.sample_ids(0)
-                clip_tasks = [table.seg_task[s] for s in table.frame_seg[loader.anchors[rows]]]
-                plans, nb_rows = retrieval_plans(clips, clip_tasks, train_loader)
-                r_rgb, r_d = denormalize_planner_frames(plans, norm)
-                report["methods"]["retrieval"] = score(r_rgb, r_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
-                report["retrieval"] = {"train_clips": train_loader.num_anchors,
-                                       "neighbour_rows": [int(r) for r in nb_rows]}
+                tids = jnp.asarray([tasks_lib.task_index(table.seg_task[s])
+                                    for s in table.frame_seg[loader.anchors[rows]]], jnp.int32)
+                now = Observed(obs={"rgb": jnp.asarray(c_rgb), "depth": jnp.asarray(c_d)})
+                r = jax.jit(ret.plan)(ret.params, tids, now)
+                report["methods"]["retrieval"] = score(np.asarray(r["rgb"]), np.asarray(r["depth"]), t_rgb, t_d, policy,
+                                                       cond_rgb=c_rgb, cond_depth=c_d)
+                report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool,
+                                       "tasks_without_clips": ret.tasks_without_clips}
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
         guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
         gen = []

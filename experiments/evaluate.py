@@ -238,7 +238,7 @@ def record_videos(env, controller, rows: list, chains: list, *, seed: int, budge
 
 
 def build_controller(planner_kind: str, cfg, env, *, size: int):
-    """The FeedbackController of `planner_kind` ("oracle" | "diffusion"), or the BCController (None),
+    """The FeedbackController of `planner_kind` ("oracle" | "diffusion" | "retrieval"), or the BCController (None),
     wrapped in `ExpertAssist` when control.expert_assist names a source and in `ArmGain` when
     control.arm_gain is set (diagnostics, off by default)."""
     ctrl = _build_controller(planner_kind, cfg, env, size=size)
@@ -280,6 +280,15 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         planner = OraclePlanner(expert_env, num_frames=c.num_subgoals, stride=c.stride, memory=bool(c.oracle_memory),
                                 expert=ScriptedExpert(expert_env, regrasp_on_miss=bool(c.oracle_regrasp)),
                                 replan_on_retry=bool(c.oracle_replan_on_retry))
+    elif planner_kind == "retrieval":
+        from clover_jax.control.retrieval_planner import retrieval_planner_from_dataset
+
+        from clover_jax.envs import scene
+
+        planner = retrieval_planner_from_dataset(str(cfg.retrieval_data), size, num_frames=c.num_subgoals,
+                                                 stride=c.stride)
+        scene.check_appearance(planner.dataset_stats, f"the retrieval planner's data {cfg.retrieval_data!r}",
+                               env.config.appearance())
     else:
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
 
@@ -327,6 +336,12 @@ def check_config(cfg) -> list:
         raise ValueError("control.num_subgoals and control.stride must be >= 1")
     if cfg.control.max_plans_per_step < 0:
         raise ValueError("control.max_plans_per_step must be >= 0")
+    if any(r.planner == "retrieval" for r in rows):
+        from clover_jax.data.rlds_format import open_split
+
+        if not cfg.retrieval_data:
+            raise ValueError("control.ablation_planner = 'retrieval' needs retrieval_data (a dataset path)")
+        open_split(str(cfg.retrieval_data), "train")  # a missing or incomplete dataset is refused here
     if cfg.control.expert_assist:
         check_source(str(cfg.control.expert_assist))
     if tuple(cfg.control.arm_gain):

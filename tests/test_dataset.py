@@ -608,28 +608,50 @@ def test_repeat_tasks_lists_the_pairs_of_matching_segments_that_many_times(table
         PolicyPairLoader(table, 8, repeat_tasks=absent, task_repeat=2)
 
 
-def test_retrieval_baseline_finds_a_clip_in_its_own_table_through_a_desk_colour_change(table):
-    """eval_planner --retrieval: a clip queried against the table it came from retrieves itself
-    (its plan is its own future), also after a uniform colour shift (the desk colour drops out of
-    the features); clips_at checks its rows; a task without training clips is an error."""
-    from experiments.eval_planner import retrieval_features, retrieval_plans
+def test_retrieval_planner_finds_a_clip_in_its_own_table_through_a_desk_colour_change(table):
+    """RetrievalPlanner (eval_planner --retrieval, ablation_planner=retrieval): a clip's start frame
+    shown to a planner over the table it came from retrieves a clip with the same features, whose
+    plan is that clip's own future; a uniform colour shift leaves the features as they are (the desk
+    colour drops out); a task without clips is an error, or a copy-frame plan when allowed."""
+    import types
 
-    ld = PlannerClipLoader(table, 6, seed=3, num_frames=3, stride=2, encoder=HashEncoder())
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner, retrieval_features
+    from clover_jax.data.loaders import denormalize_planner_frames
+    from clover_jax.envs import tasks
+
+    with pytest.raises(ValueError, match="no training clip of task"):
+        RetrievalPlanner(table, num_frames=3, stride=2)
+    with pytest.warns(UserWarning, match="copy-frame plans"):
+        planner = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False)
+    assert planner.tasks_without_clips and set(planner.tasks_without_clips).isdisjoint(table.seg_task)
+    ld = PlannerClipLoader(table, 6, seed=3, num_frames=3, stride=2, encoder=HashEncoder(), stats=None)
+    assert planner.num_clips == ld.num_anchors
     rows, _ = ld.sample_ids(0)
     clips = ld.clips_at(rows)
     np.testing.assert_array_equal(clips["frames_rgbd"], ld.batch_at(0)["frames_rgbd"])
-    tasks_of = [table.seg_task[s] for s in table.frame_seg[ld.anchors[rows]]]
-    plans, got = retrieval_plans(clips, tasks_of, ld)
-    feats = retrieval_features(ld.clips_at(np.arange(ld.num_anchors))["cond_rgbd"])
-    same = [np.all(feats[r] == feats[q]) for r, q in zip(got, rows)]  # a twin start frame may be found instead
-    assert all(same)
+    tids = jnp.asarray([tasks.task_index(table.seg_task[s]) for s in table.frame_seg[ld.anchors[rows]]], jnp.int32)
+    rgb, depth = denormalize_planner_frames(clips["cond_rgbd"], planner.norm)
+    now = Observed(obs={"rgb": jnp.asarray(rgb), "depth": jnp.asarray(depth)})
+    got = np.asarray(jax.jit(planner.neighbours)(planner.params, tids, jnp.asarray(clips["cond_rgbd"])))
+    feats = np.asarray(planner.params["feats"])
+    np.testing.assert_allclose(feats[got], feats[rows], atol=1e-5)  # a twin start frame may be found instead
     exact = got == rows
     assert exact.any()
-    np.testing.assert_allclose(plans[exact], clips["frames_rgbd"][exact], atol=1e-6)
-    shifted = dict(clips, cond_rgbd=clips["cond_rgbd"] + np.float32(0.1) * np.array([1, -1, 1, 0], np.float32))
-    np.testing.assert_allclose(retrieval_features(shifted["cond_rgbd"]), retrieval_features(clips["cond_rgbd"]),
-                               atol=1e-5)
-    with pytest.raises(ValueError, match="no training clip of task"):
-        retrieval_plans(clips, ["not_a_task"] * len(rows), ld)
+    plan = jax.jit(planner.plan)(planner.params, tids, now)
+    assert plan["rgb"].shape == rgb.shape[:1] + (3,) + rgb.shape[1:] and plan["rgb"].dtype == jnp.uint8
+    t_rgb, t_d = denormalize_planner_frames(clips["frames_rgbd"], planner.norm)
+    np.testing.assert_allclose(np.asarray(plan["rgb"])[exact].astype(int), t_rgb[exact].astype(int), atol=1)
+    np.testing.assert_allclose(np.asarray(plan["depth"])[exact], t_d[exact], atol=1e-3)
+    shifted = clips["cond_rgbd"] + np.float32(0.1) * np.array([1, -1, 1, 0], np.float32)
+    np.testing.assert_allclose(retrieval_features(shifted), retrieval_features(clips["cond_rgbd"]), atol=1e-5)
+    absent = next(i for i, t in enumerate(tasks.TASK_NAMES) if t not in set(table.seg_task))
+    copy = jax.jit(planner.plan)(planner.params, jnp.full_like(tids, absent), now)
+    np.testing.assert_array_equal(np.asarray(copy["rgb"]), np.repeat(np.asarray(rgb)[:, None], 3, axis=1))
     with pytest.raises(ValueError, match="anchor rows"):
         ld.clips_at(np.array([ld.num_anchors]))
+    with pytest.raises(ValueError, match="px frames"):
+        planner.plan(planner.params, tids, types.SimpleNamespace(obs={"rgb": jnp.zeros((6, 8, 8, 3), jnp.uint8),
+                                                                      "depth": jnp.ones((6, 8, 8))}))

@@ -50,6 +50,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.idm_ckpt = defaults.IDM_CHECKPOINT
     c.bc_ckpt = defaults.BC_CHECKPOINT
     c.planner_ckpt = defaults.PLANNER_CHECKPOINT
+    # the dataset whose train split the retrieval planner plans from (control.ablation_planner = "retrieval",
+    # a diagnostic baseline beyond the paper: clover_jax.control.retrieval_planner)
+    c.retrieval_data = "data/clover_rlds/1.0.0"
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
     # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The
@@ -93,7 +96,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # beyond the paper (needs oracle_memory): a new plan at the next step whenever a shadow expert starts its
     # program over (clover_jax.control.oracle_planner, replan_on_retry); False: the plan in force runs out first
     c.control.oracle_replan_on_retry = False
-    c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion
+    c.control.ablation_planner = "oracle"  # planner of open_loop / no_replan / timeout: oracle | diffusion | retrieval
     c.control.gripper_close_threshold = -1.0  # < 0: the checkpoint's
     c.control.gripper_open_threshold = -1.0  # >= 0: gripper hysteresis, a closed gripper opens below this P(close)
     # > 0 (metres; needs the hysteresis or gripper_release_ckpt): it holds only while the fingers' opening

@@ -28,7 +28,7 @@ from clover_jax.control.closed_loop import (check_gripper_settle, check_min_dwel
                                            check_stall, reach_query_code, STALL_EPS)
 
 METHODS = ("clover", "clover_oracle", "open_loop", "no_replan", "timeout", "bc")
-PLANNERS = ("oracle", "diffusion")
+PLANNERS = ("oracle", "diffusion", "retrieval")
 
 
 @dataclasses.dataclass(frozen=True)

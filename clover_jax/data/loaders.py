@@ -540,6 +540,23 @@ def _jnp():
     return jnp
 
 
+def planner_clip_anchors(table: FrameTable, num_frames: int, stride: int) -> np.ndarray:
+    """Global frame indices int64 [N] where a planner clip may start: every frame of a segment whose
+    K = num_frames frames at `stride` fit before the segment's last frame, or the segment's first
+    frame when none does."""
+    span = int(num_frames) * int(stride)
+    starts = [np.arange(s, max(s, e - 1 - span) + 1) for s, e in zip(table.seg_start, table.seg_end)]
+    return np.concatenate(starts).astype(np.int64)
+
+
+def planner_clip_frames(table: FrameTable, anchors: np.ndarray, num_frames: int, stride: int) -> np.ndarray:
+    """Frame indices int64 [N, K] of the clips starting at `anchors`: t + j * stride, j = 1..K,
+    clamped to the segment's last frame."""
+    anchors = np.asarray(anchors, np.int64)
+    last = table.seg_end[table.frame_seg[anchors]] - 1
+    return np.minimum(anchors[:, None] + int(stride) * np.arange(1, int(num_frames) + 1)[None], last[:, None])
+
+
 class PlannerClipLoader(_IndexedLoader):
     """Batches of planner clips (see module docstring).
 
@@ -564,9 +581,7 @@ class PlannerClipLoader(_IndexedLoader):
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
         self.num_frames, self.stride = int(num_frames), int(stride)
-        span = self.num_frames * self.stride
-        starts = [np.arange(s, max(s, e - 1 - span) + 1) for s, e in zip(table.seg_start, table.seg_end)]
-        self.anchors = np.concatenate(starts).astype(np.int64)
+        self.anchors = planner_clip_anchors(table, self.num_frames, self.stride)
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_percentiles",))
         self.norm = planner_depth_norm(self.stats)
         self.depth_lo, self.depth_hi = self.norm["depth_lo"], self.norm["depth_hi"]
@@ -597,8 +612,7 @@ class PlannerClipLoader(_IndexedLoader):
     def _gather(self, rows: np.ndarray, epochs: np.ndarray) -> dict:
         t = self.anchors[rows]
         seg = self.table.frame_seg[t]
-        last = self.table.seg_end[seg] - 1
-        fut = np.minimum(t[:, None] + self.stride * np.arange(1, self.num_frames + 1)[None], last[:, None])
+        fut = planner_clip_frames(self.table, t, self.num_frames, self.stride)
         sent = self.table.seg_sentence[seg]
         B, K, H, W = len(t), self.num_frames, self.table.height, self.table.width
         return {"cond_rgbd": self._rgbd(t), "frames_rgbd": self._rgbd(fut.ravel()).reshape(B, K, H, W, 4),

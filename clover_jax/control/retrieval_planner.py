@@ -1,0 +1,131 @@
+"""A planner without a generative model: the motion of the most similar demonstration (a diagnostic
+baseline beyond the paper).
+
+    plan(params, task_ids int32 [B], states State [B], rng=None)
+        -> {"rgb": uint8 [B, K, H, W, 3], "depth": float32 [B, K, H, W] (metres)}
+
+the interface of `OraclePlanner` and `DiffusionPlanner`. For each episode it takes, among the
+training clips of the episode's task, the one whose conditioning frame is nearest to the current
+observation by `retrieval_features` (depth and the RGB's deviation from the frame's own median
+colour, so the desk's colour, which differs between scenes, drops out), and adds that clip's
+change against its own conditioning frame to the current frame (in the planner's normalised
+RGB-D space, clipped to [-1, 1]). Clips are those of `PlannerClipLoader` (frames t + j * stride,
+j = 1..K, clamped to the segment's last frame).
+
+What it measures: how far "the demonstrations' motion from the most similar start" steers the
+IDM, i.e. how predictable the future is from one frame and the task at this data size, without
+any learning. `params` hold the whole training split (frames and features), passed to the jitted
+controller as arguments, never as constants.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
+from clover_jax.envs import tasks
+
+
+@struct.dataclass
+class Observed:
+    """States reduced to what a planner reads, for planning outside the env: obs = {"rgb": uint8
+    [B, H, W, 3], "depth": float32 metres [B, H, W]}."""
+
+    obs: dict
+
+
+def retrieval_features(rgbd, pool: int = 2):
+    """Nearest-neighbour features of planner frames [N, H, W, 4] (normalised, [-1, 1]; numpy or jax)
+    -> float32 [N, F]: depth and RGB minus each frame's per-channel median, average-pooled
+    `pool` x `pool` (an odd trailing row / column dropped)."""
+    xp = jnp if isinstance(rgbd, jax.Array) else np
+    n, h, w, _ = rgbd.shape
+    x = xp.asarray(rgbd, dtype=xp.float32)
+    med = xp.median(x[..., :3].reshape(n, -1, 3), axis=1)
+    x = xp.concatenate([x[..., :3] - med[:, None, None, :], x[..., 3:]], axis=-1)
+    x = x[:, : h - h % pool, : w - w % pool]
+    x = x.reshape(n, h // pool, pool, w // pool, pool, 4).mean(axis=(2, 4))
+    return x.reshape(n, -1)
+
+
+class RetrievalPlanner:
+    """See the module docstring.
+
+    table: a `FrameTable` of the training split; num_frames K, stride: the clips' shape; stats:
+    normalisation statistics (default: the table's `dataset_statistics`); pool: feature pooling.
+    A task without a training clip is a ValueError, unless require_all_tasks=False: then its
+    episodes get the current frame as every sub-goal (a copy-frame plan).
+    """
+
+    def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = 2,
+                 require_all_tasks: bool = True, chunk: int = 2048):
+        from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
+
+        if table.goal_last.any():
+            raise ValueError(f"{table.path!r} holds relabelling data (pair_goal 'last_frame'), not demonstration videos")
+        self.num_frames, self.stride, self.pool = int(num_frames), int(stride), int(pool)
+        self.dataset_stats = stats if stats is not None else dataset_statistics(table)
+        self.norm = planner_depth_norm(self.dataset_stats)
+        anchors = planner_clip_anchors(table, self.num_frames, self.stride)
+        fut = planner_clip_frames(table, anchors, self.num_frames, self.stride)
+        names = np.asarray(table.seg_task, dtype=object)[table.frame_seg[anchors]]
+        missing = [t for t in tasks.TASK_NAMES if t not in set(names)]
+        if missing and require_all_tasks:
+            raise ValueError(f"no training clip of task(s) {missing} in {table.path!r} ({table.split})")
+        if missing:
+            warnings.warn(f"no training clip of task(s) {missing} in {table.path!r} ({table.split}): their "
+                          "episodes get copy-frame plans", stacklevel=2)
+        self.tasks_without_clips = missing
+        feats = np.concatenate([
+            retrieval_features(normalize_planner_frames(table.rgb[anchors[lo:lo + chunk]],
+                                                        table.depth[anchors[lo:lo + chunk]], self.norm), self.pool)
+            for lo in range(0, len(anchors), chunk)])
+        self.image_size = int(table.height)
+        self.params = {"rgb": jnp.asarray(table.rgb), "depth": jnp.asarray(table.depth, jnp.float32),
+                       "feats": jnp.asarray(feats), "feat_sq": jnp.asarray((feats ** 2).sum(-1)),
+                       "task": jnp.asarray([tasks.task_index(t) for t in names], jnp.int32),
+                       "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
+                       "has_clip": jnp.asarray([t not in missing for t in tasks.TASK_NAMES])}
+        self.num_clips = int(len(anchors))
+
+    def _frames(self, params, idx):
+        return normalize_planner_frames(params["rgb"][idx], params["depth"][idx], self.norm)
+
+    def neighbours(self, params, task_ids, rgbd) -> jax.Array:
+        """Rows [B] of the nearest same-task clips to normalised frames rgbd [B, H, W, 4]."""
+        q = retrieval_features(rgbd, self.pool)
+        d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
+        d = jnp.where(params["task"][None] == task_ids[:, None], d, jnp.inf)
+        return jnp.argmin(d, axis=1)
+
+    def plan(self, params, task_ids, states, rng=None) -> dict[str, Any]:
+        rgb, depth = states.obs["rgb"], states.obs["depth"]
+        if rgb.shape[1:3] != (self.image_size, self.image_size):
+            raise ValueError(f"the retrieval planner holds {self.image_size} px frames, got observations "
+                             f"of {rgb.shape[1]}x{rgb.shape[2]}")
+        cur = normalize_planner_frames(rgb, depth, self.norm)
+        task_ids = jnp.asarray(task_ids, jnp.int32)
+        j = self.neighbours(params, task_ids, cur)
+        nb_cond = self._frames(params, params["cond"][j])
+        nb_fut = self._frames(params, params["fut"][j])
+        change = jnp.where(params["has_clip"][task_ids][:, None, None, None, None], nb_fut - nb_cond[:, None], 0.0)
+        out = jnp.clip(cur[:, None] + change, -1.0, 1.0)
+        rgb_out, depth_out = denormalize_planner_frames(out, self.norm)
+        return {"rgb": rgb_out, "depth": depth_out}
+
+
+def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8, stride: int = 5,
+                                   split: str = "train", require_all_tasks: bool = False) -> RetrievalPlanner:
+    """A RetrievalPlanner over split `split` of the dataset at `path`, decoded at `size` px (tasks
+    the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks)."""
+    from clover_jax.data.loaders import FrameTable
+
+    if not path:
+        raise ValueError("the retrieval planner needs a dataset path (config: retrieval_data)")
+    return RetrievalPlanner(FrameTable.load(path, split, height=size, width=size), num_frames=num_frames,
+                            stride=stride, require_all_tasks=require_all_tasks)
