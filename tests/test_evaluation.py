@@ -167,6 +167,18 @@ def test_bad_method_settings_are_clear_errors():
     tool.d_s_relative = True
     with pytest.raises(ValueError, match="does not combine"):
         methods_lib.expand_methods(["clover_oracle"], tool)
+    # the retrieval planner needs a dataset, checked before anything loads
+    from clover_jax.data.rlds_format import DatasetFormatError
+    from experiments.evaluate import check_config
+
+    cfg = eval_config("cpu")
+    cfg.methods, cfg.control.ablation_planner, cfg.retrieval_data = "timeout", "retrieval", ""
+    assert methods_lib.expand_methods(["timeout"], cfg.control)[0].planner == "retrieval"
+    with pytest.raises(ValueError, match="needs retrieval_data"):
+        check_config(cfg)
+    cfg.retrieval_data = "/nonexistent/clover_rlds"
+    with pytest.raises(DatasetFormatError, match="does not exist"):
+        check_config(cfg)
 
 
 def _controller(idm, **kw):
