@@ -282,7 +282,6 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
                                 replan_on_retry=bool(c.oracle_replan_on_retry))
     elif planner_kind == "retrieval":
         from clover_jax.control.retrieval_planner import retrieval_planner_from_dataset
-
         from clover_jax.envs import scene
 
         planner = retrieval_planner_from_dataset(str(cfg.retrieval_data), size, num_frames=c.num_subgoals,

@@ -66,15 +66,18 @@ class RetrievalPlanner:
                  require_all_tasks: bool = True, chunk: int = 2048):
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
 
-        if table.goal_last.any():
-            raise ValueError(f"{table.path!r} holds relabelling data (pair_goal 'last_frame'), not demonstration videos")
+        if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
+            from clover_jax.data.rlds_format import DatasetFormatError
+
+            raise DatasetFormatError(f"{table.path!r} holds relabelling data (pair_goal 'last_frame'), not demonstration videos")
         self.num_frames, self.stride, self.pool = int(num_frames), int(stride), int(pool)
         self.dataset_stats = stats if stats is not None else dataset_statistics(table)
         self.norm = planner_depth_norm(self.dataset_stats)
         anchors = planner_clip_anchors(table, self.num_frames, self.stride)
         fut = planner_clip_frames(table, anchors, self.num_frames, self.stride)
         names = np.asarray(table.seg_task, dtype=object)[table.frame_seg[anchors]]
-        missing = [t for t in tasks.TASK_NAMES if t not in set(names)]
+        present = set(names)
+        missing = [t for t in tasks.TASK_NAMES if t not in present]
         if missing and require_all_tasks:
             raise ValueError(f"no training clip of task(s) {missing} in {table.path!r} ({table.split})")
         if missing:
@@ -90,7 +93,7 @@ class RetrievalPlanner:
                        "feats": jnp.asarray(feats), "feat_sq": jnp.asarray((feats ** 2).sum(-1)),
                        "task": jnp.asarray([tasks.task_index(t) for t in names], jnp.int32),
                        "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
-                       "has_clip": jnp.asarray([t not in missing for t in tasks.TASK_NAMES])}
+                       "has_clip": jnp.asarray([t in present for t in tasks.TASK_NAMES])}
         self.num_clips = int(len(anchors))
 
     def _frames(self, params, idx):
