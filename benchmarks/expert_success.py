@@ -72,24 +72,20 @@ def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0,
     pre_id = jnp.asarray(pre)
     stack_id = tasks.task_index("stack_block")
 
-    def run_all(keys, task_id, pre_task, c):
-        where = lambda m, a, b: jax.tree.map(lambda x, y: jnp.where(m.reshape(m.shape + (1,) * (x.ndim - 1)), x, y), a, b)
-        st = jax.vmap(env.reset)(keys, c)
-        has_pre = pre_task >= 0
-        r0 = rollout_subtask(env, expert, jnp.maximum(pre_task, 0), st, budget, active=has_pre)
-        st = where(has_pre, r0.final, st)
-        # unstack needs a stack after the lift
-        is_unstack = task_id == tasks.task_index("unstack_block")
-        r1 = rollout_subtask(env, expert, jnp.full_like(task_id, stack_id), st, budget, active=is_unstack & r0.success)
-        st = where(is_unstack, r1.final, st)
-        pre_ok = jnp.where(has_pre, r0.success, True) & jnp.where(is_unstack, r1.success, True)
-        r = rollout_subtask(env, expert, task_id, st, budget)
-        return r.success, pre_ok, r.steps
-
-    f = jax.jit(run_all)
+    # one compiled subtask program, run three times: an inactive row does not move, so each phase's
+    # final states are the next phase's starts (three inlined loops cost three times the compile)
+    reset = jax.jit(jax.vmap(env.reset))
+    sub = jax.jit(lambda task_id, st, active: rollout_subtask(env, expert, task_id, st, budget, active=active))
     t0 = time.time()
-    ok, pre_ok, steps = f(jax.random.split(jax.random.PRNGKey(seed), len(names)), tid, pre_id, cond)
-    ok, pre_ok, steps = np.asarray(ok), np.asarray(pre_ok), np.asarray(steps)
+    st = reset(jax.random.split(jax.random.PRNGKey(seed), len(names)), cond)
+    has_pre = np.asarray(pre_id) >= 0
+    r0 = sub(jnp.maximum(pre_id, 0), st, jnp.asarray(has_pre))
+    # unstack needs a stack after the lift
+    is_unstack = np.asarray(tid) == tasks.task_index("unstack_block")
+    r1 = sub(jnp.full_like(tid, stack_id), r0.final, jnp.asarray(is_unstack & np.asarray(r0.success)))
+    pre_ok = np.where(has_pre, np.asarray(r0.success), True) & np.where(is_unstack, np.asarray(r1.success), True)
+    r = sub(tid, r1.final, jnp.ones(len(names), bool))
+    ok, steps = np.asarray(r.success), np.asarray(r.steps)
     print(f"scene {scene}: {len(names)} episodes in {time.time() - t0:.0f} s (incl. compile)", flush=True)
     out = {}
     for name in tasks.TASK_NAMES:

@@ -8,6 +8,7 @@ it on by itself: only `__main__` blocks and the test set-up call `enable_compila
 """
 from __future__ import annotations
 
+import contextlib
 import os
 
 OFF = ("", "0", "off", "none", "false")
@@ -26,3 +27,20 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
+
+
+@contextlib.contextmanager
+def xla_optimizations(enabled: bool):
+    """Within the block, compile with XLA's backend optimisations on (the default) or mostly off
+    (`jax_disable_most_optimizations`; restored afterwards). Off compiles ~30% faster and runs MJX
+    physics 2-3x slower: the test suite compiles model programs that way and runs long physics
+    rollouts (dataset generation, the expert sweep) with the optimisations on. The setting is part
+    of the persistent cache's key, so the two kinds of executable never mix there."""
+    import jax
+
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", not enabled)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)

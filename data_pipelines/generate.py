@@ -66,11 +66,12 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.rot_scale = env_lib.ROT_SCALE
     if preset == "tiny":
         c.image_size = 16
-        c.episodes_per_scene = 4
+        c.episodes_per_scene = 2
         c.val_episodes_per_scene = 2
-        c.batch_size = 4
-        c.episodes_per_shard = 2
+        c.batch_size = 2
+        c.episodes_per_shard = 1
         c.subtask_budget = 200
+        c.length_probs = (0.0, 1.0, 0.0, 0.0, 0.0)  # two subtasks each: segment boundaries, a short test
         c.train_scenes = "A"
         c.val_scenes = "A"  # one scene, so the test compiles the recorder once (presets cpu / paper keep D)
     elif preset == "paper":

@@ -608,7 +608,7 @@ def test_oracle_planner_frames_are_the_experts_future(env16):
     planner = OraclePlanner(env16, num_frames=3, stride=2)
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
-    st = env16.reset(jax.random.PRNGKey(0), cond)
+    st = jax.jit(env16.reset)(jax.random.PRNGKey(0), cond)
     tid = jnp.int32(tasks.task_index("open_drawer"))
     plan = jax.jit(planner.plan)(planner.params, tid[None], jax.tree.map(lambda x: x[None], st))
     _, (obs, _, _) = jax.jit(lambda s: rollout_subtask(env16, ScriptedExpert(env16), tid[None], s, budget=6,
@@ -639,7 +639,7 @@ def test_oracle_planner_with_memory_continues_the_experts_program(env16):
 
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
-    st = jax.tree.map(lambda x: x[None], env16.reset(jax.random.PRNGKey(0), cond))
+    st = jax.tree.map(lambda x: x[None], jax.jit(env16.reset)(jax.random.PRNGKey(0), cond))
     tid = jnp.asarray([tasks.task_index("lift_red_block_table")], jnp.int32)
     n, stride, k = 12, 2, 3
     keep = lambda before, action, after, run, cs: (before, after.obs["rgb"])
@@ -668,7 +668,8 @@ def _batched_subtask(env16, ctrl, budget=5):
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
     # B = 3: not 2, the size of a PRNG key, so a batch-level leaf in the loop state cannot pass unnoticed
-    st = jax.vmap(env16.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), cond)
+    # jitted: an eager (op-by-op) MJX reset costs more than compiling it
+    st = jax.jit(jax.vmap(env16.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), 3), cond)
     tid = jnp.full((3,), tasks.task_index("open_drawer"), jnp.int32)
     active = jnp.array([True, False, True])
     res = jax.jit(lambda s: rollout_subtask(env16, ctrl, tid, s, budget=budget, active=active))(st)

@@ -65,7 +65,10 @@ def test_reset_follows_condition(env, batched):
         _cond(block_location=[LOC_SLIDER_RIGHT, LOC_TABLE, LOC_SLIDER_LEFT]),
         _cond(drawer="open", block_location=[LOC_TABLE, LOC_TABLE, LOC_DRAWER]),
     ]
-    st = reset(jax.random.split(jax.random.PRNGKey(0), 4), _stack(conds))
+    # two batches of 2: every test here resets B = 2 envs, one compiled program
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    halves = [reset(keys[i : i + 2], _stack(conds[i : i + 2])) for i in (0, 2)]
+    st = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), *halves)
     so = np.asarray(st.obs["scene_obs"])
     ro = np.asarray(st.obs["robot_obs"])
     assert so.shape == (4, layout.SCENE_OBS_DIM) and ro.shape == (4, layout.ROBOT_OBS_DIM)
@@ -120,7 +123,7 @@ def test_action_moves_tcp_and_gripper(env, batched):
 
 
 def test_wrong_action_shape_is_an_error(env):
-    st = env.reset(jax.random.PRNGKey(0))
+    st = jax.eval_shape(env.reset, jax.random.PRNGKey(0))  # shapes suffice; an eager MJX reset is slow
     with pytest.raises(ValueError, match=r"action must have shape \(7,\)"):
         jax.eval_shape(env.step, st, jnp.zeros(6))
 
@@ -182,7 +185,7 @@ def _random_stress(env, batched, scan_random, n_steps, batch):
         _cond(block_location=[LOC_SLIDER_LEFT, LOC_TABLE, LOC_TABLE]),
     ] * (batch // 2))
     st = reset(jax.random.split(jax.random.PRNGKey(6), batch), conds)
-    chunk = 100
+    chunk = 20  # the scan length test_same_seed_same_trajectory compiles
     for k in range(n_steps // chunk):
         st, tcp = scan_random(st, jax.random.PRNGKey(100 + k), 1.0, chunk)
         assert np.isfinite(np.asarray(st.data.qpos)).all() and np.isfinite(np.asarray(st.data.qvel)).all()

@@ -5,12 +5,14 @@ import numpy as np
 import pytest
 
 from benchmarks.expert_success import per_task_success
+from clover_jax.compile_cache import xla_optimizations
 from clover_jax.envs import tasks
 
 
 @pytest.fixture(scope="session")
 def scene_a_results():
-    return per_task_success("A", seeds=1, budget=240, seed=0)
+    with xla_optimizations(True):  # ~1000 batched physics steps: worth XLA's optimisations
+        return per_task_success("A", seeds=1, budget=240, seed=0)
 
 
 def test_every_task_has_an_expert_episode(scene_a_results):
@@ -59,7 +61,7 @@ def test_regrasp_on_miss_replans_once_a_grasp_closes_on_nothing():
     env = PlayTableEnv("A", EnvConfig())
     cond = InitialCondition.from_numeric(dict(led=0, lightbulb=0, slider="right", drawer="closed",
                                               block_location=[0, 0, 0]))
-    apart = env.reset(jax.random.PRNGKey(0), cond)
+    apart = jax.jit(env.reset)(jax.random.PRNGKey(0), cond)
     assert float(apart.info["robot_obs"][layout.GRIPPER_WIDTH]) > layout.HOLD_MIN_WIDTH
     # the fingers as they stand after closing on nothing (the rule reads only their width)
     shut = apart.replace(info={**apart.info, "robot_obs": apart.info["robot_obs"].at[layout.GRIPPER_WIDTH].set(0.002)})

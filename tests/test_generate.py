@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from clover_jax.compile_cache import xla_optimizations
 from clover_jax.envs import tasks
 from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
 from clover_jax.language import instructions
@@ -26,7 +27,8 @@ def _field(steps, *path):
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("rlds") / "clover_rlds" / "1.0.0"
     cfg = generate.get_config("tiny")
-    summary = generate.generate(cfg, str(out), progress=False)
+    with xla_optimizations(True):  # hundreds of rendered physics steps: worth XLA's optimisations
+        summary = generate.generate(cfg, str(out), progress=False)
     return cfg, out, summary
 
 
@@ -75,44 +77,61 @@ def test_loaders_on_generated_data(tiny_dataset):
 
 
 def test_replay_reproduces_success(tiny_dataset):
-    """Replay every recorded train episode's actions from its recorded start state.
+    """Replay the recorded train episodes' actions from their recorded starts, batched as they were
+    generated (the generator's batch size, one vmapped env): every recorded state is reproduced,
+    so obs t is the state action t was taken in, and every recorded segment success is a real one.
+    (Unbatched, the replay is another XLA program: float round-off differs and contact-rich
+    segments can drift apart.)"""
+    with xla_optimizations(True):  # as the data was generated
+        _replay_reproduces_success(tiny_dataset)
 
-    Alignment (obs t is the state action t was taken in) must be exact over the first steps.
-    Contact-rich segments are chaotic: generation ran vmapped inside a different XLA program than
-    this unbatched replay, float round-off differs and can grow into a different outcome, so we
-    ask that most (not all) recorded successes are reproduced."""
+
+def _replay_reproduces_success(tiny_dataset):
     import tensorflow_datasets as tfds
 
     cfg, out, _ = tiny_dataset
     ds = tfds.builder_from_directory(str(out)).as_data_source("train")
     specs = {f"train-A-{s['index']:06d}": s for s in generate.episode_plan(cfg, 0, "train", cfg.episodes_per_scene)}
-    env = PlayTableEnv("A", EnvConfig(image_size=0))
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
-    total = reproduced = 0
-    for e in range(len(ds)):
-        ep = ds[e]
+    episodes = [ds[e] for e in range(len(ds))]
+    assert 1 <= len(episodes) <= cfg.batch_size
+    rows = episodes + [episodes[-1]] * (cfg.batch_size - len(episodes))  # the generator's batch shape
+    row_specs = []
+    for ep in rows:
         eid = ep["episode_metadata"]["episode_id"]
-        spec = specs[eid.decode() if isinstance(eid, bytes) else str(eid)]
-        st = reset(jax.random.split(jax.random.PRNGKey(spec["seed"]))[0], InitialCondition.from_numeric(spec["condition"]))
-        steps = list(ep["steps"])
-        rec_scene = _field(steps, "observation", "scene_obs")
-        actions = _field(steps, "action")
-        seg = _field(steps, "segment_index")
-        ends = [int(t) for t in np.flatnonzero(np.diff(seg))] + [len(actions) - 1]  # last step of each segment
-        start = env.oracle_info(st)
-        done = set()
-        for t in range(len(actions)):
-            if t < 20:
-                np.testing.assert_allclose(np.asarray(st.obs["scene_obs"]), rec_scene[t], atol=1e-4)
-            st = step(st, jnp.asarray(actions[t]))
-            k = int(seg[t])
-            if ends[k] - 3 <= t and bool(tasks.task_success(tasks.task_index(spec["tasks"][k]), start, env.oracle_info(st))):
-                done.add(k)
-            if t == ends[k]:
-                start = env.oracle_info(st)
-        total += len(ends)
-        reproduced += len(done)
-    assert total >= 1 and reproduced >= 0.75 * total, f"replay reproduced {reproduced} of {total} segment successes"
+        row_specs.append(specs[eid.decode() if isinstance(eid, bytes) else str(eid)])
+    env = PlayTableEnv("A", EnvConfig(image_size=0))
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    oracle = jax.jit(jax.vmap(env.oracle_info))
+    keys = jnp.stack([jax.random.split(jax.random.PRNGKey(sp["seed"]))[0] for sp in row_specs])
+    conds = [InitialCondition.from_numeric(sp["condition"]) for sp in row_specs]
+    st = reset(keys, jax.tree.map(lambda *x: jnp.stack(x), *conds))
+    steps = [list(ep["steps"]) for ep in rows]
+    rec_scene = [_field(s, "observation", "scene_obs") for s in steps]
+    actions = [_field(s, "action") for s in steps]
+    seg = [_field(s, "segment_index") for s in steps]
+    ends = [[int(t) for t in np.flatnonzero(np.diff(g))] + [len(g) - 1] for g in seg]  # last step of each segment
+    info = jax.device_get(oracle(st))
+    start = [jax.tree.map(lambda x: x[i], info) for i in range(len(rows))]
+    done = [set() for _ in rows]
+    for t in range(max(len(a) for a in actions)):
+        so = np.asarray(st.obs["scene_obs"])
+        for i in range(len(episodes)):
+            if t < len(actions[i]):
+                np.testing.assert_allclose(so[i], rec_scene[i][t], atol=1e-5, err_msg=f"episode {i}, step {t}")
+        st = step(st, jnp.asarray(np.stack([a[min(t, len(a) - 1)] for a in actions])))
+        info = jax.device_get(oracle(st))
+        for i in range(len(episodes)):
+            if t >= len(actions[i]):
+                continue
+            k = int(seg[i][t])
+            now = jax.tree.map(lambda x: x[i], info)
+            if ends[i][k] - 3 <= t and bool(tasks.task_success(tasks.task_index(row_specs[i]["tasks"][k]), start[i], now)):
+                done[i].add(k)
+            if t == ends[i][k]:
+                start[i] = now
+    for i in range(len(episodes)):
+        assert done[i] == set(range(len(ends[i]))), f"episode {i}: replay reproduced segments {sorted(done[i])} of {len(ends[i])}"
+    assert sum(len(e) for e in ends[: len(episodes)]) > len(episodes)  # some episode has a segment boundary
 
 
 def test_command_line_overrides_are_typed():

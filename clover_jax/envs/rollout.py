@@ -25,6 +25,7 @@ of 5 subtasks stops at its first failure, and nothing is reset between subtasks.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, Callable
 
 import jax
@@ -45,6 +46,12 @@ class _Vmapped:
 
     def __init__(self, controller):
         self.controller = controller
+
+    def __eq__(self, other):  # two wrappers of one controller are one program (jit's static arguments)
+        return isinstance(other, _Vmapped) and other.controller is self.controller
+
+    def __hash__(self):
+        return hash((_Vmapped, id(self.controller)))
 
     def init(self, params, task_ids, states, rng=None):
         return jax.vmap(self.controller.init)(task_ids, states)
@@ -242,6 +249,25 @@ class ChunkedRollout:
                              jnp.asarray(task_ids, jnp.int32), rng, init_kwargs or {})
 
 
+# The chain protocol's programs, jitted once per (env, controller, settings) through JAX's own
+# cache (static arguments hash by identity): a second evaluation with the same objects, e.g. a
+# batched sweep beside its separate runs, neither retraces nor recompiles.
+@partial(jax.jit, static_argnums=0)
+def _reset_batch(env, keys, conditions):
+    return jax.vmap(env.reset)(keys, conditions)
+
+
+@partial(jax.jit, static_argnums=0)
+def _oracle_batch(env, states):
+    return jax.vmap(env.oracle_info)(states)
+
+
+@partial(jax.jit, static_argnames=("env", "controller", "budget", "track", "loop", "record"))
+def _chain_subtask(params, tid, st, act, key, kw, *, env, controller, budget, track, loop, record):
+    return rollout_subtask(env, controller, tid, st, budget, act, key, track=track, init_kwargs=kw, loop=loop,
+                           record=record, params=params)
+
+
 def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chains_lib.Chain], rng: jax.Array,
                     budget: int = 360, batch_size: int = 64, progress: bool = True, on_subtask=None,
                     track: bool = False, row_params: dict | None = None,
@@ -267,12 +293,11 @@ def evaluate_chains(env: PlayTableEnv, controller: Controller, chains: list[chai
     chains few)."""
     from tqdm import tqdm
 
-    reset = jax.jit(jax.vmap(env.reset))
     loop = "while" if record is None else "scan"
     controller = as_batched(controller)
-    sub = jax.jit(lambda params, tid, st, act, key, kw: rollout_subtask(
-        env, controller, tid, st, budget, act, key, track=track, init_kwargs=kw, loop=loop, record=record,
-        params=params))
+    reset = partial(_reset_batch, env)
+    sub = partial(_chain_subtask, env=env, controller=controller, budget=int(budget), track=bool(track), loop=loop,
+                  record=record)
     row_params = {k: np.asarray(v) for k, v in (row_params or {}).items()}
     for k, v in row_params.items():
         if v.shape != (len(chains),):
@@ -337,7 +362,7 @@ def _failure_records(res: SubtaskResult, failed: np.ndarray, idx: np.ndarray, k:
     if not failed.any():
         return []
     tracks = jax.device_get(res.tracks)
-    final = jax.device_get(jax.vmap(env.oracle_info)(res.final))
+    final = jax.device_get(_oracle_batch(env, res.final))
     out = []
     for row in np.nonzero(failed)[0]:
         name = tasks.TASK_NAMES[int(task_ids[idx[row], k])]
