@@ -8,7 +8,9 @@ import pytest
 
 from clover_jax.compile_cache import xla_optimizations
 from clover_jax.envs import tasks
-from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
+from clover_jax.envs.env import InitialCondition, PlayTableEnv
+from clover_jax.envs.experts import ScriptedExpert
+from clover_jax.envs.sequences import SequenceRecorder
 from clover_jax.language import instructions
 from data_pipelines import generate
 
@@ -82,7 +84,7 @@ def test_replay_reproduces_success(tiny_dataset):
     so obs t is the state action t was taken in, and every recorded segment success is a real one.
     (Unbatched, the replay is another XLA program: float round-off differs and contact-rich
     segments can drift apart.)"""
-    with xla_optimizations(True):  # as the data was generated
+    with xla_optimizations(True):  # as the data was generated (unoptimised code rounds otherwise)
         _replay_reproduces_success(tiny_dataset)
 
 
@@ -99,27 +101,31 @@ def _replay_reproduces_success(tiny_dataset):
     for ep in rows:
         eid = ep["episode_metadata"]["episode_id"]
         row_specs.append(specs[eid.decode() if isinstance(eid, bytes) else str(eid)])
-    env = PlayTableEnv("A", EnvConfig(image_size=0))
-    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
-    oracle = jax.jit(jax.vmap(env.oracle_info))
-    keys = jnp.stack([jax.random.split(jax.random.PRNGKey(sp["seed"]))[0] for sp in row_specs])
+    env = PlayTableEnv("A", generate.env_config(cfg))
+    # the generator's own reset program (a persistent-cache hit), and one step program that also
+    # returns the oracle's view before and after the step
+    reset = SequenceRecorder(env, ScriptedExpert(env))._reset
+    oracle = jax.vmap(env.oracle_info)
+    step = jax.jit(lambda st, a: (lambda new: (new, oracle(st), oracle(new)))(jax.vmap(env.step)(st, a)))
+    keys = jnp.stack([jax.random.PRNGKey(sp["seed"]) for sp in row_specs])
     conds = [InitialCondition.from_numeric(sp["condition"]) for sp in row_specs]
-    st = reset(keys, jax.tree.map(lambda *x: jnp.stack(x), *conds))
+    st, _ = reset(keys, jax.tree.map(lambda *x: jnp.stack(x), *conds))
     steps = [list(ep["steps"]) for ep in rows]
     rec_scene = [_field(s, "observation", "scene_obs") for s in steps]
     actions = [_field(s, "action") for s in steps]
     seg = [_field(s, "segment_index") for s in steps]
     ends = [[int(t) for t in np.flatnonzero(np.diff(g))] + [len(g) - 1] for g in seg]  # last step of each segment
-    info = jax.device_get(oracle(st))
-    start = [jax.tree.map(lambda x: x[i], info) for i in range(len(rows))]
+    start = None
     done = [set() for _ in rows]
     for t in range(max(len(a) for a in actions)):
         so = np.asarray(st.obs["scene_obs"])
         for i in range(len(episodes)):
             if t < len(actions[i]):
                 np.testing.assert_allclose(so[i], rec_scene[i][t], atol=1e-5, err_msg=f"episode {i}, step {t}")
-        st = step(st, jnp.asarray(np.stack([a[min(t, len(a) - 1)] for a in actions])))
-        info = jax.device_get(oracle(st))
+        st, before, info = step(st, jnp.asarray(np.stack([a[min(t, len(a) - 1)] for a in actions])))
+        before, info = jax.device_get((before, info))
+        if start is None:  # the oracle's view of the reset states
+            start = [jax.tree.map(lambda x: x[i], before) for i in range(len(rows))]
         for i in range(len(episodes)):
             if t >= len(actions[i]):
                 continue

@@ -304,44 +304,46 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     np.testing.assert_allclose(np.asarray(d_direct), d_ref, rtol=1e-5, atol=1e-5)
 
     embed = make_goal_embedder(policy, pparams, po_norm, pl_norm)
+    embed_jit = jax.jit(embed)
     batch = {k: jnp.asarray(v) for k, v in _batch(config, b=4, seed=7).items()}
     rng = jax.random.PRNGKey(5)
     w = 0.7
     on = config.copy_and_resolve_references()
     on.embed_loss.weight = w
-    loss_off, m_off = make_planner_loss(planner, config)(params, batch, rng)
-    loss_on, m_on = make_planner_loss(planner, on, goal_embedder=embed)(params, batch, rng)
+    # each loss jitted: one compile instead of op-by-op dispatch of a UNet and a ViT
+    loss_off, m_off = jax.jit(make_planner_loss(planner, config))(params, batch, rng)
+    loss_on, m_on = jax.jit(make_planner_loss(planner, on, goal_embedder=embed))(params, batch, rng)
     # the definition, step by step: the same terms the loss draws from its key
     terms = planner.diffusion.training_terms(jax.random.split(rng)[0], batch["frames_rgbd"], batch["cond_rgbd"],
                                              batch["lang_tokens"], batch["lang_mask"])
-    x0 = planner.net.apply(params, terms["x_t"], batch["cond_rgbd"], terms["t"], terms["text"], terms["mask"])
+    x0 = jax.jit(planner.net.apply)(params, terms["x_t"], batch["cond_rgbd"], terms["t"], terms["text"], terms["mask"])
     b, k = batch["frames_rgbd"].shape[:2]
     flat = lambda a: a.reshape((b * k,) + a.shape[2:])
-    dist = cosine_distance(embed(flat(planner.diffusion.to_frames(x0, batch["cond_rgbd"]))),
-                           embed(flat(batch["frames_rgbd"]))).reshape(b, k).mean(axis=1)
+    dist = cosine_distance(embed_jit(flat(planner.diffusion.to_frames(x0, batch["cond_rgbd"]))),
+                           embed_jit(flat(batch["frames_rgbd"]))).reshape(b, k).mean(axis=1)
     keep = ~np.asarray(terms["dropped"])
     assert 0 < keep.sum() < b  # the seed keeps some clips' text and drops others'
     expected = float(np.asarray(dist)[keep].mean())
     np.testing.assert_allclose(float(m_on["embed_loss"]), expected, rtol=1e-4)
     np.testing.assert_allclose(float(loss_on), float(loss_off) + w * expected, rtol=1e-5)
     assert float(m_off["embed_loss"]) == 0.0
-    grads = jax.grad(lambda p: make_planner_loss(planner, on, goal_embedder=embed)(p, batch, rng)[1]["embed_loss"])(params)
+    grads = jax.jit(jax.grad(lambda p: make_planner_loss(planner, on, goal_embedder=embed)(p, batch, rng)[1]["embed_loss"]))(params)
     assert float(optax.global_norm(grads)) > 0
     with pytest.raises(ValueError, match="needs a goal_embedder"):
         make_planner_loss(planner, on)
     # embed_loss.uncond: the same distances, averaged over every clip, the dropped-text ones too
     both = on.copy_and_resolve_references()
     both.embed_loss.uncond = True
-    _, m_both = make_planner_loss(planner, both, goal_embedder=embed)(params, batch, rng)
+    _, m_both = jax.jit(make_planner_loss(planner, both, goal_embedder=embed))(params, batch, rng)
     np.testing.assert_allclose(float(m_both["embed_loss"]), float(np.asarray(dist).mean()), rtol=1e-4)
     # embed_loss.shift: both frames shifted by the same offsets, drawn from the loss's key folded with 7
     from clover_jax.data.augment import shift_examples
     sh = on.copy_and_resolve_references()
     sh.embed_loss.shift = 3
-    _, m_sh = make_planner_loss(planner, sh, goal_embedder=embed)(params, batch, rng)
+    _, m_sh = jax.jit(make_planner_loss(planner, sh, goal_embedder=embed))(params, batch, rng)
     pred_s, true_s = shift_examples((planner.diffusion.to_frames(x0, batch["cond_rgbd"]), batch["frames_rgbd"]),
                                     jax.random.fold_in(rng, 7), 3)
-    dist_s = cosine_distance(embed(flat(pred_s)), embed(flat(true_s))).reshape(b, k).mean(axis=1)
+    dist_s = cosine_distance(embed_jit(flat(pred_s)), embed_jit(flat(true_s))).reshape(b, k).mean(axis=1)
     np.testing.assert_allclose(float(m_sh["embed_loss"]), float(np.asarray(dist_s)[keep].mean()), rtol=1e-4)
     assert abs(float(m_sh["embed_loss"]) - expected) > 1e-6  # the shift changed what the IDM saw
     np.testing.assert_allclose(float(m_sh["diffusion_loss"]), float(m_on["diffusion_loss"]), rtol=1e-6)
