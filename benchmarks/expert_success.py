@@ -78,7 +78,7 @@ def per_task_success(scene: str, seeds: int, budget: int, seed: int = 0,
     sub = jax.jit(lambda task_id, st, active: rollout_subtask(env, expert, task_id, st, budget, active=active))
     t0 = time.time()
     st = reset(jax.random.split(jax.random.PRNGKey(seed), len(names)), cond)
-    has_pre = np.asarray(pre_id) >= 0
+    has_pre = np.asarray(pre) >= 0
     r0 = sub(jnp.maximum(pre_id, 0), st, jnp.asarray(has_pre))
     # unstack needs a stack after the lift
     is_unstack = np.asarray(tid) == tasks.task_index("unstack_block")

@@ -102,11 +102,8 @@ def _replay_reproduces_success(tiny_dataset):
         eid = ep["episode_metadata"]["episode_id"]
         row_specs.append(specs[eid.decode() if isinstance(eid, bytes) else str(eid)])
     env = PlayTableEnv("A", generate.env_config(cfg))
-    # the generator's own reset program (a persistent-cache hit), and one step program that also
-    # returns the oracle's view before and after the step
-    reset = SequenceRecorder(env, ScriptedExpert(env))._reset
-    oracle = jax.vmap(env.oracle_info)
-    step = jax.jit(lambda st, a: (lambda new: (new, oracle(st), oracle(new)))(jax.vmap(env.step)(st, a)))
+    reset = SequenceRecorder(env, ScriptedExpert(env))._reset  # the generator's own program: a cache hit
+    step = jax.jit(jax.vmap(env.step))
     keys = jnp.stack([jax.random.PRNGKey(sp["seed"]) for sp in row_specs])
     conds = [InitialCondition.from_numeric(sp["condition"]) for sp in row_specs]
     st, _ = reset(keys, jax.tree.map(lambda *x: jnp.stack(x), *conds))
@@ -115,17 +112,16 @@ def _replay_reproduces_success(tiny_dataset):
     actions = [_field(s, "action") for s in steps]
     seg = [_field(s, "segment_index") for s in steps]
     ends = [[int(t) for t in np.flatnonzero(np.diff(g))] + [len(g) - 1] for g in seg]  # last step of each segment
-    start = None
+    info = jax.device_get(env.oracle_info(st))  # the oracle's view (a selection of state.info, batched)
+    start = [jax.tree.map(lambda x: x[i], info) for i in range(len(rows))]
     done = [set() for _ in rows]
     for t in range(max(len(a) for a in actions)):
         so = np.asarray(st.obs["scene_obs"])
         for i in range(len(episodes)):
             if t < len(actions[i]):
                 np.testing.assert_allclose(so[i], rec_scene[i][t], atol=1e-5, err_msg=f"episode {i}, step {t}")
-        st, before, info = step(st, jnp.asarray(np.stack([a[min(t, len(a) - 1)] for a in actions])))
-        before, info = jax.device_get((before, info))
-        if start is None:  # the oracle's view of the reset states
-            start = [jax.tree.map(lambda x: x[i], before) for i in range(len(rows))]
+        st = step(st, jnp.asarray(np.stack([a[min(t, len(a) - 1)] for a in actions])))
+        info = jax.device_get(env.oracle_info(st))
         for i in range(len(episodes)):
             if t >= len(actions[i]):
                 continue

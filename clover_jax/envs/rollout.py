@@ -257,11 +257,6 @@ def _reset_batch(env, keys, conditions):
     return jax.vmap(env.reset)(keys, conditions)
 
 
-@partial(jax.jit, static_argnums=0)
-def _oracle_batch(env, states):
-    return jax.vmap(env.oracle_info)(states)
-
-
 @partial(jax.jit, static_argnames=("env", "controller", "budget", "track", "loop", "record"))
 def _chain_subtask(params, tid, st, act, key, kw, *, env, controller, budget, track, loop, record):
     return rollout_subtask(env, controller, tid, st, budget, act, key, track=track, init_kwargs=kw, loop=loop,
@@ -362,7 +357,7 @@ def _failure_records(res: SubtaskResult, failed: np.ndarray, idx: np.ndarray, k:
     if not failed.any():
         return []
     tracks = jax.device_get(res.tracks)
-    final = jax.device_get(_oracle_batch(env, res.final))
+    final = jax.device_get(env.oracle_info(res.final))  # a selection of state.info: batched as it is
     out = []
     for row in np.nonzero(failed)[0]:
         name = tasks.TASK_NAMES[int(task_ids[idx[row], k])]
