@@ -162,6 +162,24 @@ def main(argv=None):
     report = {"data": os.path.abspath(a.data), "split": a.split, "num_clips": a.clips, "seed": a.seed,
               "policy": os.path.abspath(a.policy) if a.policy else None, "methods": {}, "planners": {}}
     truth = None
+    retrievals: dict = {}  # (stride, K) -> RetrievalPlanner over the train split (--retrieval, hinted planners)
+
+    def retrieval_for(stride: int, stats: dict, k: int):
+        from clover_jax.control.retrieval_planner import RetrievalPlanner
+
+        if (stride, k) not in retrievals:
+            retrievals[stride, k] = RetrievalPlanner(FrameTable.load(a.data, "train", height=size, width=size),
+                                                     num_frames=k, stride=stride, stats=stats,
+                                                     require_all_tasks=False)
+        return retrievals[stride, k]
+
+    def clip_task_ids(loader):
+        from clover_jax.envs import tasks as tasks_lib
+
+        rows, _ = loader.sample_ids(0)
+        return jnp.asarray([tasks_lib.task_index(table.seg_task[s]) for s in table.frame_seg[loader.anchors[rows]]],
+                           jnp.int32)
+
     for name, (d, planner, params, meta) in loaded.items():
         stats = meta["dataset_stats"]
         loader = PlannerClipLoader(table, a.clips, seed=a.seed, num_frames=planner.num_frames,
@@ -180,21 +198,19 @@ def main(argv=None):
                 report["methods"]["true_one_ahead"] = score(ahead(t_rgb), ahead(t_d), t_rgb, t_d, policy,
                                                             cond_rgb=c_rgb, cond_depth=c_d)
             if a.retrieval:
-                from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner
-                from clover_jax.envs import tasks as tasks_lib
+                from clover_jax.control.retrieval_planner import Observed
 
-                ret = RetrievalPlanner(FrameTable.load(a.data, "train", height=size, width=size),
-                                       num_frames=planner.num_frames, stride=loader.stride, stats=stats["dataset"],
-                                       require_all_tasks=False)
-                rows, _ = loader.sample_ids(0)
-                tids = jnp.asarray([tasks_lib.task_index(table.seg_task[s])
-                                    for s in table.frame_seg[loader.anchors[rows]]], jnp.int32)
+                ret = retrieval_for(loader.stride, stats["dataset"], planner.num_frames)
                 now = Observed(obs={"rgb": jnp.asarray(c_rgb), "depth": jnp.asarray(c_d)})
-                r = jax.jit(ret.plan)(ret.params, tids, now)
+                r = jax.jit(ret.plan)(ret.params, clip_task_ids(loader), now)
                 report["methods"]["retrieval"] = score(np.asarray(r["rgb"]), np.asarray(r["depth"]), t_rgb, t_d, policy,
                                                        cond_rgb=c_rgb, cond_depth=c_d)
                 report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool,
                                        "tasks_without_clips": ret.tasks_without_clips}
+        hints = None
+        if planner.uses_hint:  # the nearest training clip's change, as the planner gets it in the closed loop
+            ret = retrieval_for(loader.stride, stats["dataset"], planner.num_frames)
+            hints = np.asarray(jax.jit(ret.change)(ret.params, clip_task_ids(loader), jnp.asarray(clips["cond_rgbd"])))
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
         guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
         gen = []
@@ -204,7 +220,8 @@ def main(argv=None):
             keys = jax.random.split(jax.random.PRNGKey(a.seed + lo), len(clips["cond_rgbd"][sl]))
             gen.append(np.asarray(planner.sample(params, keys, jnp.asarray(clips["cond_rgbd"][sl]),
                                                  jnp.asarray(clips["lang_tokens"][sl]), jnp.asarray(clips["lang_mask"][sl]),
-                                                 num_steps=steps, guidance=guidance, loop="python")))
+                                                 num_steps=steps, guidance=guidance, loop="python",
+                                                 hint=None if hints is None else jnp.asarray(hints[sl]))))
         g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,

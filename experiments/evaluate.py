@@ -292,7 +292,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
 
         planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
-                                          guidance=float(cfg.planner.guidance), chunk=int(cfg.planner.chunk))
+                                          guidance=float(cfg.planner.guidance), chunk=int(cfg.planner.chunk),
+                                          retrieval_data=str(cfg.retrieval_data))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "

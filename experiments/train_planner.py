@@ -24,7 +24,7 @@ import numpy as np
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.planner import PRESETS, get_config
 from clover_jax.models.planner import build_planner, goal_embedder_from_checkpoint, make_planner_loss
-from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_params
+from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_from_config
 from clover_jax.training.loop import MetricLogger, fit
 from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch
 from clover_jax.training.train_state import create_train_state, make_optimizer
@@ -33,17 +33,38 @@ BUILDER = "clover_jax.models.planner:build_planner"
 EVAL_SEED_OFFSET = 1_000_003
 
 
-def make_clip_loader(config, split: str, encoder=None):
-    """PlannerClipLoader over split "train" or "validation" of config.data.path (train-split statistics)."""
-    from clover_jax.data.loaders import FrameTable, PlannerClipLoader
+def load_clip_table(config, split: str):
+    """The FrameTable of split `split` of config.data.path at the planner's image size."""
+    from clover_jax.data.loaders import FrameTable
 
     if not config.data.path:
         raise ValueError("config.data.path is empty: pass --data_path (the RLDS demonstration dataset)")
     size = int(config.model.image_size)
-    table = FrameTable.load(config.data.path, split, height=size, width=size)
+    return FrameTable.load(config.data.path, split, height=size, width=size)
+
+
+def make_retrieval_hints(config, train_table):
+    """The RetrievalPlanner over the train split that gives a model.hint planner its hints."""
+    from clover_jax.control.retrieval_planner import RetrievalPlanner
+
+    return RetrievalPlanner(train_table, num_frames=int(config.model.num_frames), stride=int(config.data.stride),
+                            require_all_tasks=False)
+
+
+def make_clip_loader(config, split: str, encoder=None, table=None, retrieval=None):
+    """PlannerClipLoader over split "train" or "validation" of config.data.path (train-split
+    statistics); with `retrieval` (make_retrieval_hints) its batches carry the retrieval hint,
+    the clip's own segment excluded on the train split."""
+    from clover_jax.data.loaders import PlannerClipLoader
+
+    if table is None:
+        table = load_clip_table(config, split)
+    if bool(config.model.get("hint", False)) and retrieval is None:
+        raise ValueError("model.hint needs the retrieval hints (make_retrieval_hints over the train split)")
+    hints = retrieval.hint_fn(exclude_own_segment=split == "train") if retrieval is not None else None
     seed = int(config.train.seed) + (EVAL_SEED_OFFSET if split != "train" else 0)
     return PlannerClipLoader(table, int(config.train.batch_size), seed=seed, num_frames=int(config.model.num_frames),
-                             stride=int(config.data.stride), encoder=encoder)
+                             stride=int(config.data.stride), encoder=encoder, hints=hints)
 
 
 def write_samples(planner, params, batch: dict, norm: dict, config, path_stem: str, rng) -> None:
@@ -51,9 +72,10 @@ def write_samples(planner, params, batch: dict, norm: dict, config, path_stem: s
     from clover_jax.data.loaders import denormalize_planner_frames
     from clover_jax import visualize
 
+    hint = jnp.asarray(batch["hint_rgbd"]) if "hint_rgbd" in batch else None
     gen = planner.sample(params, rng, jnp.asarray(batch["cond_rgbd"]), jnp.asarray(batch["lang_tokens"]),
                          jnp.asarray(batch["lang_mask"]), num_steps=int(config.sample.num_steps),
-                         guidance=float(config.sample.guidance), loop="python")
+                         guidance=float(config.sample.guidance), loop="python", hint=hint)
     g_rgb, g_d = denormalize_planner_frames(np.asarray(gen), norm)
     t_rgb, t_d = denormalize_planner_frames(batch["frames_rgbd"], norm)
     c_rgb, c_d = denormalize_planner_frames(batch["cond_rgbd"], norm)
@@ -74,14 +96,15 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
     tx, schedule = make_optimizer(config.optim, config.train.num_steps)
     init_rng, state_rng = jax.random.split(jax.random.PRNGKey(config.train.seed))
     params = planner.init(init_rng)
-    train_data = make_clip_loader(config, "train", encoder)
-    eval_data = make_clip_loader(config, "validation", encoder)
+    train_table = load_clip_table(config, "train")
+    retrieval = make_retrieval_hints(config, train_table) if bool(config.model.get("hint", False)) else None
+    train_data = make_clip_loader(config, "train", encoder, table=train_table, retrieval=retrieval)
+    eval_data = make_clip_loader(config, "validation", encoder, retrieval=retrieval)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), config, builder=BUILDER,
                         dataset_stats=train_data.statistics(), max_to_keep=config.train.max_to_keep)
     resuming = ckpt.latest_step() is not None
-    if config.train.init_from and not resuming:
-        params = warm_start_params(config.train.init_from, config, BUILDER, params)
-        print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
+    if not resuming:
+        params = warm_start_from_config(config, BUILDER, params)
     state = replicate(create_train_state(params, tx, state_rng), mesh)
     if resuming:
         state = ckpt.restore(state)

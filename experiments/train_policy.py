@@ -29,7 +29,7 @@ from clover_jax.configs.overrides import apply_overrides
 from clover_jax.configs.policy import PRESETS, get_config
 from clover_jax.data.synthetic import SyntheticMovingSquares
 from clover_jax.models.policy import BUILDER, build_policy, make_policy_loss
-from clover_jax.training.checkpoint import Checkpointer, config_to_dict, partial_warm_start_params, warm_start_params
+from clover_jax.training.checkpoint import Checkpointer, config_to_dict, warm_start_from_config
 from clover_jax.training.loop import MetricLogger, fit
 from clover_jax.training.step import make_eval_fn, make_mesh, make_train_fn, replicate, shard_batch, trainable_mask
 from clover_jax.training.train_state import create_train_state, make_optimizer
@@ -65,16 +65,8 @@ def run(config, workdir: str, *, stop_at_step: int | None = None, progress: bool
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), config, builder=BUILDER,
                         dataset_stats=train_data.statistics(), max_to_keep=config.train.max_to_keep)
     resuming = ckpt.latest_step() is not None
-    if config.train.get("init_partial") and not config.train.get("init_from"):
-        raise ValueError("train.init_partial needs train.init_from (the checkpoint to take parameters from)")
-    if config.train.get("init_from") and not resuming:
-        if config.train.get("init_partial"):
-            params, fresh, widened = partial_warm_start_params(config.train.init_from, BUILDER, params)
-            print(f"left freshly initialised (not in {config.train.init_from} with this shape): {fresh}; "
-                  f"widened with zero rows for new inputs: {widened}", file=sys.stderr)
-        else:
-            params = warm_start_params(config.train.init_from, config, BUILDER, params)
-        print(f"fine-tuning from the EMA parameters in {config.train.init_from}", file=sys.stderr)
+    if not resuming:
+        params = warm_start_from_config(config, BUILDER, params)
     prefixes = [p.strip() for p in str(config.train.get("trainable", "")).split(",") if p.strip()]
     trainable = trainable_mask(params, prefixes) if prefixes else None
     state = replicate(create_train_state(params, tx, state_rng), mesh)

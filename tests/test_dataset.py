@@ -655,3 +655,45 @@ def test_retrieval_planner_finds_a_clip_in_its_own_table_through_a_desk_colour_c
     with pytest.raises(ValueError, match="px frames"):
         planner.plan(planner.params, tids, types.SimpleNamespace(obs={"rgb": jnp.zeros((6, 8, 8, 3), jnp.uint8),
                                                                       "depth": jnp.ones((6, 8, 8))}))
+
+
+def test_retrieval_hints_leave_a_clips_own_segment_out(table):
+    """The planner's retrieval hint (model.hint): over its own table a clip's nearest neighbour is
+    the clip itself unless its segment is excluded, as the training loader does; then the hint is
+    another segment's change of the same task, or zeros when the task has no other segment; the
+    loader's batches carry it as hint_rgbd [B, K, H, W, 4]."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import RetrievalPlanner
+    from clover_jax.envs import tasks
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ret = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False)
+    ld = PlannerClipLoader(table, 6, seed=3, num_frames=3, stride=2, encoder=HashEncoder(), stats=None, prefetch=0,
+                           hints=ret.hint_fn(exclude_own_segment=True))
+    rows, _ = ld.sample_ids(0)
+    batch = ld.batch_at(0)
+    assert batch["hint_rgbd"].shape == batch["frames_rgbd"].shape and batch["hint_rgbd"].dtype == np.float32
+    seg = table.frame_seg[ld.anchors[rows]]
+    tids = jnp.asarray([tasks.task_index(table.seg_task[s]) for s in seg], jnp.int32)
+    cond = jnp.asarray(batch["cond_rgbd"])
+    own = np.asarray(jax.jit(ret.neighbours)(ret.params, tids, cond))
+    feats = np.asarray(ret.params["feats"])
+    np.testing.assert_allclose(feats[own], feats[rows], atol=1e-5)  # without exclusion: itself (or a twin)
+    other = np.asarray(jax.jit(ret.neighbours)(ret.params, tids, cond, jnp.asarray(seg, jnp.int32)))
+    clip_seg, clip_task = np.asarray(ret.params["seg"]), np.asarray(ret.params["task"])
+    has_other = np.array([((clip_task == t) & (clip_seg != s)).any() for t, s in zip(np.asarray(tids), seg)])
+    assert has_other.any()
+    assert (clip_seg[other[has_other]] != seg[has_other]).all()
+    assert (clip_task[other[has_other]] == np.asarray(tids)[has_other]).all()
+    expect = np.asarray(ret._frames(ret.params, ret.params["fut"][other])) - np.asarray(
+        ret._frames(ret.params, ret.params["cond"][other]))[:, None]
+    np.testing.assert_allclose(batch["hint_rgbd"][has_other], expect[has_other], atol=1e-5)
+    assert not batch["hint_rgbd"][~has_other].any()
+    # another split's clips: segment ids are ignored, the nearest clip of the task is taken
+    free = ret.hint_fn(exclude_own_segment=False)(batch["cond_rgbd"], np.asarray(tids), seg)
+    np.testing.assert_allclose(free, np.asarray(jax.jit(ret.change)(ret.params, tids, cond)), atol=1e-6)

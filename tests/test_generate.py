@@ -102,7 +102,7 @@ def _replay_reproduces_success(tiny_dataset):
         eid = ep["episode_metadata"]["episode_id"]
         row_specs.append(specs[eid.decode() if isinstance(eid, bytes) else str(eid)])
     env = PlayTableEnv("A", generate.env_config(cfg))
-    reset = SequenceRecorder(env, ScriptedExpert(env))._reset  # the generator's own program: a cache hit
+    reset = SequenceRecorder(env, ScriptedExpert(env)).reset  # the generator's own program: a cache hit
     step = jax.jit(jax.vmap(env.step))
     keys = jnp.stack([jax.random.PRNGKey(sp["seed"]) for sp in row_specs])
     conds = [InitialCondition.from_numeric(sp["condition"]) for sp in row_specs]

@@ -359,3 +359,70 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
     with pytest.raises(ValueError, match="embed_loss.shift must be >= 0"):
         make_planner_loss(planner, bad, goal_embedder=embed)
 
+
+
+def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
+    """model.hint (beyond the paper): the hint's input conv and output gate start at zero, so a
+    hinted planner warm-started from an unhinted one computes the same v for any hint; the gate adds
+    exactly gate * hint_x0(hint) to the network's x0; sampling (traced and python loop, guided) and
+    the loss take the hint; a hint where none is expected, none where one is, or the wrong shape, is an
+    error; the hint needs the residual target and no clip augmentation."""
+    config, planner, params = tiny
+    hc = get_config("tiny")
+    hc.model.hint = True
+    hinted = build_planner(hc)
+    assert hinted.uses_hint and not planner.uses_hint
+    hp = hinted.init(jax.random.PRNGKey(1))
+    unet_p = dict(hp["params"]["unet"])
+    assert set(unet_p) - set(params["params"]["unet"]) == {"hint_in", "hint_gate"}
+    merged = {"params": {**params["params"], "unet": {**params["params"]["unet"], "hint_in": unet_p["hint_in"],
+                                                      "hint_gate": unet_p["hint_gate"]}}}
+    b = _batch(config, b=3, seed=4)
+    hint = np.random.default_rng(9).uniform(-1, 1, b["frames_rgbd"].shape).astype(np.float32)
+    t = jnp.array([0.2, 0.5, 0.9])
+    hx0 = hinted.hint_x0(jnp.asarray(hint))
+    base = jax.jit(planner.denoise)(params, b["frames_rgbd"], b["cond_rgbd"], t, b["lang_tokens"], b["lang_mask"])
+    x0 = jax.jit(lambda pp, h: hinted.net.apply(pp, b["frames_rgbd"], b["cond_rgbd"], t, b["lang_tokens"],
+                                                 b["lang_mask"], hint=h))
+    same = hinted.v_from_x0(b["frames_rgbd"], t, x0(merged, hx0))
+    np.testing.assert_allclose(np.asarray(same), np.asarray(base), atol=1e-5)
+    # the gate: x0 of the network moves by gate * hint_x0(hint), channel by channel
+    gate = jnp.array([1.0, 0.0, 0.5, 2.0])
+    gated = jax.tree_util.tree_map_with_path(
+        lambda p, x: gate if "hint_gate" in jax.tree_util.keystr(p) else x, merged)
+    np.testing.assert_allclose(np.asarray(x0(gated, hx0) - x0(merged, hx0)), np.asarray(gate * hx0), atol=1e-5)
+    # sampling with the hint: the traced and the python loop agree (a guided call tiles the hint
+    # over both branches), and the hint reaches the frames
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    args = (gated, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"])
+    traced = jax.jit(lambda c, h: hinted.sample(gated, keys, c, b["lang_tokens"], b["lang_mask"], num_steps=2,
+                                                guidance=1.5, loop="unroll", hint=h))
+    out = np.asarray(traced(b["cond_rgbd"], jnp.asarray(hint)))
+    np.testing.assert_allclose(np.asarray(hinted.sample(*args, num_steps=2, guidance=1.5, loop="python",
+                                                        hint=jnp.asarray(hint))), out, atol=1e-4)
+    assert np.abs(np.asarray(traced(b["cond_rgbd"], jnp.asarray(-hint))) - out).max() > 1e-3
+    # the loss reads hint_rgbd, and its gradient reaches the hint's parameters
+    loss_fn = make_planner_loss(hinted, hc)
+    with pytest.raises(ValueError, match="hint_rgbd"):
+        jax.eval_shape(loss_fn, gated, b, jax.random.PRNGKey(0))
+    (loss, _), g = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(merged, dict(b, hint_rgbd=hint),
+                                                                       jax.random.PRNGKey(0))
+    assert np.isfinite(float(loss))
+    assert float(jnp.abs(g["params"]["unet"]["hint_gate"]).sum()) > 0
+    assert float(jnp.abs(g["params"]["unet"]["hint_in"]["conv"]["kernel"]).sum()) > 0
+    # errors
+    with pytest.raises(ValueError, match="takes a retrieval hint"):
+        hinted.sample(*args, num_steps=2, guidance=1.5)
+    with pytest.raises(ValueError, match="takes a retrieval hint"):
+        hinted.sample(*args, num_steps=2, guidance=1.5, hint=jnp.asarray(hint[:, :1]))
+    with pytest.raises(ValueError, match="without a retrieval hint"):
+        planner.sample(params, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"], num_steps=2, guidance=1.5,
+                       hint=jnp.asarray(hint))
+    bad = get_config("tiny")
+    bad.model.hint, bad.diffusion.residual = True, False
+    with pytest.raises(ValueError, match="residual target"):
+        build_planner(bad)
+    aug = get_config("tiny")
+    aug.augment.shift = 2
+    with pytest.raises(ValueError, match="does not transform the retrieval hint"):
+        make_planner_loss(hinted, hc, aug.augment)

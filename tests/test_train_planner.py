@@ -140,3 +140,53 @@ def test_warm_start_takes_the_source_ema_params_and_refuses_another_architecture
     st, ev = train_planner.run(ft, str(tmp_path / "ft"), stop_at_step=1, progress=False, tensorboard=False,
                                encoder=HashEncoder())
     assert int(st.step) == 1 and np.isfinite(ev["loss"])
+
+
+def test_a_hinted_planner_gets_its_hint_from_the_training_data_everywhere(trained, dataset, tmp_path):
+    """model.hint (beyond the paper): train_planner's loaders carry the retrieval hint (the train
+    split's with the clip's own segment left out); a hinted checkpoint is refused without the
+    dataset it was trained on, and with it plans from frames; a retrieval table for an unhinted
+    planner is refused."""
+    import warnings
+
+    from clover_jax.models.planner import build_planner
+    from clover_jax.training.checkpoint import config_to_dict, param_shapes, read_meta, write_exported
+
+    config, workdir, _, _ = trained
+    hc = get_config("tiny")
+    hc.data.path = dataset
+    hc.model.hint = True
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the synthetic data lacks most tasks
+        table = train_planner.load_clip_table(hc, "train")
+        retrieval = train_planner.make_retrieval_hints(hc, table)
+    with pytest.raises(ValueError, match="retrieval hints"):
+        train_planner.make_clip_loader(hc, "train", HashEncoder(), table=table)
+    for split in ("train", "validation"):
+        batch = train_planner.make_clip_loader(hc, split, HashEncoder(), table=table if split == "train" else None,
+                                               retrieval=retrieval).batch_at(0)
+        assert batch["hint_rgbd"].shape == batch["frames_rgbd"].shape
+        assert np.isfinite(batch["hint_rgbd"]).all()
+    meta = read_meta(os.path.join(workdir, "checkpoints"))
+    hinted = build_planner(hc)
+    params = hinted.init(jax.random.PRNGKey(0))
+    dst = str(tmp_path / "hinted")
+    write_exported(dst, params, {**meta, "config": config_to_dict(hc), "param_shapes": param_shapes(params)})
+    with pytest.raises(ValueError, match="retrieval_data"):
+        planner_from_checkpoint(dst, encoder=HashEncoder())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        planner = planner_from_checkpoint(dst, retrieval_data=dataset, encoder=HashEncoder(), loop="scan")
+    assert set(planner.params) == {"net", "retrieval"}
+    b = 2
+    r = np.random.default_rng(2)
+    rgb = r.integers(0, 256, (b, H, W, 3)).astype(np.uint8)
+    depth = r.uniform(0.8, 1.8, (b, H, W)).astype(np.float32)
+    tids = np.array([tasks.task_index(table.seg_task[0]), 33], np.int32)
+    plan = jax.jit(planner.plan_from_frames)(planner.params, tids, rgb, depth, jax.random.split(jax.random.PRNGKey(1), b))
+    assert plan["rgb"].shape == (b, hc.model.num_frames, H, W, 3) and np.isfinite(np.asarray(plan["depth"])).all()
+    plain = planner_from_checkpoint(workdir, encoder=HashEncoder())
+    with pytest.raises(ValueError, match="trained with a retrieval hint"):
+        DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), retrieval=retrieval)
+    with pytest.raises(ValueError, match="needs the retrieval"):
+        DiffusionPlanner(planner.planner, planner.params["net"], planner.norm, encoder=HashEncoder())

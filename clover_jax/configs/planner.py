@@ -12,7 +12,9 @@
          level, attention at 16x16 and 8x8, no space-to-depth, batch 32, 300k steps
 
 Sections:
-  model      UNet architecture (must match to resume or load a checkpoint) and image size
+  model      UNet architecture (must match to resume or load a checkpoint) and image size; `hint`
+             (beyond the paper, off): the network also reads the change of the most similar
+             same-task training clip (a retrieval hint, clover_jax.models.planner)
   diffusion  schedule length T, min-SNR gamma, condition dropout, residual target and its scale,
              motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
@@ -53,6 +55,7 @@ def _base() -> ml_collections.ConfigDict:
     c.model.flow_corr_levels = 3
     c.model.flow_corr_radius = 3
     c.model.flow_iters = 4
+    c.model.hint = False  # beyond the paper: a retrieval hint input (the nearest training clip's change)
 
     c.diffusion = ml_collections.ConfigDict()
     c.diffusion.num_timesteps = 100
@@ -117,6 +120,9 @@ def _base() -> ml_collections.ConfigDict:
     c.train.max_to_keep = 2
     c.train.sample_every = 400  # sample grid PNG + plan GIF under <workdir>/samples (0: never)
     c.train.init_from = ""  # a checkpoint of the same architecture to fine-tune from (its EMA params); "" = scratch
+    # init_from a checkpoint whose architecture differs in a few parameters (model.hint on a planner
+    # trained without it): take every parameter whose path and shape it holds, the rest fresh
+    c.train.init_partial = False
 
     c.data = ml_collections.ConfigDict()
     c.data.path = ""

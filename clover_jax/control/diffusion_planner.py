@@ -8,7 +8,10 @@ the same interface as `OraclePlanner`; `params` are the UNet's (EMA) parameters,
 held-out validation sentence, never seen in training; any sentence per task can be given), whose
 frozen MiniLM token states are computed once at construction. A plan is a guided DDIM sample of
 K future RGB-D frames from the episode's current observation; depth is mapped back to metres
-with the planner checkpoint's fixed depth range, so a plan feeds the policy directly.
+with the planner checkpoint's fixed depth range, so a plan feeds the policy directly. A planner
+trained with a retrieval hint (model.hint, beyond the paper) needs the RetrievalPlanner over its
+training split: the hint is computed from the current frame inside `plan`, and `params` are then
+{"net": planner parameters, "retrieval": the retrieval table}.
 `plan` is traceable: the controller calls it inside its jitted step (sampler loop "unroll" or
 "scan"; "python" is for sampling outside jit).
 """
@@ -54,14 +57,33 @@ class DiffusionPlanner:
     depth_norm: its checkpoint's dataset statistics (depth range); chunk: episodes sampled per
     micro-batch (0: the whole batch at once; `VisualPlanner.sample`); sentences: one per task
     (TASK_NAMES order; default task_sentences()); encoder: `.encode(list[str])` -> dict(tokens,
-    mask) (default: the project's MiniLM).
+    mask) (default: the project's MiniLM); retrieval: the RetrievalPlanner over the planner's
+    training split, for (and only for) a planner with model.hint.
     """
 
     def __init__(self, planner: Any, params: Any, depth_norm: dict, *, num_steps: int = 10, guidance: float = 4.0,
-                 loop: str = "unroll", chunk: int = 0, sentences: Sequence[str] | None = None, encoder: Any = None):
+                 loop: str = "unroll", chunk: int = 0, sentences: Sequence[str] | None = None, encoder: Any = None,
+                 retrieval: Any = None):
         self.planner, self.params = planner, params
         self.dataset_stats = dict(depth_norm or {})  # the checkpoint's, with its appearance signature
         self.norm = planner_depth_norm(depth_norm)
+        uses_hint = bool(getattr(planner, "uses_hint", False))
+        if uses_hint and retrieval is None:
+            raise ValueError("this planner was trained with a retrieval hint (model.hint): it needs the retrieval "
+                             "table of its training data (retrieval=, config retrieval_data)")
+        if retrieval is not None and not uses_hint:
+            raise ValueError("retrieval= is for a planner trained with a retrieval hint (model.hint); this one was not")
+        self.retrieval = retrieval
+        if retrieval is not None:
+            theirs = planner_depth_norm(retrieval.dataset_stats)
+            if any(abs(float(theirs[k]) - float(self.norm[k])) > 1e-6 for k in ("depth_lo", "depth_hi")):
+                raise ValueError(f"the retrieval table's depth range {theirs} is not the planner's {self.norm}: "
+                                 "give the dataset the planner was trained on")
+            if retrieval.num_frames != planner.num_frames or retrieval.image_size != planner.image_size:
+                raise ValueError(f"the retrieval table holds {retrieval.num_frames}-frame clips of "
+                                 f"{retrieval.image_size} px; the planner makes {planner.num_frames} frames of "
+                                 f"{planner.image_size} px")
+            self.params = {"net": params, "retrieval": retrieval.params}
         if not 1 <= int(num_steps) <= planner.diffusion.T:
             raise ValueError(f"num_steps must be in [1, {planner.diffusion.T}] (the schedule's length), got {num_steps}")
         if not np.isfinite(guidance) or guidance < 0:
@@ -105,9 +127,13 @@ class DiffusionPlanner:
             if bad.size:
                 raise ValueError(f"unknown task id(s) {bad.tolist()}; valid ids are 0..{len(tasks.TASK_NAMES) - 1}")
         cond = normalize_planner_frames(rgb, depth, self.norm)
+        hint = None
+        if self.retrieval is not None:
+            params, table = params["net"], params["retrieval"]
+            hint = self.retrieval.change(table, task_ids, cond)
         frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
                                      num_steps=self.num_steps, guidance=self.guidance, loop=self.loop,
-                                     chunk=self.chunk)
+                                     chunk=self.chunk, hint=hint)
         out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
         return {"rgb": out_rgb, "depth": out_depth}
 
@@ -119,10 +145,11 @@ class DiffusionPlanner:
         return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng)
 
 
-def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:
+def planner_from_checkpoint(path: str, retrieval_data: str = "", **kwargs) -> DiffusionPlanner:
     """A DiffusionPlanner around the planner checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to DiffusionPlanner (defaults for
-    num_steps / guidance from the checkpoint's sample config)."""
+    num_steps / guidance from the checkpoint's sample config). retrieval_data: the dataset of a
+    planner trained with a retrieval hint (its train split is the table; ignored otherwise)."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "planner checkpoint")
@@ -131,6 +158,15 @@ def planner_from_checkpoint(path: str, **kwargs) -> DiffusionPlanner:
     sample = meta["config"].get("sample", {})
     kwargs.setdefault("num_steps", int(sample.get("num_steps", 10)))
     kwargs.setdefault("guidance", float(sample.get("guidance", 4.0)))
+    if getattr(planner, "uses_hint", False) and "retrieval" not in kwargs:
+        from clover_jax.control.retrieval_planner import retrieval_planner_from_dataset
+
+        if not retrieval_data:
+            raise ValueError(f"planner checkpoint {d!r} was trained with a retrieval hint (model.hint): give "
+                             "retrieval_data, the dataset it was trained on")
+        kwargs["retrieval"] = retrieval_planner_from_dataset(retrieval_data, planner.image_size,
+                                                             num_frames=planner.num_frames,
+                                                             stride=int(meta["config"]["data"]["stride"]))
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 

@@ -93,18 +93,49 @@ class RetrievalPlanner:
                        "feats": jnp.asarray(feats), "feat_sq": jnp.asarray((feats ** 2).sum(-1)),
                        "task": jnp.asarray([tasks.task_index(t) for t in names], jnp.int32),
                        "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
+                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32),
                        "has_clip": jnp.asarray([t in present for t in tasks.TASK_NAMES])}
         self.num_clips = int(len(anchors))
 
     def _frames(self, params, idx):
         return normalize_planner_frames(params["rgb"][idx], params["depth"][idx], self.norm)
 
-    def neighbours(self, params, task_ids, rgbd) -> jax.Array:
-        """Rows [B] of the nearest same-task clips to normalised frames rgbd [B, H, W, 4]."""
+    def neighbours(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
+        """Rows [B] of the nearest same-task clips to normalised frames rgbd [B, H, W, 4]; with
+        exclude_seg [B] (segment ids of the table, -1 for none) a clip of that segment is never
+        its row's neighbour (a training clip must not be shown its own future)."""
         q = retrieval_features(rgbd, self.pool)
         d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
-        d = jnp.where(params["task"][None] == task_ids[:, None], d, jnp.inf)
-        return jnp.argmin(d, axis=1)
+        ok = params["task"][None] == task_ids[:, None]
+        if exclude_seg is not None:
+            ok = ok & (params["seg"][None] != jnp.asarray(exclude_seg, jnp.int32)[:, None])
+        return jnp.argmin(jnp.where(ok, d, jnp.inf), axis=1)
+
+    def change(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
+        """The nearest same-task clip's change against its own conditioning frame, [B, K, H, W, 4]
+        in normalised units, for normalised frames rgbd [B, H, W, 4] (zeros for a task without a
+        clip, or without one outside the excluded segment)."""
+        task_ids = jnp.asarray(task_ids, jnp.int32)
+        j = self.neighbours(params, task_ids, rgbd, exclude_seg)
+        nb_cond = self._frames(params, params["cond"][j])
+        nb_fut = self._frames(params, params["fut"][j])
+        found = params["has_clip"][task_ids] & (params["task"][j] == task_ids)
+        if exclude_seg is not None:
+            found = found & (params["seg"][j] != jnp.asarray(exclude_seg, jnp.int32))
+        return jnp.where(found[:, None, None, None, None], nb_fut - nb_cond[:, None], 0.0)
+
+    def hint_fn(self, exclude_own_segment: bool):
+        """hints(cond_rgbd [B, H, W, 4] numpy, task_ids [B], segments [B]) -> numpy [B, K, H, W, 4]:
+        `change` as PlannerClipLoader's `hints`. exclude_own_segment: the loader's clips are rows of
+        this planner's own table (its training split), so a clip's own segment is left out; False
+        for clips of another split (the segment ids are then ignored)."""
+        fn = jax.jit(self.change)
+
+        def hints(cond_rgbd, task_ids, segments):
+            ex = jnp.asarray(segments, jnp.int32) if exclude_own_segment else None
+            return np.asarray(fn(self.params, jnp.asarray(task_ids, jnp.int32), jnp.asarray(cond_rgbd), ex))
+
+        return hints
 
     def plan(self, params, task_ids, states, rng=None) -> dict[str, Any]:
         rgb, depth = states.obs["rgb"], states.obs["depth"]
@@ -112,12 +143,7 @@ class RetrievalPlanner:
             raise ValueError(f"the retrieval planner holds {self.image_size} px frames, got observations "
                              f"of {rgb.shape[1]}x{rgb.shape[2]}")
         cur = normalize_planner_frames(rgb, depth, self.norm)
-        task_ids = jnp.asarray(task_ids, jnp.int32)
-        j = self.neighbours(params, task_ids, cur)
-        nb_cond = self._frames(params, params["cond"][j])
-        nb_fut = self._frames(params, params["fut"][j])
-        change = jnp.where(params["has_clip"][task_ids][:, None, None, None, None], nb_fut - nb_cond[:, None], 0.0)
-        out = jnp.clip(cur[:, None] + change, -1.0, 1.0)
+        out = jnp.clip(cur[:, None] + self.change(params, task_ids, cur), -1.0, 1.0)
         rgb_out, depth_out = denormalize_planner_frames(out, self.norm)
         return {"rgb": rgb_out, "depth": depth_out}
 

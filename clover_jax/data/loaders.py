@@ -566,15 +566,24 @@ class PlannerClipLoader(_IndexedLoader):
       lang_tokens  float32 [B, L, 384]      encoder token states of the segment's instruction
       lang_mask    bool    [B, L]
       lang_pooled  float32 [B, 384]         encoder pooled vector
+      hint_rgbd    float32 [B, K, H, W, 4]  with `hints` only: a retrieval hint (clover_jax.models.planner)
     Args:
       table: a FrameTable; batch_size: B; seed: sampling seed; num_frames: K; stride: frame stride.
+      hints: hints(cond_rgbd [B, H, W, 4], task_ids int [B], segments int [B]) -> [B, K, H, W, 4]
+        (`RetrievalPlanner.hint_fn`; segments are the clips' segment ids in `table`).
       encoder: `.encode(list[str])` -> dict(tokens, mask, pooled) (default: project MiniLM).
       stats / norm_split: normalisation statistics (default: the train split's).
     """
 
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, num_frames: int = 8, stride: int = 5,
-                 encoder: Any = None, stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4):
+                 encoder: Any = None, stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
+                 hints: Any = None):
         super().__init__(table, batch_size, seed, prefetch)
+        self.hints = hints
+        if hints is not None:
+            from clover_jax.envs import tasks
+
+            self.seg_task_id = np.asarray([tasks.task_index(t) for t in table.seg_task], np.int32)
         if table.goal_last.any():
             raise DatasetFormatError(f"{table.path!r} pairs frames with a held goal (pair_goal 'last_frame'): "
                                      "its episodes are policy relabelling data, not videos for the planner")
@@ -615,9 +624,15 @@ class PlannerClipLoader(_IndexedLoader):
         fut = planner_clip_frames(self.table, t, self.num_frames, self.stride)
         sent = self.table.seg_sentence[seg]
         B, K, H, W = len(t), self.num_frames, self.table.height, self.table.width
-        return {"cond_rgbd": self._rgbd(t), "frames_rgbd": self._rgbd(fut.ravel()).reshape(B, K, H, W, 4),
-                "lang_tokens": self.lang_tokens[sent], "lang_mask": self.lang_mask[sent],
-                "lang_pooled": self.lang_pooled[sent]}
+        out = {"cond_rgbd": self._rgbd(t), "frames_rgbd": self._rgbd(fut.ravel()).reshape(B, K, H, W, 4),
+               "lang_tokens": self.lang_tokens[sent], "lang_mask": self.lang_mask[sent],
+               "lang_pooled": self.lang_pooled[sent]}
+        if self.hints is not None:
+            hint = np.asarray(self.hints(out["cond_rgbd"], self.seg_task_id[seg], seg.astype(np.int32)), np.float32)
+            if hint.shape != (B, K, H, W, 4):
+                raise ValueError(f"hints returned {hint.shape}, expected {(B, K, H, W, 4)}")
+            out["hint_rgbd"] = hint
+        return out
 
 
 class PolicyPairLoader(_IndexedLoader):

@@ -74,8 +74,10 @@ class SequenceRecorder:
     def __init__(self, env: PlayTableEnv, controller, budget: int = 240, chunk: int = 10, noise_steps: int = 40):
         self.env, self.controller = env, ActionNoise(controller, noise_steps)
         self.budget, self.chunk, self.noise_steps = int(budget), int(chunk), int(noise_steps)
+        # reset(rngs [B, 2], conditions batched) -> (states [B], noise keys [B, 2]): the batch's
+        # initial states as `run` draws them (one jitted program, shared with replays of the data)
         self._rollout = ChunkedRollout(env, self.controller, chunk=chunk, record=_record)
-        self._reset = jax.jit(jax.vmap(self._reset_one))
+        self.reset = jax.jit(jax.vmap(self._reset_one))
 
     def _reset_one(self, rng, condition):
         k_reset, k_noise = jax.random.split(rng)
@@ -95,7 +97,7 @@ class SequenceRecorder:
         def current_tasks():
             return np.maximum(task_lists[rows, np.minimum(segment, length - 1)], 0)
 
-        states, noise_rng = self._reset(rngs, conditions)
+        states, noise_rng = self.reset(rngs, conditions)
         settings = {"scale": jnp.asarray(noise_scales, jnp.float32)}
         task_ids = current_tasks()
         carry, start = self._rollout.init(task_ids, states, noise_rng, init_kwargs=settings)

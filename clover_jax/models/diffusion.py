@@ -209,12 +209,13 @@ class Diffusion:
 
     def make_python_step(self, denoise: Callable, guidance: float) -> Callable:
         """A jitted single DDIM step for loop="python": step(params, x, t_now, t_prev, cond, text,
-        mask), with denoise(params, x_t, cond, t, text, mask) -> v. The parameters are an argument,
+        mask, **extra), with denoise(params, x_t, cond, t, text, mask, **extra) -> v (extra: keyword
+        inputs such as the planner's hint). The parameters are an argument,
         not a closure constant, so one compiled step serves every checkpoint of the same shapes
         (bind them with functools.partial to get sample()'s step_fn)."""
-        def step(params, x, t_now, t_prev, cond, text, mask):
+        def step(params, x, t_now, t_prev, cond, text, mask, **extra):
             mask = mask.astype(bool)
-            den = lambda *a: denoise(params, *a)
+            den = lambda *a: denoise(params, *a, **extra)
             return self.ddim_step(den, x, t_now, t_prev, cond, text, mask, jnp.zeros_like(text),
                                   jnp.ones(mask.shape, bool), guidance)
         return jax.jit(step)

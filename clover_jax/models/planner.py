@@ -2,12 +2,20 @@
 
 `build_planner(config)` -> `VisualPlanner` (the builder that checkpoints name), with pure functions:
   init(rng) -> params                      (UNet and flow head; the flow head only trains)
-  denoise(params, x_t, cond, t, text, mask) -> v [B, K, H, W, 4] (the network outputs x0; v derived)
-  sample(params, rng, cond, text, mask, num_steps=, guidance=, loop=, chunk=) -> frames [B, K, H, W, 4] in [-1, 1]
+  denoise(params, x_t, cond, t, text, mask, hint=None) -> v [B, K, H, W, 4] (the network outputs x0; v derived)
+  sample(params, rng, cond, text, mask, num_steps=, guidance=, loop=, chunk=, hint=None)
+      -> frames [B, K, H, W, 4] in [-1, 1]
 make_planner_loss(planner, config) -> loss_fn(params, batch, rng) for clover_jax.training.
 
 Batches are those of clover_jax.data.loaders.PlannerClipLoader: cond_rgbd [B, H, W, 4],
-frames_rgbd [B, K, H, W, 4] (RGB and depth in [-1, 1]), lang_tokens [B, L, 384], lang_mask [B, L].
+frames_rgbd [B, K, H, W, 4] (RGB and depth in [-1, 1]), lang_tokens [B, L, 384], lang_mask [B, L],
+and, for a planner built with model.hint, hint_rgbd [B, K, H, W, 4].
+
+Retrieval hint (beyond the paper, model.hint, off in every preset): the planner is also given the
+change (future minus conditioning frame, normalised units, [B, K, H, W, 4]) of the most similar
+same-task training clip (clover_jax.control.retrieval_planner; in training the nearest clip of
+another segment, so a clip never sees its own future). The hint is part of the observation: both
+branches of classifier-free guidance see it and condition dropout drops only the text.
 
 Flow regulariser (training only): the UNet's decoder features of consecutive predicted frames
 (k, k+1) feed a RAFT-style flow head (clover_jax.models.flow) whose flow warps the *ground-truth*
@@ -41,14 +49,15 @@ class PlannerNet(nn.Module):
 
         self.flow = FlowHead(**self.flow_kwargs)
 
-    def __call__(self, x_t, cond, t, text, mask, return_features: bool = False):
-        return self.unet(x_t, cond, t, text, mask, return_features=return_features)
+    def __call__(self, x_t, cond, t, text, mask, return_features: bool = False, hint=None):
+        return self.unet(x_t, cond, t, text, mask, return_features=return_features, hint=hint)
 
     def flow_between(self, feat_target, feat_source, out_size):
         return self.flow(feat_target, feat_source, out_size)
 
     def init_all(self, x_t, cond, t, text, mask):
-        _, feats = self.unet(x_t, cond, t, text, mask, return_features=True)
+        hint = jnp.zeros_like(x_t) if self.unet.hint else None
+        _, feats = self.unet(x_t, cond, t, text, mask, return_features=True, hint=hint)
         f = feats[:, 0]
         return self.flow(f, f, x_t.shape[2:4])
 
@@ -61,6 +70,15 @@ class VisualPlanner:
         self.net, self.diffusion = net, diffusion
         self.image_size, self.num_frames, self.lang_dim, self.channels = image_size, num_frames, lang_dim, channels
         self._python_steps: dict = {}
+
+    @property
+    def uses_hint(self) -> bool:
+        """Whether the network takes a retrieval hint (model.hint)."""
+        return bool(self.net.unet.hint)
+
+    def hint_x0(self, hint):
+        """A hint in normalised change units [B, K, H, W, 4] -> the network's output units."""
+        return (self.diffusion.residual_scale / 2.0) * hint
 
     def _python_step(self, guidance: float):
         """The jitted DDIM step of loop="python" for this guidance weight, built once per planner."""
@@ -76,9 +94,15 @@ class VisualPlanner:
     def init(self, rng: jax.Array):
         return jax.jit(lambda r: self.net.init(r, *self._dummy(), method=PlannerNet.init_all))(rng)
 
-    def check_inputs(self, cond, text, mask) -> None:
+    def check_inputs(self, cond, text, mask, hint=None) -> None:
         """Clear errors for inputs of the wrong shape or range (before anything compiles)."""
         s, c = self.image_size, self.channels
+        want = (cond.shape[0], self.num_frames, s, s, c)
+        if self.uses_hint and (hint is None or tuple(hint.shape) != want):
+            raise ValueError(f"this planner takes a retrieval hint [B, K, H, W, C] = {want} (model.hint), got "
+                             f"{None if hint is None else tuple(hint.shape)}")
+        if not self.uses_hint and hint is not None:
+            raise ValueError("this planner was trained without a retrieval hint (model.hint = False), but got one")
         if cond.ndim != 4 or tuple(cond.shape[1:]) != (s, s, c):
             raise ValueError(f"conditioning frame must be [B, {s}, {s}, {c}] (the planner's image size), "
                              f"got {tuple(cond.shape)}")
@@ -97,17 +121,25 @@ class VisualPlanner:
         ab = ab.reshape(ab.shape + (1,) * (x_t.ndim - 1))
         return (jnp.sqrt(ab) * x_t - x0_pred) / jnp.sqrt(1.0 - ab)
 
-    def denoise(self, params, x_t, cond, t, text, mask):
+    def denoise(self, params, x_t, cond, t, text, mask, hint=None):
         """v-prediction [B, K, H, W, 4]. The network itself outputs the clean sample x0 and v is
         derived from it: the space-to-depth input layer is narrower than the noise it would have
         to carry through to predict v (or eps) directly, while x0 (mostly zero in residual form)
         needs no noise in the output. Training minimises the min-SNR-weighted v error of this v,
-        which equals the min(SNR, gamma)-weighted x0 error."""
-        return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask))
+        which equals the min(SNR, gamma)-weighted x0 error.
+
+        hint: [B', K, H, W, 4] in the network's units (hint_x0), B' = B, or B / 2 for a guided
+        call of both branches (the two halves see the same hint)."""
+        if hint is not None and hint.shape[0] != x_t.shape[0]:
+            hint = jnp.concatenate([hint] * (x_t.shape[0] // hint.shape[0]))
+        return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask, hint=hint))
 
     def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll",
-               chunk: int = 0):
+               chunk: int = 0, hint=None):
         """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual).
+
+        hint: the retrieval hint [B, K, H, W, 4] in normalised change units, for a planner built
+        with model.hint (and only then).
 
         chunk c > 0 (loops "unroll" / "scan" only) samples the episodes c at a time, one after the
         other inside the same program (`lax.map` over micro-batches; the batch is padded to a
@@ -116,7 +148,7 @@ class VisualPlanner:
         split into per-episode keys first, a different draw from the unchunked batch's. On a 2-core
         CPU chunks of 4 cost 0.70-0.85x the whole batch's time per episode at 5 DDIM steps and the
         same at 20 (benchmarks/planner_speed.py --chunks), so the evaluation leaves it 0."""
-        self.check_inputs(cond, text, mask)
+        self.check_inputs(cond, text, mask, hint)
         chunk = check_chunk(chunk)
         b = cond.shape[0]
         if chunk and chunk < b:
@@ -128,11 +160,13 @@ class VisualPlanner:
             pad = n * chunk - b
             split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]).reshape((n, chunk) + x.shape[1:])
             one = lambda a: self.sample(params, a[0], a[1], a[2], a[3], num_steps=num_steps, guidance=guidance,
-                                        loop=loop)
-            out = jax.lax.map(one, tuple(split(x) for x in (keys, cond, text, mask)))
+                                        loop=loop, hint=a[4] if hint is not None else None)
+            out = jax.lax.map(one, tuple(split(x) for x in (keys, cond, text, mask) + ((hint,) if hint is not None else ())))
             return out.reshape((n * chunk,) + out.shape[2:])[:b]
-        den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m)
-        step_fn = functools.partial(self._python_step(float(guidance)), params) if loop == "python" else None
+        hint = None if hint is None else self.hint_x0(hint)
+        den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m, hint=hint)
+        step_fn = (functools.partial(self._python_step(float(guidance)), params, hint=hint) if loop == "python"
+                   else None)
         x0 = self.diffusion.sample(den, rng, cond, text, mask, self.num_frames, num_steps=num_steps,
                                    guidance=guidance, loop=loop, step_fn=step_fn)
         return self.diffusion.to_frames(x0, cond)
@@ -151,7 +185,10 @@ def build_planner(config) -> VisualPlanner:
     unet = VideoUNet(channels=tuple(m.channels), num_res_blocks=int(m.num_res_blocks), attn_levels=tuple(m.attn_levels),
                      heads=int(m.heads), groups=int(m.groups), patch=int(m.patch), out_channels=4,
                      text_latents=int(m.text_latents), text_dim=int(m.text_dim), text_depth=int(m.text_depth),
-                     max_frames=max(16, int(m.num_frames)), feature_level=int(m.feature_level))
+                     max_frames=max(16, int(m.num_frames)), feature_level=int(m.feature_level),
+                     hint=bool(m.get("hint", False)))
+    if unet.hint and not bool(d.residual):
+        raise ValueError("model.hint (a retrieval hint in change units) needs the residual target (diffusion.residual)")
     if not 0 <= int(m.feature_level) < len(m.channels):
         raise ValueError(f"model.feature_level must index one of the {len(m.channels)} levels, got {m.feature_level}")
     flow_kwargs = dict(hidden=int(m.flow_hidden), context=int(m.flow_context), corr_levels=int(m.flow_corr_levels),
@@ -247,6 +284,9 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
     shift = int(augment_config.shift) if augment_config is not None else 0
     jitter = float(augment_config.color_jitter) if augment_config is not None else 0.0
     check_augment(shift, jitter)
+    if planner.uses_hint and (shift or jitter):
+        raise ValueError("clip augmentation does not transform the retrieval hint: use augment.shift = 0 and "
+                         "augment.color_jitter = 0 with model.hint")
 
     def loss_fn(params, batch, rng):
         if shift or jitter:  # the paper recipe's random streams stay as they were when this is off
@@ -256,8 +296,14 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
         cond, frames = batch["cond_rgbd"], batch["frames_rgbd"]
         terms = diff.training_terms(k_terms, frames, cond, batch["lang_tokens"], batch["lang_mask"])
         use_flow = w_flow > 0 and k > 1
+        hint = None
+        if planner.uses_hint:
+            if "hint_rgbd" not in batch:
+                raise ValueError("a planner with model.hint trains on batches with hint_rgbd [B, K, H, W, 4] "
+                                 "(PlannerClipLoader(hints=...))")
+            hint = planner.hint_x0(batch["hint_rgbd"])
         out = planner.net.apply(params, terms["x_t"], cond, terms["t"], terms["text"], terms["mask"],
-                                return_features=use_flow)
+                                return_features=use_flow, hint=hint)
         x0_out, feats = out if use_flow else (out, None)
         v_pred = planner.v_from_x0(terms["x_t"], terms["t"], x0_out)
         sq = (v_pred - terms["v"]) ** 2

@@ -23,6 +23,13 @@ Structure (Imagen-video-like, factorised space-time):
 Because every temporal operation is causal, future frame j depends only on noisy frames <= j (and
 the conditioning frame); tests/test_planner.py checks it.
 
+With `hint=True` (beyond the paper, off in every preset) the network also takes a hint
+[B, K, H, W, C_out] in the units of its output (the change of the most similar training
+demonstration, clover_jax.control.retrieval_planner): it enters after the input conv through its
+own zero-initialised conv, and is added to the output times a learned per-channel gate that starts
+at zero, so a hinted network starts out computing exactly what the same network without the hint
+computes, and can learn first to copy the hint, then to correct it.
+
 `return_features=True` also returns the decoder feature map at `feature_level` for every frame,
 [B, K, h, w, C], on which the training-only optical-flow regulariser runs.
 """
@@ -216,12 +223,18 @@ class VideoUNet(nn.Module):
     text_depth: int = 1
     max_frames: int = 16
     feature_level: int = 1
+    hint: bool = False
 
     @nn.compact
-    def __call__(self, x_t, cond, t, text, text_mask, return_features: bool = False):
+    def __call__(self, x_t, cond, t, text, text_mask, return_features: bool = False, hint=None):
         b, k, hh, ww, c_in = x_t.shape
         if cond.shape != (b, hh, ww, c_in):
             raise ValueError(f"cond must be [B, H, W, C] = {(b, hh, ww, c_in)}, got {tuple(cond.shape)}")
+        if self.hint and (hint is None or tuple(hint.shape) != tuple(x_t.shape)):
+            raise ValueError(f"this UNet takes a hint [B, K, H, W, C] = {tuple(x_t.shape)}, got "
+                             f"{None if hint is None else tuple(hint.shape)}")
+        if not self.hint and hint is not None:
+            raise ValueError("this UNet was built without a hint input (model.hint = False), but got one")
         p = self.patch
         n_levels = len(self.channels)
         if hh % (p * 2 ** (n_levels - 1)) or ww % (p * 2 ** (n_levels - 1)):
@@ -234,11 +247,17 @@ class VideoUNet(nn.Module):
         latents = PerceiverResampler(self.text_latents, self.text_dim, self.text_depth, name="resampler")(text, text_mask)
         emb = emb + nn.Dense(emb_dim, name="text_pool")(jnp.mean(latents, axis=1))
 
-        x = jnp.concatenate([x_t, jnp.broadcast_to(cond[:, None], x_t.shape)], axis=-1)
-        if p > 1:  # space-to-depth
-            x = x.reshape(b, k, hh // p, p, ww // p, p, 2 * c_in).transpose(0, 1, 2, 4, 3, 5, 6)
-            x = x.reshape(b, k, hh // p, ww // p, p * p * 2 * c_in)
+        def space_to_depth(x):
+            if p == 1:
+                return x
+            c = x.shape[-1]
+            x = x.reshape(b, k, hh // p, p, ww // p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
+            return x.reshape(b, k, hh // p, ww // p, p * p * c)
+
+        x = space_to_depth(jnp.concatenate([x_t, jnp.broadcast_to(cond[:, None], x_t.shape)], axis=-1))
         h = FrameConv(base, name="conv_in")(x)
+        if self.hint:
+            h = h + FrameConv(base, zero_init=True, name="hint_in")(space_to_depth(hint))
         attn = lambda level, name: SpaceTimeAttention(self.heads, self.groups, self.max_frames, name=name)
         skips = [h]
         for level, ch in enumerate(self.channels):
@@ -271,6 +290,8 @@ class VideoUNet(nn.Module):
         if p > 1:  # depth-to-space
             out = out.reshape(b, k, hh // p, ww // p, p, p, self.out_channels).transpose(0, 1, 2, 4, 3, 5, 6)
             out = out.reshape(b, k, hh, ww, self.out_channels)
+        if self.hint:
+            out = out + self.param("hint_gate", nn.initializers.zeros, (self.out_channels,)) * hint
         if return_features:
             return out, features
         return out

@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import sys
 from typing import Any
 
 import jax
@@ -302,6 +303,25 @@ def partial_warm_start_params(directory: str, builder: str, params_template) -> 
     if len(fresh) == len(jax.tree_util.tree_leaves(params_template)):
         raise CheckpointMismatchError(f"cannot warm-start from {directory}: it shares no parameter with this run")
     return _single_device_uncommitted(params), fresh, widened
+
+
+def warm_start_from_config(config, builder: str, params_template):
+    """The parameters a new run starts from: `params_template` itself, or, with train.init_from, the
+    EMA parameters of that checkpoint (`warm_start_params`; with train.init_partial,
+    `partial_warm_start_params`, the parameters left fresh and widened listed on stderr)."""
+    src = config.train.get("init_from") or ""
+    if config.train.get("init_partial") and not src:
+        raise ValueError("train.init_partial needs train.init_from (the checkpoint to take parameters from)")
+    if not src:
+        return params_template
+    if config.train.get("init_partial"):
+        params, fresh, widened = partial_warm_start_params(src, builder, params_template)
+        print(f"left freshly initialised (not in {src} with this shape): {fresh}; "
+              f"widened with zero rows for new inputs: {widened}", file=sys.stderr)
+    else:
+        params = warm_start_params(src, config, builder, params_template)
+    print(f"fine-tuning from the EMA parameters in {src}", file=sys.stderr)
+    return params
 
 
 def export_model(src: str, dst: str, step: int | None = None) -> str:
