@@ -387,9 +387,11 @@ def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
     same = hinted.v_from_x0(b["frames_rgbd"], t, x0(merged, hx0))
     np.testing.assert_allclose(np.asarray(same), np.asarray(base), atol=1e-5)
     # the gate: x0 of the network moves by gate * hint_x0(hint), channel by channel
+    from clover_jax.models.unet import HINT_GATE_SCALE
+
     gate = jnp.array([1.0, 0.0, 0.5, 2.0])
     gated = jax.tree_util.tree_map_with_path(
-        lambda p, x: gate if "hint_gate" in jax.tree_util.keystr(p) else x, merged)
+        lambda p, x: gate / HINT_GATE_SCALE if "hint_gate" in jax.tree_util.keystr(p) else x, merged)
     np.testing.assert_allclose(np.asarray(x0(gated, hx0) - x0(merged, hx0)), np.asarray(gate * hx0), atol=1e-5)
     # sampling with the hint: the traced and the python loop agree (a guided call tiles the hint
     # over both branches), and the hint reaches the frames

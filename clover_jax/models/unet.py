@@ -26,9 +26,10 @@ the conditioning frame); tests/test_planner.py checks it.
 With `hint=True` (beyond the paper, off in every preset) the network also takes a hint
 [B, K, H, W, C_out] in the units of its output (the change of the most similar training
 demonstration, clover_jax.control.retrieval_planner): it enters after the input conv through its
-own zero-initialised conv, and is added to the output times a learned per-channel gate that starts
-at zero, so a hinted network starts out computing exactly what the same network without the hint
-computes, and can learn first to copy the hint, then to correct it.
+own zero-initialised conv, and is added to the output times a learned per-channel gate
+(HINT_GATE_SCALE times its parameter) that starts at zero, so a hinted network starts out
+computing exactly what the same network without the hint computes, and can learn first to copy
+the hint, then to correct it.
 
 `return_features=True` also returns the decoder feature map at `feature_level` for every frame,
 [B, K, h, w, C], on which the training-only optical-flow regulariser runs.
@@ -41,6 +42,12 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+
+# The hint's output gate is this constant times its parameter: Adam moves a parameter by about
+# the learning rate per step, so an unscaled gate starting at 0 took ~400 steps at lr 3e-4 to
+# reach 0.05 (measured); scaled, it can reach 1 within a few hundred steps.
+HINT_GATE_SCALE = 16.0
 
 
 def _groups(channels: int, max_groups: int) -> int:
@@ -291,7 +298,8 @@ class VideoUNet(nn.Module):
             out = out.reshape(b, k, hh // p, ww // p, p, p, self.out_channels).transpose(0, 1, 2, 4, 3, 5, 6)
             out = out.reshape(b, k, hh, ww, self.out_channels)
         if self.hint:
-            out = out + self.param("hint_gate", nn.initializers.zeros, (self.out_channels,)) * hint
+            gate = HINT_GATE_SCALE * self.param("hint_gate", nn.initializers.zeros, (self.out_channels,))
+            out = out + gate * hint
         if return_features:
             return out, features
         return out
