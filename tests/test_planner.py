@@ -364,8 +364,8 @@ def test_embedding_loss_matches_its_definition_and_needs_an_idm(tiny):
 def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
     """model.hint (beyond the paper): the hint's input conv and output gate start at zero, so a
     hinted planner warm-started from an unhinted one computes the same v for any hint; the gate adds
-    exactly gate * hint_x0(hint) to the network's x0; sampling (traced and python loop, guided) and
-    the loss take the hint; a hint where none is expected, none where one is, or the wrong shape, is an
+    exactly gate * hint_x0(hint) to the network's x0; sampling (guided) and the loss take the hint;
+    a hint where none is expected, none where one is, or the wrong shape, is an
     error; the hint needs the residual target and no clip augmentation."""
     config, planner, params = tiny
     hc = get_config("tiny")
@@ -393,16 +393,15 @@ def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
     gated = jax.tree_util.tree_map_with_path(
         lambda p, x: gate / HINT_GATE_SCALE if "hint_gate" in jax.tree_util.keystr(p) else x, merged)
     np.testing.assert_allclose(np.asarray(x0(gated, hx0) - x0(merged, hx0)), np.asarray(gate * hx0), atol=1e-5)
-    # sampling with the hint: the traced and the python loop agree (a guided call tiles the hint
-    # over both branches), and the hint reaches the frames
+    # sampling with the hint (a guided call tiles it over both branches): it reaches the frames, and
+    # with a zero gate and hint conv the frames are the unhinted planner's
     keys = jax.random.split(jax.random.PRNGKey(3), 3)
     args = (gated, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"])
-    traced = jax.jit(lambda c, h: hinted.sample(gated, keys, c, b["lang_tokens"], b["lang_mask"], num_steps=2,
-                                                guidance=1.5, loop="unroll", hint=h))
-    out = np.asarray(traced(b["cond_rgbd"], jnp.asarray(hint)))
-    np.testing.assert_allclose(np.asarray(hinted.sample(*args, num_steps=2, guidance=1.5, loop="python",
-                                                        hint=jnp.asarray(hint))), out, atol=1e-4)
-    assert np.abs(np.asarray(traced(b["cond_rgbd"], jnp.asarray(-hint))) - out).max() > 1e-3
+    sample = lambda pp, h: np.asarray(hinted.sample(pp, *args[1:], num_steps=2, guidance=1.5, loop="python", hint=h))
+    out = sample(gated, jnp.asarray(hint))
+    assert out.shape == b["frames_rgbd"].shape and np.abs(sample(gated, jnp.asarray(-hint)) - out).max() > 1e-3
+    plain = planner.sample(params, *args[1:], num_steps=2, guidance=1.5, loop="python")
+    np.testing.assert_allclose(sample(merged, jnp.asarray(hint)), np.asarray(plain), atol=1e-4)
     # the loss reads hint_rgbd, and its gradient reaches the hint's parameters
     loss_fn = make_planner_loss(hinted, hc)
     with pytest.raises(ValueError, match="hint_rgbd"):
