@@ -416,6 +416,8 @@ def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
         hinted.sample(*args, num_steps=2, guidance=1.5)
     with pytest.raises(ValueError, match="takes a retrieval hint"):
         hinted.sample(*args, num_steps=2, guidance=1.5, hint=jnp.asarray(hint[:, :1]))
+    with pytest.raises(ValueError, match="non-finite"):
+        hinted.sample(*args, num_steps=2, guidance=1.5, loop="python", hint=jnp.full(hint.shape, jnp.nan))
     with pytest.raises(ValueError, match="without a retrieval hint"):
         planner.sample(params, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"], num_steps=2, guidance=1.5,
                        hint=jnp.asarray(hint))

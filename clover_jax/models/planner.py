@@ -103,6 +103,8 @@ class VisualPlanner:
                              f"{None if hint is None else tuple(hint.shape)}")
         if not self.uses_hint and hint is not None:
             raise ValueError("this planner was trained without a retrieval hint (model.hint = False), but got one")
+        if hint is not None and not isinstance(hint, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(hint))):
+            raise ValueError("the retrieval hint holds non-finite values")
         if cond.ndim != 4 or tuple(cond.shape[1:]) != (s, s, c):
             raise ValueError(f"conditioning frame must be [B, {s}, {s}, {c}] (the planner's image size), "
                              f"got {tuple(cond.shape)}")
@@ -161,7 +163,8 @@ class VisualPlanner:
             split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]).reshape((n, chunk) + x.shape[1:])
             one = lambda a: self.sample(params, a[0], a[1], a[2], a[3], num_steps=num_steps, guidance=guidance,
                                         loop=loop, hint=a[4] if hint is not None else None)
-            out = jax.lax.map(one, tuple(split(x) for x in (keys, cond, text, mask) + ((hint,) if hint is not None else ())))
+            inputs = (keys, cond, text, mask) + ((hint,) if hint is not None else ())
+            out = jax.lax.map(one, tuple(split(x) for x in inputs))
             return out.reshape((n * chunk,) + out.shape[2:])[:b]
         hint = None if hint is None else self.hint_x0(hint)
         den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m, hint=hint)
