@@ -403,10 +403,16 @@ def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
     plain = planner.sample(params, *args[1:], num_steps=2, guidance=1.5, loop="python")
     np.testing.assert_allclose(sample(merged, jnp.asarray(hint)), np.asarray(plain), atol=1e-4)
     # the loss reads hint_rgbd, and its gradient reaches the hint's parameters
-    loss_fn = make_planner_loss(hinted, hc)
+    lc = hc.copy_and_resolve_references()
+    lc.flow.weight = 0.0  # the flow head reads the same features with or without a hint: a smaller program
+    loss_fn = make_planner_loss(hinted, lc)
     with pytest.raises(ValueError, match="hint_rgbd"):
         jax.eval_shape(loss_fn, gated, b, jax.random.PRNGKey(0))
-    (loss, _), g = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(merged, dict(b, hint_rgbd=hint),
+    # conv_out starts at zero (nothing upstream of it gets a gradient at init): give it a trained-like value
+    live = jax.tree_util.tree_map_with_path(
+        lambda p, x: x + 0.01 * jax.random.normal(jax.random.PRNGKey(2), x.shape)
+        if "conv_out" in jax.tree_util.keystr(p) else x, merged)
+    (loss, _), g = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(live, dict(b, hint_rgbd=hint),
                                                                        jax.random.PRNGKey(0))
     assert np.isfinite(float(loss))
     assert float(jnp.abs(g["params"]["unet"]["hint_gate"]).sum()) > 0
