@@ -93,35 +93,35 @@ class RetrievalPlanner:
                        "feats": jnp.asarray(feats), "feat_sq": jnp.asarray((feats ** 2).sum(-1)),
                        "task": jnp.asarray([tasks.task_index(t) for t in names], jnp.int32),
                        "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
-                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32),
-                       "has_clip": jnp.asarray([t in present for t in tasks.TASK_NAMES])}
+                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32)}
         self.num_clips = int(len(anchors))
 
     def _frames(self, params, idx):
         return normalize_planner_frames(params["rgb"][idx], params["depth"][idx], self.norm)
 
+    def _nearest(self, params, task_ids, rgbd, exclude_seg):
+        """(rows [B], found bool [B]): the nearest admissible clips, and whether there was one."""
+        q = retrieval_features(rgbd, self.pool)
+        d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
+        ok = params["task"][None] == jnp.asarray(task_ids, jnp.int32)[:, None]
+        if exclude_seg is not None:
+            ok = ok & (params["seg"][None] != jnp.asarray(exclude_seg, jnp.int32)[:, None])
+        d = jnp.where(ok, d, jnp.inf)
+        return jnp.argmin(d, axis=1), jnp.isfinite(jnp.min(d, axis=1))
+
     def neighbours(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
         """Rows [B] of the nearest same-task clips to normalised frames rgbd [B, H, W, 4]; with
         exclude_seg [B] (segment ids of the table, -1 for none) a clip of that segment is never
         its row's neighbour (a training clip must not be shown its own future)."""
-        q = retrieval_features(rgbd, self.pool)
-        d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
-        ok = params["task"][None] == task_ids[:, None]
-        if exclude_seg is not None:
-            ok = ok & (params["seg"][None] != jnp.asarray(exclude_seg, jnp.int32)[:, None])
-        return jnp.argmin(jnp.where(ok, d, jnp.inf), axis=1)
+        return self._nearest(params, task_ids, rgbd, exclude_seg)[0]
 
     def change(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
         """The nearest same-task clip's change against its own conditioning frame, [B, K, H, W, 4]
         in normalised units, for normalised frames rgbd [B, H, W, 4] (zeros for a task without a
         clip, or without one outside the excluded segment)."""
-        task_ids = jnp.asarray(task_ids, jnp.int32)
-        j = self.neighbours(params, task_ids, rgbd, exclude_seg)
+        j, found = self._nearest(params, task_ids, rgbd, exclude_seg)
         nb_cond = self._frames(params, params["cond"][j])
         nb_fut = self._frames(params, params["fut"][j])
-        found = params["has_clip"][task_ids] & (params["task"][j] == task_ids)
-        if exclude_seg is not None:
-            found = found & (params["seg"][j] != jnp.asarray(exclude_seg, jnp.int32))
         return jnp.where(found[:, None, None, None, None], nb_fut - nb_cond[:, None], 0.0)
 
     def hint_fn(self, exclude_own_segment: bool):
