@@ -15,7 +15,9 @@ With --retrieval (a diagnostic beyond the paper, no generative model): `retrieva
 `clover_jax.control.retrieval_planner.RetrievalPlanner` over the train split: the change of the
 training clip of the same task whose conditioning frame is nearest, added to this clip's
 conditioning frame. It says how predictable the future is from one frame and the task at this
-data size, without learning.
+data size, without learning. With --init_strength s < 1 (beyond the paper) every planner's sampler
+starts at time s * T from that same retrieved change, noised (SDEdit): the lookup refined by the
+model.
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
 true frame k: whether a plan carries the motion the policy needs. Change metrics: the mean RGB change
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
@@ -127,6 +129,9 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="outputs/eval_planner.json")
     p.add_argument("--samples", default="", help="folder for a PNG grid / GIF per planner ('' skips)")
+    p.add_argument("--init_strength", type=float, default=1.0,
+                   help="< 1: start each planner's sampler at this fraction of the schedule from the retrieved "
+                        "change (beyond the paper; loads the train split); 1: from pure noise")
     p.add_argument("--retrieval", action="store_true",
                    help="also score the nearest training clip's motion (a diagnostic baseline; loads the train split)")
     a = p.parse_args(argv)
@@ -207,10 +212,12 @@ def main(argv=None):
                                                        cond_rgb=c_rgb, cond_depth=c_d)
                 report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool,
                                        "tasks_without_clips": ret.tasks_without_clips}
-        hints = None
-        if planner.uses_hint:  # the nearest training clip's change, as the planner gets it in the closed loop
+        change = None
+        if planner.uses_hint or a.init_strength < 1:  # the nearest training clip's change, as in the closed loop
             ret = retrieval_for(loader.stride, stats["dataset"], planner.num_frames)
-            hints = np.asarray(jax.jit(ret.change)(ret.params, clip_task_ids(loader), jnp.asarray(clips["cond_rgbd"])))
+            change = np.asarray(jax.jit(ret.change)(ret.params, clip_task_ids(loader), jnp.asarray(clips["cond_rgbd"])))
+        hints = change if planner.uses_hint else None
+        inits = change if a.init_strength < 1 else None
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
         guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
         gen = []
@@ -221,11 +228,13 @@ def main(argv=None):
             gen.append(np.asarray(planner.sample(params, keys, jnp.asarray(clips["cond_rgbd"][sl]),
                                                  jnp.asarray(clips["lang_tokens"][sl]), jnp.asarray(clips["lang_mask"][sl]),
                                                  num_steps=steps, guidance=guidance, loop="python",
-                                                 hint=None if hints is None else jnp.asarray(hints[sl]))))
+                                                 hint=None if hints is None else jnp.asarray(hints[sl]),
+                                                 init=None if inits is None else jnp.asarray(inits[sl]),
+                                                 init_strength=a.init_strength)))
         g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
-                                    "guidance": guidance, "flow_weight": meta["config"]["flow"]["weight"],
+                                    "guidance": guidance, "init_strength": a.init_strength, "flow_weight": meta["config"]["flow"]["weight"],
                                     "sampling_s": round(time.time() - t0, 1)}
         if a.samples:
             from clover_jax import visualize

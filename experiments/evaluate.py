@@ -293,6 +293,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
 
         planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
                                           guidance=float(cfg.planner.guidance), chunk=int(cfg.planner.chunk),
+                                          init_strength=float(cfg.planner.init_strength),
                                           retrieval_data=str(cfg.retrieval_data))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:

@@ -56,6 +56,9 @@ def with_config_defaults(report: dict) -> dict:
     # through JSON, as a report stores them (tuples become lists), so that filled-in keys compare equal
     defaults = json.loads(json.dumps(get_config(report["config"].get("preset", "cpu")).to_dict()))
     cfg = {**{k: v for k, v in defaults.items() if k != "control"}, **report["config"]}
+    for k, v in defaults.items():  # sections (e.g. planner) gain their new keys one by one
+        if isinstance(v, dict) and k != "control" and isinstance(cfg.get(k), dict):
+            cfg[k] = {**v, **cfg[k]}
     cfg["control"] = {**defaults["control"], **CONTROL_BEFORE_KEY_EXISTED, **report["config"].get("control", {})}
     return dict(report, config=cfg)
 

@@ -89,6 +89,63 @@ def test_ddim_with_true_noise_recovers_x0():
         np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-4)
 
 
+def test_initialised_sampler_starts_from_the_noised_init_and_is_checked(tiny):
+    """strength s < 1 (SDEdit, beyond the paper): the first denoiser call is at time round(s T) on
+    x0_init noised to that time with the sampler's own noise draw; an oracle denoiser that knows
+    x0 still lands on it; s = 1 starts at T from pure noise; bad strengths, step counts above the
+    start time and a missing or wrong-shape init are clear errors, also through the planner."""
+    diff = Diffusion(num_timesteps=50, residual=False)
+    r = np.random.default_rng(1)
+    x0 = jnp.asarray(r.uniform(-0.9, 0.9, (2, 3, 4, 4, 4)), jnp.float32)
+    init = jnp.asarray(r.uniform(-0.9, 0.9, x0.shape), jnp.float32)
+    cond, text, mask = jnp.zeros((2, 4, 4, 4)), jnp.zeros((2, 2, 8)), jnp.ones((2, 2), bool)
+    calls = []
+
+    def oracle(x_t, c, t, tx, m):
+        calls.append((np.asarray(t), np.asarray(x_t)))
+        ab = diff.alpha_bar[jnp.round(t * diff.T).astype(jnp.int32)].reshape(-1, 1, 1, 1, 1)
+        return (jnp.sqrt(ab) * x_t - x0) / jnp.sqrt(1 - ab)
+
+    key = jax.random.PRNGKey(5)
+    out = diff.sample(oracle, key, cond, text, mask, 3, num_steps=4, guidance=0.0, x0_init=init, strength=0.3)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-4)
+    assert len(calls) == 4
+    np.testing.assert_allclose(calls[0][0], 15 / 50)
+    start = diff.q_sample(init, jnp.full((2,), 15), diff.noise(key, x0.shape))
+    np.testing.assert_allclose(calls[0][1], np.asarray(start), atol=1e-6)
+    calls.clear()
+    diff.sample(oracle, key, cond, text, mask, 3, num_steps=2, guidance=0.0, x0_init=init, strength=1.0)
+    np.testing.assert_allclose(calls[0][0], 1.0)
+    np.testing.assert_allclose(calls[0][1], np.asarray(diff.noise(key, x0.shape)), atol=1e-6)
+    for bad in (0.0, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="init strength"):
+            diff.sample(oracle, key, cond, text, mask, 3, num_steps=2, x0_init=init, strength=bad)
+    with pytest.raises(ValueError, match="start time of an initialised sampler"):
+        diff.sample(oracle, key, cond, text, mask, 3, num_steps=16, x0_init=init, strength=0.3)
+    with pytest.raises(ValueError, match="needs x0_init"):
+        diff.sample(oracle, key, cond, text, mask, 3, num_steps=2, strength=0.3)
+    with pytest.raises(ValueError, match="needs x0_init"):
+        diff.sample(oracle, key, cond, text, mask, 3, num_steps=2, x0_init=init[:, :2], strength=0.3)
+    # through the planner: its init is a change in normalised units, and it is checked before sampling
+    config, planner, params = tiny
+    b = _batch(config, b=2, seed=3)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    args = (params, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"])
+    change = np.random.default_rng(4).uniform(-0.5, 0.5, b["frames_rgbd"].shape).astype(np.float32)
+    with pytest.raises(ValueError, match="needs an init plan"):
+        planner.sample(*args, num_steps=2, guidance=1.0, init_strength=0.5)
+    with pytest.raises(ValueError, match="needs an init plan"):
+        planner.sample(*args, num_steps=2, guidance=1.0, init=jnp.asarray(change[:1]), init_strength=0.5)
+    with pytest.raises(ValueError, match="non-finite"):
+        planner.sample(*args, num_steps=2, guidance=1.0, init=jnp.full(change.shape, jnp.nan), init_strength=0.5)
+    with pytest.raises(ValueError, match="init_strength < 1"):
+        planner.sample(*args, num_steps=2, guidance=1.0, init=jnp.asarray(change))
+    plain = get_config("tiny")
+    plain.diffusion.residual = False
+    with pytest.raises(ValueError, match="residual target"):
+        build_planner(plain).sample(*args, num_steps=2, guidance=1.0, init=jnp.asarray(change), init_strength=0.5)
+
+
 def test_ddim_loops_agree_and_per_episode_keys(tiny):
     config, planner, params = tiny
     b = _batch(config)

@@ -190,3 +190,44 @@ def test_a_hinted_planner_gets_its_hint_from_the_training_data_everywhere(traine
         DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), retrieval=retrieval)
     with pytest.raises(ValueError, match="needs the retrieval"):
         DiffusionPlanner(planner.planner, planner.params["net"], planner.norm, encoder=HashEncoder())
+
+
+def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
+    """planner.init_strength < 1 (beyond the paper): any residual planner's sampler starts from the
+    retrieved change of its training data, so it needs that dataset; the plan differs from the
+    plain sampler's for the same keys; bad strengths and step counts above the start time are
+    refused before anything compiles."""
+    import warnings
+
+    config, workdir, _, _ = trained
+    with pytest.raises(ValueError, match="init_strength < 1"):
+        planner_from_checkpoint(workdir, encoder=HashEncoder(), init_strength=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the synthetic data lacks most tasks
+        planner = planner_from_checkpoint(workdir, retrieval_data=dataset, encoder=HashEncoder(), loop="scan",
+                                          num_steps=2, init_strength=0.5)
+    plain = planner_from_checkpoint(workdir, encoder=HashEncoder(), loop="scan", num_steps=2)
+    assert set(planner.params) == {"net", "retrieval"} and planner.uses_init and not plain.uses_init
+    b = 2
+    r = np.random.default_rng(3)
+    rgb = r.integers(0, 256, (b, H, W, 3)).astype(np.uint8)
+    depth = r.uniform(0.8, 1.8, (b, H, W)).astype(np.float32)
+    tids = np.repeat(np.asarray(planner.retrieval.params["task"][:1], np.int32), b)  # a task the table holds
+    keys = jax.random.split(jax.random.PRNGKey(4), b)
+    got = jax.jit(planner.plan_from_frames)(planner.params, tids, rgb, depth, keys)
+    ref = jax.jit(plain.plan_from_frames)(plain.params, tids, rgb, depth, keys)
+    assert got["rgb"].shape == ref["rgb"].shape and np.isfinite(np.asarray(got["depth"])).all()
+    assert np.abs(np.asarray(got["depth"]) - np.asarray(ref["depth"])).max() > 1e-4
+    with pytest.raises(ValueError, match="needs the retrieval"):
+        DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), init_strength=0.5)
+    with pytest.raises(ValueError, match="neither"):
+        DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(),
+                         retrieval=planner.retrieval)
+    for bad in (0.0, 1.2):
+        with pytest.raises(ValueError, match="init strength"):
+            DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), init_strength=bad,
+                             retrieval=planner.retrieval)
+    t = plain.planner.diffusion.T
+    with pytest.raises(ValueError, match="start time"):
+        DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), init_strength=0.5,
+                         num_steps=t, retrieval=planner.retrieval)

@@ -14,7 +14,7 @@ Sections:
              sub-goal timeout, open-loop intervals, which planner the ablations (open_loop,
              no_replan, timeout) use, gripper threshold override, planner cost cap, the
              expert-assist diagnostic
-  planner    diffusion sampler settings (DDIM steps, guidance)
+  planner    diffusion sampler settings (DDIM steps, guidance, micro-batch, init strength)
   sweep      the D_S x D_R grid of sweep_thresholds (D_R = inf means "no replanning")
 Override any key from the command line: `--config.control.d_s=0.03`.
 """
@@ -126,6 +126,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # were 0.70-0.85x the whole batch's cost per episode at 5 DDIM steps in two runs and level at 20
     # (benchmarks/planner_speed.py --chunks): not a reliable gain, so off
     c.planner.chunk = 0
+    # beyond the paper (clover_jax.control.diffusion_planner): < 1 starts the DDIM sampler at this
+    # fraction of the schedule from the retrieval planner's change noised to it (SDEdit); needs
+    # retrieval_data. 1: from pure noise, the paper's sampler
+    c.planner.init_strength = 1.0
 
     c.sweep = ml_collections.ConfigDict()
     c.sweep.method = "clover_oracle"

@@ -12,6 +12,10 @@ with the planner checkpoint's fixed depth range, so a plan feeds the policy dire
 trained with a retrieval hint (model.hint, beyond the paper) needs the RetrievalPlanner over its
 training split: the hint is computed from the current frame inside `plan`, and `params` are then
 {"net": planner parameters, "retrieval": the retrieval table}.
+With init_strength s < 1 (beyond the paper, any residual planner) the same lookup's change also
+starts the sampler: it runs from time s * T of the schedule, starting at the retrieved change
+noised to that time (SDEdit, Meng et al., arXiv 2108.01073), instead of from pure noise; this too
+needs the retrieval table.
 `plan` is traceable: the controller calls it inside its jitted step (sampler loop "unroll" or
 "scan"; "python" is for sampling outside jit).
 """
@@ -58,21 +62,31 @@ class DiffusionPlanner:
     micro-batch (0: the whole batch at once; `VisualPlanner.sample`); sentences: one per task
     (TASK_NAMES order; default task_sentences()); encoder: `.encode(list[str])` -> dict(tokens,
     mask) (default: the project's MiniLM); retrieval: the RetrievalPlanner over the planner's
-    training split, for (and only for) a planner with model.hint.
+    training split, for (and only for) a planner with model.hint or an init_strength < 1;
+    init_strength: the fraction of the schedule the sampler runs, starting from the retrieved
+    change (1: from pure noise, the paper's sampler).
     """
 
     def __init__(self, planner: Any, params: Any, depth_norm: dict, *, num_steps: int = 10, guidance: float = 4.0,
                  loop: str = "unroll", chunk: int = 0, sentences: Sequence[str] | None = None, encoder: Any = None,
-                 retrieval: Any = None):
+                 retrieval: Any = None, init_strength: float = 1.0):
         self.planner, self.params = planner, params
         self.dataset_stats = dict(depth_norm or {})  # the checkpoint's, with its appearance signature
         self.norm = planner_depth_norm(depth_norm)
         uses_hint = bool(getattr(planner, "uses_hint", False))
-        if uses_hint and retrieval is None:
-            raise ValueError("this planner was trained with a retrieval hint (model.hint): it needs the retrieval "
-                             "table of its training data (retrieval=, config retrieval_data)")
-        if retrieval is not None and not uses_hint:
-            raise ValueError("retrieval= is for a planner trained with a retrieval hint (model.hint); this one was not")
+        planner.diffusion.start_time(init_strength)
+        self.init_strength = float(init_strength)
+        if self.init_strength < 1.0 and not planner.diffusion.residual:
+            raise ValueError("init_strength < 1 needs a planner with the residual target (diffusion.residual)")
+        self.uses_init = self.init_strength < 1.0
+        if (uses_hint or self.uses_init) and retrieval is None:
+            why = "was trained with a retrieval hint (model.hint)" if uses_hint else \
+                f"starts its sampler from the retrieved change (init_strength {init_strength})"
+            raise ValueError(f"this planner {why}: it needs the retrieval table of its training data "
+                             "(retrieval=, config retrieval_data)")
+        if retrieval is not None and not (uses_hint or self.uses_init):
+            raise ValueError("retrieval= is for a planner trained with a retrieval hint (model.hint) or sampled with "
+                             "init_strength < 1; this one is neither")
         self.retrieval = retrieval
         if retrieval is not None:
             theirs = planner_depth_norm(retrieval.dataset_stats)
@@ -84,8 +98,7 @@ class DiffusionPlanner:
                                  f"{retrieval.image_size} px; the planner makes {planner.num_frames} frames of "
                                  f"{planner.image_size} px")
             self.params = {"net": params, "retrieval": retrieval.params}
-        if not 1 <= int(num_steps) <= planner.diffusion.T:
-            raise ValueError(f"num_steps must be in [1, {planner.diffusion.T}] (the schedule's length), got {num_steps}")
+        planner.diffusion.timesteps(int(num_steps), planner.diffusion.start_time(init_strength))
         if not np.isfinite(guidance) or guidance < 0:
             raise ValueError(f"guidance weight must be finite and >= 0, got {guidance}")
         if loop not in ("unroll", "scan"):
@@ -127,13 +140,14 @@ class DiffusionPlanner:
             if bad.size:
                 raise ValueError(f"unknown task id(s) {bad.tolist()}; valid ids are 0..{len(tasks.TASK_NAMES) - 1}")
         cond = normalize_planner_frames(rgb, depth, self.norm)
-        hint = None
+        change = None
         if self.retrieval is not None:
             params, table = params["net"], params["retrieval"]
-            hint = self.retrieval.change(table, task_ids, cond)
+            change = self.retrieval.change(table, task_ids, cond)
         frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
                                      num_steps=self.num_steps, guidance=self.guidance, loop=self.loop,
-                                     chunk=self.chunk, hint=hint)
+                                     chunk=self.chunk, hint=change if self.planner.uses_hint else None,
+                                     init=change if self.uses_init else None, init_strength=self.init_strength)
         out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
         return {"rgb": out_rgb, "depth": out_depth}
 
@@ -149,7 +163,8 @@ def planner_from_checkpoint(path: str, retrieval_data: str = "", **kwargs) -> Di
     """A DiffusionPlanner around the planner checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to DiffusionPlanner (defaults for
     num_steps / guidance from the checkpoint's sample config). retrieval_data: the dataset of a
-    planner trained with a retrieval hint (its train split is the table; ignored otherwise)."""
+    planner trained with a retrieval hint or sampled with init_strength < 1 (its train split is the
+    table; ignored otherwise)."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "planner checkpoint")
@@ -158,12 +173,15 @@ def planner_from_checkpoint(path: str, retrieval_data: str = "", **kwargs) -> Di
     sample = meta["config"].get("sample", {})
     kwargs.setdefault("num_steps", int(sample.get("num_steps", 10)))
     kwargs.setdefault("guidance", float(sample.get("guidance", 4.0)))
-    if getattr(planner, "uses_hint", False) and "retrieval" not in kwargs:
+    uses_init = float(kwargs.get("init_strength", 1.0)) < 1.0
+    if (getattr(planner, "uses_hint", False) or uses_init) and "retrieval" not in kwargs:
         from clover_jax.control.retrieval_planner import retrieval_planner_from_dataset
 
         if not retrieval_data:
-            raise ValueError(f"planner checkpoint {d!r} was trained with a retrieval hint (model.hint): give "
-                             "retrieval_data, the dataset it was trained on")
+            why = ("was trained with a retrieval hint (model.hint)" if getattr(planner, "uses_hint", False)
+                   else "is sampled from the retrieved change (init_strength < 1)")
+            raise ValueError(f"planner checkpoint {d!r} {why}: give retrieval_data, the dataset it was "
+                             "trained on")
         kwargs["retrieval"] = retrieval_planner_from_dataset(retrieval_data, planner.image_size,
                                                              num_frames=planner.num_frames,
                                                              stride=int(meta["config"]["data"]["stride"]))

@@ -144,11 +144,23 @@ class Diffusion:
         return jnp.sqrt(ab) * x_t - jnp.sqrt(1.0 - ab) * v
 
     # ------------------------------------------------------------------ sampling
-    def timesteps(self, num_steps: int) -> np.ndarray:
-        """DDIM times, descending from T, num_steps of them, plus the final 0: int [num_steps + 1]."""
-        if not 1 <= num_steps <= self.T:
-            raise ValueError(f"num_steps must be in [1, {self.T}] (the schedule's length), got {num_steps}")
-        return np.round(np.linspace(self.T, 0, num_steps + 1)).astype(np.int32)
+    def start_time(self, strength: float) -> int:
+        """The integer time a sampler started at `strength` (a fraction of the schedule, in (0, 1])
+        begins from: round(strength * T), at least 1."""
+        if isinstance(strength, bool) or not np.isfinite(strength) or not 0.0 < strength <= 1.0:
+            raise ValueError(f"init strength must be in (0, 1] (the fraction of the schedule to run), got {strength}")
+        return max(1, int(round(float(strength) * self.T)))
+
+    def timesteps(self, num_steps: int, t_start: int | None = None) -> np.ndarray:
+        """DDIM times, descending from t_start (default T), num_steps of them, plus the final 0:
+        int [num_steps + 1]."""
+        t_start = self.T if t_start is None else int(t_start)
+        if not 1 <= t_start <= self.T:
+            raise ValueError(f"the sampler's start time must be in [1, {self.T}], got {t_start}")
+        if not 1 <= num_steps <= t_start:
+            what = "the schedule's length" if t_start == self.T else "the start time of an initialised sampler"
+            raise ValueError(f"num_steps must be in [1, {t_start}] ({what}), got {num_steps}")
+        return np.round(np.linspace(t_start, 0, num_steps + 1)).astype(np.int32)
 
     def ddim_step(self, denoise: Callable, x: jax.Array, t_now: int | jax.Array, t_prev: int | jax.Array,
                   cond: jax.Array, text, mask, null_text, null_mask, guidance: float) -> jax.Array:
@@ -173,17 +185,24 @@ class Diffusion:
 
     def sample(self, denoise: Callable, rng: jax.Array, cond: jax.Array, text: jax.Array, mask: jax.Array,
                num_frames: int, *, num_steps: int = 20, guidance: float = 4.0, loop: str = "unroll",
-               step_fn: Callable | None = None) -> jax.Array:
-        """DDIM sample of the future frames [B, K, H, W, C] in [-1, 1].
+               step_fn: Callable | None = None, x0_init: jax.Array | None = None,
+               strength: float = 1.0) -> jax.Array:
+        """DDIM sample of the diffusion variable x_0 [B, K, H, W, C].
 
         denoise(x_t, cond, t, text, mask) -> v. rng: one key [2] or per-episode keys [B, 2] (then
         each episode's noise depends only on its own key, not on its batch-mates).
-        loop "python" needs `step_fn`, a jitted `ddim_step` closure (see make_python_step)."""
+        loop "python" needs `step_fn`, a jitted `ddim_step` closure (see make_python_step).
+
+        x0_init [B, K, H, W, C] with strength s < 1 (beyond the paper; SDEdit, Meng et al.,
+        arXiv 2108.01073): the sampler starts at time round(s * T) from x0_init noised to that
+        time, instead of from pure noise at T, and its num_steps DDIM steps run from there to 0.
+        s = 1 is the plain sampler (x0_init is then ignored)."""
         if guidance < 0 or not np.isfinite(guidance):
             raise ValueError(f"guidance weight must be finite and >= 0, got {guidance}")
         if loop not in SAMPLER_LOOPS:
             raise ValueError(f"unknown sampler loop {loop!r}; choose one of {SAMPLER_LOOPS}")
-        ts = self.timesteps(num_steps)
+        t_start = self.start_time(strength)
+        ts = self.timesteps(num_steps, t_start)
         b = cond.shape[0]
         shape = (num_frames,) + cond.shape[1:]
         rng = jnp.asarray(rng)
@@ -191,6 +210,11 @@ class Diffusion:
             x = jax.vmap(lambda k: self.noise(k, shape))(rng)
         else:
             x = self.noise(rng, (b,) + shape)
+        if t_start < self.T:
+            if x0_init is None or tuple(x0_init.shape) != (b,) + shape:
+                raise ValueError(f"a sampler started at strength {strength} needs x0_init [B, K, H, W, C] = "
+                                 f"{(b,) + shape}, got {None if x0_init is None else tuple(x0_init.shape)}")
+            x = self.q_sample(x0_init, jnp.full((b,), t_start), x)
         null_text, null_mask = jnp.zeros_like(text), jnp.ones(mask.shape, bool)
         mask = mask.astype(bool)
         if loop == "unroll":

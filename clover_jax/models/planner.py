@@ -117,6 +117,23 @@ class VisualPlanner:
             if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1.0 - 1e-4 or hi > 1.0 + 1e-4:
                 raise ValueError(f"conditioning frame values must lie in [-1, 1] (normalised RGB-D), got [{lo}, {hi}]")
 
+    def check_init(self, b: int, init, init_strength: float) -> None:
+        """Clear errors for a sampler initialisation (`sample`'s init / init_strength)."""
+        self.diffusion.start_time(init_strength)
+        if init_strength >= 1.0:
+            if init is not None:
+                raise ValueError("an init plan needs init_strength < 1 (at 1 the sampler starts from pure noise)")
+            return
+        if not self.diffusion.residual:
+            raise ValueError("an initialised sampler (init_strength < 1) needs the residual target "
+                             "(diffusion.residual): its init is a change against the conditioning frame")
+        want = (b, self.num_frames, self.image_size, self.image_size, self.channels)
+        if init is None or tuple(init.shape) != want:
+            raise ValueError(f"init_strength {init_strength} needs an init plan [B, K, H, W, C] = {want}, got "
+                             f"{None if init is None else tuple(init.shape)}")
+        if not isinstance(init, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(init))):
+            raise ValueError("the init plan holds non-finite values")
+
     def v_from_x0(self, x_t, t, x0_pred):
         """v implied by a clean-sample prediction: v = (sqrt(ab) x_t - x0) / sqrt(1 - ab)."""
         ab = self.diffusion.alpha_bar[jnp.round(t * self.diffusion.T).astype(jnp.int32)]
@@ -137,11 +154,16 @@ class VisualPlanner:
         return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask, hint=hint))
 
     def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll",
-               chunk: int = 0, hint=None):
+               chunk: int = 0, hint=None, init=None, init_strength: float = 1.0):
         """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual).
 
         hint: the retrieval hint [B, K, H, W, 4] in normalised change units, for a planner built
         with model.hint (and only then).
+
+        init [B, K, H, W, 4] in the same units, with init_strength s < 1 (beyond the paper, any
+        residual planner): the sampler starts from that change noised to time s * T rather than
+        from pure noise (`Diffusion.sample`), so the plan is `init` refined by the model; s = 1
+        (default) is the paper's sampler and needs no init.
 
         chunk c > 0 (loops "unroll" / "scan" only) samples the episodes c at a time, one after the
         other inside the same program (`lax.map` over micro-batches; the batch is padded to a
@@ -151,6 +173,7 @@ class VisualPlanner:
         CPU chunks of 4 cost 0.70-0.85x the whole batch's time per episode at 5 DDIM steps and the
         same at 20 (benchmarks/planner_speed.py --chunks), so the evaluation leaves it 0."""
         self.check_inputs(cond, text, mask, hint)
+        self.check_init(cond.shape[0], init, init_strength)
         chunk = check_chunk(chunk)
         b = cond.shape[0]
         if chunk and chunk < b:
@@ -161,17 +184,19 @@ class VisualPlanner:
             n = -(-b // chunk)
             pad = n * chunk - b
             split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]).reshape((n, chunk) + x.shape[1:])
-            one = lambda a: self.sample(params, a[0], a[1], a[2], a[3], num_steps=num_steps, guidance=guidance,
-                                        loop=loop, hint=a[4] if hint is not None else None)
-            inputs = (keys, cond, text, mask) + ((hint,) if hint is not None else ())
-            out = jax.lax.map(one, tuple(split(x) for x in inputs))
+            extra = {name: x for name, x in (("hint", hint), ("init", init)) if x is not None}
+            one = lambda a: self.sample(params, *a[0], num_steps=num_steps, guidance=guidance, loop=loop,
+                                        init_strength=init_strength, **a[1])
+            inputs = ((keys, cond, text, mask), extra)
+            out = jax.lax.map(one, jax.tree_util.tree_map(split, inputs))
             return out.reshape((n * chunk,) + out.shape[2:])[:b]
         hint = None if hint is None else self.hint_x0(hint)
         den = lambda x, c, t, tx, m: self.denoise(params, x, c, t, tx, m, hint=hint)
         step_fn = (functools.partial(self._python_step(float(guidance)), params, hint=hint) if loop == "python"
                    else None)
         x0 = self.diffusion.sample(den, rng, cond, text, mask, self.num_frames, num_steps=num_steps,
-                                   guidance=guidance, loop=loop, step_fn=step_fn)
+                                   guidance=guidance, loop=loop, step_fn=step_fn,
+                                   x0_init=None if init is None else self.hint_x0(init), strength=init_strength)
         return self.diffusion.to_frames(x0, cond)
 
 
