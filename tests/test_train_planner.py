@@ -199,6 +199,8 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     refused before anything compiles."""
     import warnings
 
+    import jax.numpy as jnp
+
     config, workdir, _, _ = trained
     with pytest.raises(ValueError, match="init_strength < 1"):
         planner_from_checkpoint(workdir, encoder=HashEncoder(), init_strength=0.5)
@@ -215,9 +217,22 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     tids = np.repeat(np.asarray(planner.retrieval.params["task"][:1], np.int32), b)  # a task the table holds
     keys = jax.random.split(jax.random.PRNGKey(4), b)
     got = jax.jit(planner.plan_from_frames)(planner.params, tids, rgb, depth, keys)
-    ref = jax.jit(plain.plan_from_frames)(plain.params, tids, rgb, depth, keys)
-    assert got["rgb"].shape == ref["rgb"].shape and np.isfinite(np.asarray(got["depth"])).all()
-    assert np.abs(np.asarray(got["depth"]) - np.asarray(ref["depth"])).max() > 1e-4
+    assert got["rgb"].shape == (b, config.model.num_frames, H, W, 3) and np.isfinite(np.asarray(got["depth"])).all()
+    # what reaches the sampler: the retrieved change as its init (no hint: this planner has none)
+    seen = {}
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs, cond=args[2])
+        return jnp.zeros((b, config.model.num_frames, H, W, 4))
+
+    planner.planner.sample, real = spy, planner.planner.sample
+    try:
+        planner.plan_from_frames(planner.params, tids, rgb, depth, keys)
+    finally:
+        planner.planner.sample = real
+    want = planner.retrieval.change(planner.params["retrieval"], jnp.asarray(tids), seen["cond"])
+    np.testing.assert_allclose(np.asarray(seen["init"]), np.asarray(want), atol=1e-6)
+    assert seen["init_strength"] == 0.5 and seen["hint"] is None and float(jnp.abs(want).max()) > 0
     with pytest.raises(ValueError, match="needs the retrieval"):
         DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), init_strength=0.5)
     with pytest.raises(ValueError, match="neither"):
