@@ -210,6 +210,7 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
                                           num_steps=2, init_strength=0.5)
     plain = planner_from_checkpoint(workdir, encoder=HashEncoder(), loop="scan", num_steps=2)
     assert set(planner.params) == {"net", "retrieval"} and planner.uses_init and not plain.uses_init
+    assert planner.retrieval.norm == planner.norm  # the table is normalised in the planner's own units
     b = 2
     r = np.random.default_rng(3)
     rgb = r.integers(0, 256, (b, H, W, 3)).astype(np.uint8)

@@ -184,7 +184,8 @@ def planner_from_checkpoint(path: str, retrieval_data: str = "", **kwargs) -> Di
                              "trained on")
         kwargs["retrieval"] = retrieval_planner_from_dataset(retrieval_data, planner.image_size,
                                                              num_frames=planner.num_frames,
-                                                             stride=int(meta["config"]["data"]["stride"]))
+                                                             stride=int(meta["config"]["data"]["stride"]),
+                                                             for_model=meta.get("dataset_stats") or {})
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 

@@ -149,12 +149,24 @@ class RetrievalPlanner:
 
 
 def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8, stride: int = 5,
-                                   split: str = "train", require_all_tasks: bool = False) -> RetrievalPlanner:
+                                   split: str = "train", require_all_tasks: bool = False,
+                                   for_model: dict | None = None) -> RetrievalPlanner:
     """A RetrievalPlanner over split `split` of the dataset at `path`, decoded at `size` px (tasks
-    the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks)."""
+    the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks).
+
+    for_model: the dataset_stats of a model checkpoint that consumes the plans (a hinted or
+    retrieval-initialised diffusion planner): the frames are then normalised with the model's
+    own statistics, so that a change is in its units, and frames rendered with another
+    appearance than the model's training data are refused."""
     from clover_jax.data.loaders import FrameTable
+    from clover_jax.envs import scene
 
     if not path:
         raise ValueError("the retrieval planner needs a dataset path (config: retrieval_data)")
-    return RetrievalPlanner(FrameTable.load(path, split, height=size, width=size), num_frames=num_frames,
-                            stride=stride, require_all_tasks=require_all_tasks)
+    table = FrameTable.load(path, split, height=size, width=size)
+    stats = None
+    if for_model is not None:
+        scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
+        stats = for_model.get("dataset", for_model)
+    return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
+                            stats=stats)
