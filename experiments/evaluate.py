@@ -289,11 +289,13 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         scene.check_appearance(planner.dataset_stats, f"the retrieval planner's data {cfg.retrieval_data!r}",
                                env.config.appearance())
     else:
-        from clover_jax.control.diffusion_planner import check_planner_matches_policy, planner_from_checkpoint
+        from clover_jax.control.diffusion_planner import (check_planner_matches_policy, planner_from_checkpoint,
+                                                          task_sentences)
 
         planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
                                           guidance=float(cfg.planner.guidance), chunk=int(cfg.planner.chunk),
                                           init_strength=float(cfg.planner.init_strength),
+                                          sentences=task_sentences(str(cfg.planner.sentences)),
                                           retrieval_data=str(cfg.retrieval_data))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
@@ -337,6 +339,10 @@ def check_config(cfg) -> list:
         raise ValueError("control.num_subgoals and control.stride must be >= 1")
     if cfg.control.max_plans_per_step < 0:
         raise ValueError("control.max_plans_per_step must be >= 0")
+    if str(cfg.planner.sentences) not in ("validation", "train"):
+        raise ValueError(f"planner.sentences must be 'validation' or 'train', got {cfg.planner.sentences!r}")
+    if not 0.0 < float(cfg.planner.init_strength) <= 1.0:
+        raise ValueError(f"planner.init_strength must be in (0, 1], got {cfg.planner.init_strength}")
     if any(r.planner == "retrieval" for r in rows):
         from clover_jax.data.rlds_format import open_split
 

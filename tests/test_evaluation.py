@@ -179,6 +179,13 @@ def test_bad_method_settings_are_clear_errors():
     cfg.retrieval_data = "/nonexistent/clover_rlds"
     with pytest.raises(DatasetFormatError, match="does not exist"):
         check_config(cfg)
+    # the diffusion planner's sampler settings are refused before anything loads
+    for key, value, msg in (("sentences", "test", "planner.sentences"), ("init_strength", 0.0, "init_strength"),
+                            ("init_strength", 1.5, "init_strength")):
+        cfg = eval_config("cpu")
+        cfg.planner[key] = value
+        with pytest.raises(ValueError, match=msg):
+            check_config(cfg)
 
 
 def _controller(idm, **kw):

@@ -14,7 +14,8 @@ Sections:
              sub-goal timeout, open-loop intervals, which planner the ablations (open_loop,
              no_replan, timeout) use, gripper threshold override, planner cost cap, the
              expert-assist diagnostic
-  planner    diffusion sampler settings (DDIM steps, guidance, micro-batch, init strength)
+  planner    diffusion sampler settings (DDIM steps, guidance, micro-batch, init strength) and
+             the instruction set it reads
   sweep      the D_S x D_R grid of sweep_thresholds (D_R = inf means "no replanning")
 Override any key from the command line: `--config.control.d_s=0.03`.
 """
@@ -130,6 +131,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # fraction of the schedule from the retrieval planner's change noised to it (SDEdit); needs
     # retrieval_data. 1: from pure noise, the paper's sampler
     c.planner.init_strength = 1.0
+    # the instruction each task's plans are conditioned on: "validation" (the held-out sentence, as
+    # CALVIN evaluates) or "train" (the first training paraphrase; a diagnostic of the text's share)
+    c.planner.sentences = "validation"
 
     c.sweep = ml_collections.ConfigDict()
     c.sweep.method = "clover_oracle"
