@@ -11,7 +11,7 @@ install:
 
 # two workers, one test file each at a time (TEST_WORKERS=0: one process); on a 2-core machine with
 # a cold compile cache this cut the test phase from 1971 s to 1208 s; with fewer, shared and
-# unoptimised compiles (tests/conftest.py) the 357 tests took 904 s in a clean-clone CI run (stop 50)
+# unoptimised compiles (tests/conftest.py) the 359 tests took 1021 s in a clean-clone CI run (stop 51; 847-904 s for 357 in stop 50)
 TEST_WORKERS ?= 2
 test:
 	$(PY) -m pytest $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
