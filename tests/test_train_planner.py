@@ -130,7 +130,8 @@ def test_warm_start_takes_the_source_ema_params_and_refuses_another_architecture
     other = config.copy_and_resolve_references()
     other.model.channels = tuple(2 * c for c in config.model.channels)
     with pytest.raises(CheckpointMismatchError, match="channels"):
-        warm_start_params(workdir, other, train_planner.BUILDER, build_planner(other).init(jax.random.PRNGKey(0)))
+        warm_start_params(workdir, other, train_planner.BUILDER,  # shapes are all it compares: no compile
+                          jax.eval_shape(build_planner(other).init, jax.random.PRNGKey(0)))
     with pytest.raises(FileNotFoundError):
         warm_start_params(str(tmp_path / "nothing"), config, train_planner.BUILDER, template)
     # a fine-tuning run starts at step 0 from those parameters and trains on; the schedule (num_steps)
