@@ -165,8 +165,8 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
         raise ValueError("the retrieval planner needs a dataset path (config: retrieval_data)")
     table = FrameTable.load(path, split, height=size, width=size)
     stats = None
-    if for_model is not None:
+    if for_model:  # a checkpoint that records no statistics leaves the table's own
         scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
-        stats = for_model.get("dataset", for_model)
+        stats = for_model.get("dataset") or for_model
     return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
                             stats=stats)
