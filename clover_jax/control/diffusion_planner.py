@@ -74,11 +74,8 @@ class DiffusionPlanner:
         self.dataset_stats = dict(depth_norm or {})  # the checkpoint's, with its appearance signature
         self.norm = planner_depth_norm(depth_norm)
         uses_hint = bool(getattr(planner, "uses_hint", False))
-        planner.diffusion.start_time(init_strength)
         self.init_strength = float(init_strength)
-        if self.init_strength < 1.0 and not planner.diffusion.residual:
-            raise ValueError("init_strength < 1 needs a planner with the residual target (diffusion.residual)")
-        self.uses_init = self.init_strength < 1.0
+        self.uses_init = planner.check_init_strength(self.init_strength)
         if (uses_hint or self.uses_init) and retrieval is None:
             why = "was trained with a retrieval hint (model.hint)" if uses_hint else \
                 f"starts its sampler from the retrieved change (init_strength {init_strength})"

@@ -117,16 +117,21 @@ class VisualPlanner:
             if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1.0 - 1e-4 or hi > 1.0 + 1e-4:
                 raise ValueError(f"conditioning frame values must lie in [-1, 1] (normalised RGB-D), got [{lo}, {hi}]")
 
+    def check_init_strength(self, init_strength: float) -> bool:
+        """Whether `init_strength` starts the sampler from an init (< 1); a strength outside (0, 1],
+        or one < 1 for a planner without the residual target, is a clear error."""
+        self.diffusion.start_time(init_strength)
+        if init_strength < 1.0 and not self.diffusion.residual:
+            raise ValueError("an initialised sampler (init_strength < 1) needs the residual target "
+                             "(diffusion.residual): its init is a change against the conditioning frame")
+        return init_strength < 1.0
+
     def check_init(self, b: int, init, init_strength: float) -> None:
         """Clear errors for a sampler initialisation (`sample`'s init / init_strength)."""
-        self.diffusion.start_time(init_strength)
-        if init_strength >= 1.0:
+        if not self.check_init_strength(init_strength):
             if init is not None:
                 raise ValueError("an init plan needs init_strength < 1 (at 1 the sampler starts from pure noise)")
             return
-        if not self.diffusion.residual:
-            raise ValueError("an initialised sampler (init_strength < 1) needs the residual target "
-                             "(diffusion.residual): its init is a change against the conditioning frame")
         want = (b, self.num_frames, self.image_size, self.image_size, self.channels)
         if init is None or tuple(init.shape) != want:
             raise ValueError(f"init_strength {init_strength} needs an init plan [B, K, H, W, C] = {want}, got "
