@@ -17,7 +17,9 @@ training clip of the same task whose conditioning frame is nearest, added to thi
 conditioning frame. It says how predictable the future is from one frame and the task at this
 data size, without learning. With --init_strength s < 1 (beyond the paper) every planner's sampler
 starts at time s * T from that same retrieved change, noised (SDEdit): the lookup refined by the
-model.
+model. With --change_threshold tau > 0 (beyond the paper) every planner's pixels whose change
+against the conditioning frame is at most tau in every channel are reset to it (the low-amplitude
+haze over the static scene; `clover_jax.models.planner.keep_large_changes`).
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
 true frame k: whether a plan carries the motion the policy needs. Change metrics: the mean RGB change
 against the conditioning frame of the generated and of the true frame k (motion_pred, motion_true)
@@ -132,11 +134,16 @@ def main(argv=None):
     p.add_argument("--init_strength", type=float, default=1.0,
                    help="< 1: start each planner's sampler at this fraction of the schedule from the retrieved "
                         "change (beyond the paper; loads the train split); 1: from pure noise")
+    p.add_argument("--change_threshold", type=float, default=0.0,
+                   help="> 0: reset plan pixels whose change is at most this (normalised units) to the conditioning "
+                        "frame (beyond the paper); 0: off")
     p.add_argument("--retrieval", action="store_true",
                    help="also score the nearest training clip's motion (a diagnostic baseline; loads the train split)")
     a = p.parse_args(argv)
     if a.clips < 1 or a.batch < 1:
         p.error("--clips and --batch must be >= 1")
+    if not (0.0 <= a.change_threshold < 2.0):
+        p.error(f"--change_threshold must be in [0, 2), got {a.change_threshold}")
 
     from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
@@ -230,11 +237,13 @@ def main(argv=None):
                                                  num_steps=steps, guidance=guidance, loop="python",
                                                  hint=None if hints is None else jnp.asarray(hints[sl]),
                                                  init=None if inits is None else jnp.asarray(inits[sl]),
-                                                 init_strength=a.init_strength)))
+                                                 init_strength=a.init_strength,
+                                                 change_threshold=a.change_threshold)))
         g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
-                                    "guidance": guidance, "init_strength": a.init_strength, "flow_weight": meta["config"]["flow"]["weight"],
+                                    "guidance": guidance, "init_strength": a.init_strength,
+                                    "change_threshold": a.change_threshold, "flow_weight": meta["config"]["flow"]["weight"],
                                     "sampling_s": round(time.time() - t0, 1)}
         if a.samples:
             from clover_jax import visualize

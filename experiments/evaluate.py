@@ -295,6 +295,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         planner = planner_from_checkpoint(cfg.planner_ckpt, loop="scan", num_steps=int(cfg.planner.ddim_steps),
                                           guidance=float(cfg.planner.guidance), chunk=int(cfg.planner.chunk),
                                           init_strength=float(cfg.planner.init_strength),
+                                          change_threshold=float(cfg.planner.change_threshold),
                                           sentences=task_sentences(str(cfg.planner.sentences)),
                                           retrieval_data=str(cfg.retrieval_data))
         check_planner_matches_policy(planner, size, env.config.appearance())
@@ -343,6 +344,12 @@ def check_config(cfg) -> list:
         raise ValueError(f"planner.sentences must be 'validation' or 'train', got {cfg.planner.sentences!r}")
     if not 0.0 < float(cfg.planner.init_strength) <= 1.0:
         raise ValueError(f"planner.init_strength must be in (0, 1], got {cfg.planner.init_strength}")
+    from clover_jax.models.planner import check_change_threshold
+
+    try:
+        check_change_threshold(cfg.planner.change_threshold)
+    except ValueError as e:
+        raise ValueError(f"planner.change_threshold: {e}") from None
     if any(r.planner == "retrieval" for r in rows):
         from clover_jax.data.rlds_format import open_split
 

@@ -181,7 +181,8 @@ def test_bad_method_settings_are_clear_errors():
         check_config(cfg)
     # the diffusion planner's sampler settings are refused before anything loads
     for key, value, msg in (("sentences", "test", "planner.sentences"), ("init_strength", 0.0, "init_strength"),
-                            ("init_strength", 1.5, "init_strength")):
+                            ("init_strength", 1.5, "init_strength"), ("change_threshold", -0.1, "change_threshold"),
+                            ("change_threshold", 2.0, "change_threshold")):
         cfg = eval_config("cpu")
         cfg.planner[key] = value
         with pytest.raises(ValueError, match=msg):

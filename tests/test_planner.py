@@ -7,7 +7,7 @@ import pytest
 
 from clover_jax.configs.planner import get_config
 from clover_jax.models.diffusion import Diffusion, cosine_alpha_bar, min_snr_weight
-from clover_jax.models.planner import build_planner, make_planner_loss
+from clover_jax.models.planner import build_planner, keep_large_changes, make_planner_loss
 from clover_jax.models.unet import VideoUNet
 
 
@@ -166,6 +166,37 @@ def test_ddim_loops_agree_and_per_episode_keys(tiny):
     solo = planner.sample(params, keys[:1], b["cond_rgbd"][:1], b["lang_tokens"][:1], b["lang_mask"][:1],
                           num_steps=3, guidance=2.0)
     np.testing.assert_allclose(np.asarray(solo)[0], outs[0][0], atol=1e-4)
+
+
+def test_change_threshold_resets_small_changes_to_the_conditioning_frame(tiny):
+    """keep_large_changes (beyond the paper): a pixel whose largest channel change against the
+    conditioning frame is <= tau takes the conditioning frame's values in every channel, any other
+    pixel keeps the sampler's; tau 0 is the identity; the sampler applies it to its own frames;
+    a bad tau is refused."""
+    cond = np.zeros((1, 2, 2, 4), np.float32)
+    frames = np.zeros((1, 2, 2, 2, 4), np.float32)
+    frames[0, 0, 0, 0] = [0.05, -0.1, 0.0, 0.02]  # largest change 0.1 <= 0.15: reset
+    frames[0, 0, 0, 1] = [0.0, 0.0, 0.0, -0.3]  # depth alone moved: kept, RGB too
+    frames[0, 1, 1, 1] = [0.2, 0.01, 0.0, 0.0]  # kept with its small channels
+    out = keep_large_changes(frames, cond, 0.15)
+    want = frames.copy()
+    want[0, 0, 0, 0] = 0.0
+    np.testing.assert_array_equal(out, want)
+    np.testing.assert_array_equal(np.asarray(keep_large_changes(jnp.asarray(frames), jnp.asarray(cond), 0.15)), want)
+    assert keep_large_changes(frames, cond, 0.0) is frames
+    config, planner, params = tiny
+    b = _batch(config, seed=6)
+    keys = jax.random.split(jax.random.PRNGKey(6), 2)
+    args = (params, keys, b["cond_rgbd"], b["lang_tokens"], b["lang_mask"])
+    raw = np.asarray(planner.sample(*args, num_steps=3, guidance=2.0, loop="python"))
+    moved = np.abs(raw - b["cond_rgbd"][:, None]).max(-1)
+    tau = float(np.median(moved))  # half the pixels on each side, so the comparison below is not vacuous
+    assert 0 < tau < 2 and 0 < (moved <= tau).mean() < 1
+    kept = np.asarray(planner.sample(*args, num_steps=3, guidance=2.0, loop="python", change_threshold=tau))
+    np.testing.assert_allclose(kept, keep_large_changes(raw, b["cond_rgbd"], tau), atol=1e-5)
+    for bad in (-0.1, 2.0, float("nan")):
+        with pytest.raises(ValueError, match="change threshold"):
+            planner.sample(*args, num_steps=3, guidance=2.0, loop="python", change_threshold=bad)
 
 
 def test_chunked_sampling_equals_the_whole_batch(tiny):

@@ -208,7 +208,7 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the synthetic data lacks most tasks
         planner = planner_from_checkpoint(workdir, retrieval_data=dataset, encoder=HashEncoder(), loop="scan",
-                                          num_steps=2, init_strength=0.5)
+                                          num_steps=2, init_strength=0.5, change_threshold=0.1)
     plain = planner_from_checkpoint(workdir, encoder=HashEncoder(), loop="scan", num_steps=2)
     assert set(planner.params) == {"net", "retrieval"} and planner.uses_init and not plain.uses_init
     assert planner.retrieval.norm == planner.norm  # the table is normalised in the planner's own units
@@ -235,6 +235,9 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     want = planner.retrieval.change(planner.params["retrieval"], jnp.asarray(tids), seen["cond"])
     np.testing.assert_allclose(np.asarray(seen["init"]), np.asarray(want), atol=1e-6)
     assert seen["init_strength"] == 0.5 and seen["hint"] is None and float(jnp.abs(want).max()) > 0
+    assert seen["change_threshold"] == 0.1 and plain.change_threshold == 0.0
+    with pytest.raises(ValueError, match="change threshold"):
+        DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), change_threshold=-1.0)
     with pytest.raises(ValueError, match="needs the retrieval"):
         DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), init_strength=0.5)
     with pytest.raises(ValueError, match="neither"):

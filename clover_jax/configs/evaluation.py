@@ -131,6 +131,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # fraction of the schedule from the retrieval planner's change noised to it (SDEdit); needs
     # retrieval_data. 1: from pure noise, the paper's sampler
     c.planner.init_strength = 1.0
+    # beyond the paper: plan pixels whose change against the current frame is at most this in every
+    # channel (normalised [-1, 1] units) are reset to the current frame (the planner's low-amplitude
+    # haze over the static scene; clover_jax.models.planner.keep_large_changes). 0: off
+    c.planner.change_threshold = 0.0
     # the instruction each task's plans are conditioned on: "validation" (the held-out sentence, as
     # CALVIN evaluates) or "train" (the first training paraphrase; a diagnostic of the text's share)
     c.planner.sentences = "validation"

@@ -29,7 +29,7 @@ import numpy as np
 
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
 from clover_jax.envs import scene, tasks
-from clover_jax.models.planner import check_chunk
+from clover_jax.models.planner import check_change_threshold, check_chunk
 
 
 def task_sentences(which: str = "validation", overrides: Mapping[str, str] | None = None) -> list[str]:
@@ -64,18 +64,21 @@ class DiffusionPlanner:
     mask) (default: the project's MiniLM); retrieval: the RetrievalPlanner over the planner's
     training split, for (and only for) a planner with model.hint or an init_strength < 1;
     init_strength: the fraction of the schedule the sampler runs, starting from the retrieved
-    change (1: from pure noise, the paper's sampler).
+    change (1: from pure noise, the paper's sampler); change_threshold: plan pixels whose change
+    against the current frame is at most this (normalised units) in every channel are reset to it
+    (beyond the paper, `keep_large_changes`; 0: off).
     """
 
     def __init__(self, planner: Any, params: Any, depth_norm: dict, *, num_steps: int = 10, guidance: float = 4.0,
                  loop: str = "unroll", chunk: int = 0, sentences: Sequence[str] | None = None, encoder: Any = None,
-                 retrieval: Any = None, init_strength: float = 1.0):
+                 retrieval: Any = None, init_strength: float = 1.0, change_threshold: float = 0.0):
         self.planner, self.params = planner, params
         self.dataset_stats = dict(depth_norm or {})  # the checkpoint's, with its appearance signature
         self.norm = planner_depth_norm(depth_norm)
         uses_hint = bool(getattr(planner, "uses_hint", False))
         self.init_strength = float(init_strength)
         self.uses_init = planner.check_init_strength(self.init_strength)
+        self.change_threshold = check_change_threshold(change_threshold)
         if (uses_hint or self.uses_init) and retrieval is None:
             why = "was trained with a retrieval hint (model.hint)" if uses_hint else \
                 f"starts its sampler from the retrieved change (init_strength {init_strength})"
@@ -144,7 +147,8 @@ class DiffusionPlanner:
         frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
                                      num_steps=self.num_steps, guidance=self.guidance, loop=self.loop,
                                      chunk=self.chunk, hint=change if self.planner.uses_hint else None,
-                                     init=change if self.uses_init else None, init_strength=self.init_strength)
+                                     init=change if self.uses_init else None, init_strength=self.init_strength,
+                                     change_threshold=self.change_threshold)
         out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
         return {"rgb": out_rgb, "depth": out_depth}
 

@@ -159,7 +159,7 @@ class VisualPlanner:
         return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask, hint=hint))
 
     def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll",
-               chunk: int = 0, hint=None, init=None, init_strength: float = 1.0):
+               chunk: int = 0, hint=None, init=None, init_strength: float = 1.0, change_threshold: float = 0.0):
         """Future frames [B, K, H, W, 4] in [-1, 1] (conditioning frame added back when residual).
 
         hint: the retrieval hint [B, K, H, W, 4] in normalised change units, for a planner built
@@ -170,6 +170,10 @@ class VisualPlanner:
         from pure noise (`Diffusion.sample`), so the plan is `init` refined by the model; s = 1
         (default) is the paper's sampler and needs no init.
 
+        change_threshold tau > 0 (beyond the paper): pixels whose change against the conditioning
+        frame is at most tau in every channel are reset to it (`keep_large_changes`); 0 (default)
+        keeps the sampler's frames as they are.
+
         chunk c > 0 (loops "unroll" / "scan" only) samples the episodes c at a time, one after the
         other inside the same program (`lax.map` over micro-batches; the batch is padded to a
         multiple of c and the padding dropped). With per-episode keys [B, 2] every episode's frames
@@ -179,6 +183,7 @@ class VisualPlanner:
         same at 20 (benchmarks/planner_speed.py --chunks), so the evaluation leaves it 0."""
         self.check_inputs(cond, text, mask, hint)
         self.check_init(cond.shape[0], init, init_strength)
+        check_change_threshold(change_threshold)
         chunk = check_chunk(chunk)
         b = cond.shape[0]
         if chunk and chunk < b:
@@ -191,7 +196,7 @@ class VisualPlanner:
             split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]).reshape((n, chunk) + x.shape[1:])
             extra = {name: x for name, x in (("hint", hint), ("init", init)) if x is not None}
             one = lambda a: self.sample(params, *a[0], num_steps=num_steps, guidance=guidance, loop=loop,
-                                        init_strength=init_strength, **a[1])
+                                        init_strength=init_strength, change_threshold=change_threshold, **a[1])
             inputs = ((keys, cond, text, mask), extra)
             out = jax.lax.map(one, jax.tree_util.tree_map(split, inputs))
             return out.reshape((n * chunk,) + out.shape[2:])[:b]
@@ -202,7 +207,33 @@ class VisualPlanner:
         x0 = self.diffusion.sample(den, rng, cond, text, mask, self.num_frames, num_steps=num_steps,
                                    guidance=guidance, loop=loop, step_fn=step_fn,
                                    x0_init=None if init is None else self.hint_x0(init), strength=init_strength)
-        return self.diffusion.to_frames(x0, cond)
+        return keep_large_changes(self.diffusion.to_frames(x0, cond), cond, change_threshold)
+
+
+def check_change_threshold(threshold) -> float:
+    """`keep_large_changes`' threshold as a float in [0, 2) (normalised units; 0: off)."""
+    t = float(threshold)
+    if not np.isfinite(t) or not 0.0 <= t < 2.0:
+        raise ValueError(f"change threshold must be in [0, 2) (normalised [-1, 1] units; 0 keeps every change), "
+                         f"got {threshold!r}")
+    return t
+
+
+def keep_large_changes(frames, cond, threshold: float):
+    """frames [B, K, H, W, C] and cond [B, H, W, C] (normalised, [-1, 1]) -> frames with every pixel
+    whose largest channel change against cond is <= threshold set back to cond.
+
+    Beyond the paper: a sampler-side prior that most of the scene is static. A planner's frames
+    carry a low-amplitude haze of change over the static scene that the true future has not (on
+    16 scene-D validation clips, 42% of a refined plan's pixels change by more than 0.02, 12% of
+    the truth's) and that a state can never reach. threshold 0 returns frames unchanged."""
+    threshold = check_change_threshold(threshold)
+    if threshold == 0.0:
+        return frames
+    xp = jnp if isinstance(frames, jax.Array) or isinstance(cond, jax.Array) else np
+    base = cond[:, None]
+    moved = xp.max(xp.abs(frames - base), axis=-1, keepdims=True) > threshold
+    return xp.where(moved, frames, xp.broadcast_to(base, frames.shape))
 
 
 def check_chunk(chunk) -> int:
