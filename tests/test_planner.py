@@ -523,3 +523,37 @@ def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
     aug.augment.shift = 2
     with pytest.raises(ValueError, match="does not transform the retrieval hint"):
         make_planner_loss(hinted, hc, aug.augment)
+
+
+def test_skip_blend_passes_the_noisy_sample_through_at_low_noise(tiny):
+    """diffusion.skip_sigma_data > 0 (beyond the paper): the clean estimate is g x_t / sqrt(ab) +
+    (1 - g) F with g = sd^2 / (sigma^2 + sd^2); 0 leaves F as it is; at the first noise level a
+    planner whose network knows nothing still returns (nearly) the clean sample; the loss runs
+    with it; a bad sigma_d is refused."""
+    r = np.random.default_rng(8)
+    x0 = jnp.asarray(r.uniform(-1, 1, (2, 3, 4, 4, 4)), jnp.float32)
+    f = jnp.asarray(r.uniform(-1, 1, x0.shape), jnp.float32)
+    eps = jnp.asarray(r.normal(size=x0.shape), jnp.float32)
+    off, on = Diffusion(num_timesteps=100), Diffusion(num_timesteps=100, skip_sigma_data=0.5)
+    t_idx = jnp.asarray([1, 60])
+    x_t = on.q_sample(x0, t_idx, eps)
+    t = t_idx.astype(jnp.float32) / 100
+    assert off.skip_blend(x_t, t, f) is f
+    ab = np.asarray(on.alpha_bar)[[1, 60]].reshape(2, 1, 1, 1, 1)
+    g = 0.25 / ((1 - ab) / ab + 0.25)
+    np.testing.assert_allclose(np.asarray(on.skip_blend(x_t, t, f)), g * np.asarray(x_t) / np.sqrt(ab) + (1 - g) * np.asarray(f),
+                               rtol=1e-5, atol=1e-6)
+    assert g[0] > 0.99 and g[1] < 0.5
+    low = np.asarray(on.skip_blend(x_t, t, f))[0]
+    assert np.abs(low - np.asarray(x0)[0]).mean() < 0.05 < np.abs(np.asarray(f)[0] - np.asarray(x0)[0]).mean()
+    with pytest.raises(ValueError, match="skip_sigma_data"):
+        Diffusion(skip_sigma_data=-1.0)
+    config, _, params = tiny
+    cfg = get_config("tiny")
+    cfg.diffusion.skip_sigma_data = 0.5
+    planner = build_planner(cfg)
+    assert planner.diffusion.skip_sigma_data == 0.5
+    b = _batch(config, seed=9)
+    loss, metrics = make_planner_loss(planner, cfg)(params, {k: jnp.asarray(v) for k, v in b.items()},
+                                                    jax.random.PRNGKey(0))
+    assert np.isfinite(float(loss)) and np.isfinite(float(metrics["x0_mse"]))

@@ -66,6 +66,9 @@ def _base() -> ml_collections.ConfigDict:
     # clips, x4 brings it to ~0.56, the spread the cosine schedule is built for (1 = unscaled;
     # clover_jax.models.diffusion says why)
     c.diffusion.residual_scale = 4.0
+    # beyond the paper: sigma_d of the skip blend (clover_jax.models.diffusion): at low noise the clean
+    # estimate takes x_t's own detail, which the patch-4 output layer cannot rebuild. 0 = off
+    c.diffusion.skip_sigma_data = 0.0
     c.diffusion.motion_weight = 0.0  # beyond the paper: extra loss weight on pixels that change (0 = off)
     c.diffusion.motion_threshold = 0.1  # |future - cond| (normalised [-1, 1] units) above which a pixel "changes"
 

@@ -19,6 +19,12 @@ its last step, from near-pure noise, and returns the blurred conditional mean. S
 by ~4 (std ~0.56) restores the image regime (as latent diffusion scales its latents to unit
 variance); 1 is the unscaled target.
 
+Skip blend (beyond the paper; `skip_sigma_data` sigma_d > 0, 0 = off): the clean estimate is
+    x0_hat = g x_t / sqrt(ab) + (1 - g) F,   g = sigma_d^2 / (sigma^2 + sigma_d^2),  sigma^2 = (1 - ab) / ab,
+with F the network's output (EDM's c_skip, Karras et al., "Elucidating the Design Space of
+Diffusion-Based Generative Models", arXiv 2206.00364, with c_out = 1 - c_skip so that a network
+trained without it keeps its meaning at high noise). At low noise the estimate passes x_t's detail
+through instead of rebuilding it from the network's patch tokens.
 Classifier-free guidance: training drops the text condition (tokens zeroed, mask all true) with
 probability `cond_drop`; sampling runs the conditional and the null branch in one batched call and
 uses v = (1 + w) v_cond - w v_uncond.
@@ -74,7 +80,8 @@ class Diffusion:
     """
 
     def __init__(self, num_timesteps: int = 100, min_snr_gamma: float = 5.0, cond_drop: float = 0.1,
-                 residual: bool = True, rgb_channels: int = 3, residual_scale: float = 1.0):
+                 residual: bool = True, rgb_channels: int = 3, residual_scale: float = 1.0,
+                 skip_sigma_data: float = 0.0):
         if num_timesteps < 2:
             raise ValueError(f"num_timesteps must be >= 2, got {num_timesteps}")
         if not 0.0 <= cond_drop < 1.0:
@@ -83,6 +90,9 @@ class Diffusion:
             raise ValueError(f"min_snr_gamma must be > 0, got {min_snr_gamma}")
         if not (np.isfinite(residual_scale) and residual_scale > 0):
             raise ValueError(f"residual_scale must be finite and > 0, got {residual_scale}")
+        if not (np.isfinite(skip_sigma_data) and skip_sigma_data >= 0):
+            raise ValueError(f"skip_sigma_data must be finite and >= 0 (0: no skip blend), got {skip_sigma_data}")
+        self.skip_sigma_data = float(skip_sigma_data)
         self.T = int(num_timesteps)
         self.alpha_bar = jnp.asarray(cosine_alpha_bar(self.T), jnp.float32)
         self.gamma = float(min_snr_gamma)
@@ -101,6 +111,16 @@ class Diffusion:
         if self.residual:
             return jnp.clip((2.0 / self.residual_scale) * x0 + cond[:, None], -1.0, 1.0)
         return jnp.clip(x0, -1.0, 1.0)
+
+    def skip_blend(self, x_t: jax.Array, t: jax.Array, net_out: jax.Array) -> jax.Array:
+        """The clean estimate from the network's output F [B, K, H, W, C] at continuous times t [B]
+        (the module docstring's skip blend; F itself when skip_sigma_data is 0)."""
+        if self.skip_sigma_data == 0.0:
+            return net_out
+        ab = _bcast(self.alpha_bar[jnp.round(t * self.T).astype(jnp.int32)], x_t)
+        sd2 = self.skip_sigma_data ** 2
+        g = sd2 / ((1.0 - ab) / ab + sd2)
+        return g * x_t / jnp.sqrt(ab) + (1.0 - g) * net_out
 
     # ------------------------------------------------------------------ training
     def noise(self, rng: jax.Array, shape) -> jax.Array:

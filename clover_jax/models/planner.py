@@ -156,7 +156,8 @@ class VisualPlanner:
         call of both branches (the two halves see the same hint)."""
         if hint is not None and hint.shape[0] != x_t.shape[0]:
             hint = jnp.concatenate([hint] * (x_t.shape[0] // hint.shape[0]))
-        return self.v_from_x0(x_t, t, self.net.apply(params, x_t, cond, t, text, mask, hint=hint))
+        out = self.net.apply(params, x_t, cond, t, text, mask, hint=hint)
+        return self.v_from_x0(x_t, t, self.diffusion.skip_blend(x_t, t, out))
 
     def sample(self, params, rng, cond, text, mask, *, num_steps: int, guidance: float, loop: str = "unroll",
                chunk: int = 0, hint=None, init=None, init_strength: float = 1.0, change_threshold: float = 0.0):
@@ -259,7 +260,8 @@ def build_planner(config) -> VisualPlanner:
                        corr_radius=int(m.flow_corr_radius), iters=int(m.flow_iters))
     diffusion = Diffusion(num_timesteps=int(d.num_timesteps), min_snr_gamma=float(d.min_snr_gamma),
                           cond_drop=float(d.cond_drop), residual=bool(d.residual),
-                          residual_scale=float(d.get("residual_scale", 1.0)))
+                          residual_scale=float(d.get("residual_scale", 1.0)),
+                          skip_sigma_data=float(d.get("skip_sigma_data", 0.0)))
     return VisualPlanner(PlannerNet(unet=unet, flow_kwargs=flow_kwargs), diffusion, image_size=int(m.image_size),
                          num_frames=int(m.num_frames), lang_dim=int(m.lang_dim))
 
@@ -369,6 +371,7 @@ def make_planner_loss(planner: VisualPlanner, config, augment_config=None,
         out = planner.net.apply(params, terms["x_t"], cond, terms["t"], terms["text"], terms["mask"],
                                 return_features=use_flow, hint=hint)
         x0_out, feats = out if use_flow else (out, None)
+        x0_out = diff.skip_blend(terms["x_t"], terms["t"], x0_out)
         v_pred = planner.v_from_x0(terms["x_t"], terms["t"], x0_out)
         sq = (v_pred - terms["v"]) ** 2
         # pixels whose RGB-D changes against the conditioning frame (the arm, moved objects) [B,K,H,W,1]
