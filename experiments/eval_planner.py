@@ -243,7 +243,9 @@ def main(argv=None):
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
                                     "guidance": guidance, "init_strength": a.init_strength,
-                                    "change_threshold": a.change_threshold, "flow_weight": meta["config"]["flow"]["weight"],
+                                    "change_threshold": a.change_threshold,
+                                    "skip_sigma_data": float(meta["config"]["diffusion"].get("skip_sigma_data", 0.0)),
+                                    "flow_weight": meta["config"]["flow"]["weight"],
                                     "sampling_s": round(time.time() - t0, 1)}
         if a.samples:
             from clover_jax import visualize
