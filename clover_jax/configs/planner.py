@@ -67,7 +67,7 @@ def _base() -> ml_collections.ConfigDict:
     # clover_jax.models.diffusion says why)
     c.diffusion.residual_scale = 4.0
     # beyond the paper: sigma_d of the skip blend (clover_jax.models.diffusion): at low noise the clean
-    # estimate takes x_t's own detail, which the patch-4 output layer cannot rebuild. 0 = off
+    # estimate takes x_t's own detail, which the network's coarse output layer cannot rebuild. 0 = off
     c.diffusion.skip_sigma_data = 0.0
     c.diffusion.motion_weight = 0.0  # beyond the paper: extra loss weight on pixels that change (0 = off)
     c.diffusion.motion_threshold = 0.1  # |future - cond| (normalised [-1, 1] units) above which a pixel "changes"
