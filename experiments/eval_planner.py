@@ -142,8 +142,12 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.clips < 1 or a.batch < 1:
         p.error("--clips and --batch must be >= 1")
-    if not (0.0 <= a.change_threshold < 2.0):
-        p.error(f"--change_threshold must be in [0, 2), got {a.change_threshold}")
+    from clover_jax.models.planner import check_change_threshold
+
+    try:
+        check_change_threshold(a.change_threshold)
+    except ValueError as e:
+        p.error(f"--change_threshold: {e}")
 
     from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
