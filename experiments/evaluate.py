@@ -306,7 +306,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
             raise ValueError(f"control.num_subgoals must equal the planner's K = {planner.num_frames}")
     return controller_from_checkpoint(cfg.idm_ckpt, planner, c.num_subgoals, env.config.appearance(),
                                       release_ckpt=str(c.get("gripper_release_ckpt", "")), d_s=float(c.d_s),
-                                      d_r=float(c.d_r), max_plans_per_step=int(c.max_plans_per_step), **grip)
+                                      d_r=float(c.d_r), max_plans_per_step=int(c.max_plans_per_step),
+                                      plan_horizon=int(c.get("plan_horizon", 0)), **grip)
 
 
 def check_run_settings(cfg) -> None:
@@ -340,6 +341,12 @@ def check_config(cfg) -> list:
         raise ValueError("control.num_subgoals and control.stride must be >= 1")
     if cfg.control.max_plans_per_step < 0:
         raise ValueError("control.max_plans_per_step must be >= 0")
+    from clover_jax.control.closed_loop import check_plan_horizon
+
+    try:
+        check_plan_horizon(cfg.control.plan_horizon, int(cfg.control.num_subgoals))
+    except ValueError as e:
+        raise ValueError(f"control.{e}") from None
     if str(cfg.planner.sentences) not in ("validation", "train"):
         raise ValueError(f"planner.sentences must be 'validation' or 'train', got {cfg.planner.sentences!r}")
     if not 0.0 < float(cfg.planner.init_strength) <= 1.0:

@@ -174,6 +174,18 @@ def test_reaching_every_subgoal_advances_then_replans_after_the_last(ctrl):
     assert hist[-1].num_transitions[0] == 2 * K + 1
 
 
+def test_plan_horizon_replans_after_its_first_subgoals(idm):
+    """A receding horizon H = 2 of K = 4: D < 3 always, so a sub-goal is passed every step and a
+    new plan comes every 2 steps instead of every 4; bad horizons are clear errors."""
+    _, hist = _run(_controller(idm, plan_horizon=2), 5, d_s=3.0, d_r=10.0)
+    np.testing.assert_array_equal(np.stack([h.index for h in hist])[:, 0], [1, 2, 1, 2, 1])
+    np.testing.assert_array_equal(np.stack([h.num_plans for h in hist])[:, 0], [1, 1, 2, 2, 3])
+    assert _controller(idm, plan_horizon=0).horizon == K == _controller(idm, plan_horizon=K).horizon
+    for bad in (-1, K + 1, 1.5):
+        with pytest.raises(ValueError, match="plan_horizon must be an integer in 0..4"):
+            _controller(idm, plan_horizon=bad)
+
+
 def test_unreachable_plans_replan_every_step(ctrl):
     _, hist = _run(ctrl, 4, d_s=-1.0, d_r=-1.0)  # every plan fails D_R
     np.testing.assert_array_equal(hist[-1].num_plans, 4)

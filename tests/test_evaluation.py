@@ -187,6 +187,11 @@ def test_bad_method_settings_are_clear_errors():
         cfg.planner[key] = value
         with pytest.raises(ValueError, match=msg):
             check_config(cfg)
+    for horizon in (-1, 9):  # the receding horizon: 0 (off) or 1..K
+        cfg = eval_config("cpu")
+        cfg.control.plan_horizon = horizon
+        with pytest.raises(ValueError, match="control.plan_horizon must be an integer in 0..8"):
+            check_config(cfg)
 
 
 def _controller(idm, **kw):

@@ -86,6 +86,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # lower by more than stall_eps, for stall_window steps in a row (after the minimum dwell; 0: off)
     c.control.stall_window = 0
     c.control.stall_eps = 0.002
+    # beyond the paper, 0 = off (all K): plan again once this many sub-goals of the plan in force are
+    # passed, a receding horizon (clover_jax.control.closed_loop.check_plan_horizon); K / H times the plans
+    c.control.plan_horizon = 0
     c.control.open_loop_dt = (5,)  # open loop: sub-goal index advances every dt steps (one row per dt)
     # the oracle planner's program memory (beyond the paper; clover_jax.control.oracle_planner): each
     # plan continues one shadow expert per episode, stepped on the visited states, instead of starting

@@ -1,8 +1,9 @@
 """CLOVER's closed-loop controller (paper Algorithm 1, SPEC section 3) as masked batch operations.
 
 Every control step, for a batch of B episodes at once:
-  1. Episodes whose replan flag is set, or that passed their last sub-goal (index == K), get a new
-     plan of K sub-goal frames from the planner (one planner call for the batch, under `lax.cond`
+  1. Episodes whose replan flag is set, or that passed their last sub-goal (index == K; with
+     plan_horizon H < K, beyond the paper and off by default, sub-goal H - 1: a receding horizon
+     that executes only the first H sub-goals of every plan), get a new plan of K sub-goal frames from the planner (one planner call for the batch, under `lax.cond`
      on "any episode needs one", new plans taken where the mask is set). Each sub-goal is embedded
      with the policy's "goal" query; if max_k D(g(O_k), g(O_k+1)) > D_R the plan is unreachable and
      a replan is requested for the next step (this step still acts on it, as the release does).
@@ -172,6 +173,9 @@ class FeedbackController:
     reach_query ("cur": the paper's pair, "goal": the goal query on both sides, "tool": the oracle's
     tool-state distance, for a planner whose `gives_tool_state` is true) and d_s_relative: the default reach
     test of `init` (module docstring).
+    plan_horizon H (beyond the paper; 0 = K, off): a new plan once the first H sub-goals of the
+    plan in force are passed (`check_plan_horizon`), so a planner whose near sub-goals are better
+    than its far ones is only followed as far as it is good; it costs K / H times the plans.
     """
 
     batched = True
@@ -183,7 +187,7 @@ class FeedbackController:
                  d_s_relative: bool = False, advance_on_pass: bool = False, min_dwell: int = 1,
                  gripper_settle: int = 0, gripper_hold_width: float | None = None, timeout_replans: bool = False,
                  stall_window: int = 0, stall_eps: float = STALL_EPS, release_policy: Any = None,
-                 release_params: Any = None):
+                 release_params: Any = None, plan_horizon: int = 0):
         if policy.kind != "idm":
             raise ValueError(f"the closed-loop controller needs the feedback (IDM) policy, got kind {policy.kind!r}")
         if num_subgoals < 1:
@@ -199,6 +203,7 @@ class FeedbackController:
         self.params = {"policy": params, "planner": getattr(planner, "params", None)}
         self.norm = policy_depth_norm(depth_norm)
         self.K = int(num_subgoals)
+        self.horizon = check_plan_horizon(plan_horizon, self.K)
         self.d_s, self.d_r = float(d_s), float(d_r)
         self.subgoal_timeout = int(subgoal_timeout)
         self.gripper_close_threshold = float(gripper_close_threshold)
@@ -356,7 +361,7 @@ class FeedbackController:
         r, dn = normalize_policy_frames(rgb, depth, self.norm)
         e_cur, e_now_goal = self.policy.embed_both(params["policy"], r, dn)
         e_prev, motion_hist = self._motion(ls, e_cur)
-        need = ls.replan | (ls.index >= self.K)
+        need = ls.replan | (ls.index >= self.horizon)
         if active is not None:
             need &= jnp.asarray(active)
         ls = jax.lax.cond(jnp.any(need), lambda l: self._replan(params, l, states, e_now_goal, need),
@@ -543,6 +548,16 @@ def env_config_from_checkpoint(path: str, what: str = "checkpoint", **overrides)
     meta = read_meta(resolve_checkpoint_dir(path, what))
     fields = {"image_size": int(meta["config"]["model"]["image_size"]), **overrides}
     return env_config_for(meta.get("dataset_stats"), **fields)
+
+
+def check_plan_horizon(plan_horizon: int, num_subgoals: int) -> int:
+    """The receding horizon H (sub-goals executed per plan) for a plan of K = num_subgoals frames:
+    0 means K (the paper: a plan runs out before the next one); else 1 <= H <= K, or ValueError."""
+    h = int(plan_horizon)
+    if h != plan_horizon or not 0 <= h <= num_subgoals:
+        raise ValueError(f"plan_horizon must be an integer in 0..{num_subgoals} (the plan's K; 0: all K "
+                         f"sub-goals, the paper), got {plan_horizon}")
+    return h or int(num_subgoals)
 
 
 def controller_from_checkpoint(path: str, planner: Any, num_subgoals: int, look: scene.Appearance | None = None,

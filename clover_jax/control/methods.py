@@ -106,6 +106,9 @@ def describe_reach(control: dict) -> str:
                      f"{control['stall_window']} steps is given up as at the timeout")
     if control.get("gripper_settle", 0) > 0:
         parts.append(f"no reach test within {control['gripper_settle']} steps of a gripper command change")
+    if 0 < control.get("plan_horizon", 0) < control.get("num_subgoals", 0):
+        parts.append(f"a new plan after the first {control['plan_horizon']} of every plan's "
+                     f"{control['num_subgoals']} sub-goals (receding horizon)")
     return "Reach test (beyond the paper): " + ", ".join(parts) if parts else ""
 
 
