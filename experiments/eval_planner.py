@@ -28,6 +28,12 @@ Action agreement: the IDM's action from the conditioning frame towards sub-goal 
 against its action towards the true frame 1 (mean cosine of the 6-D actions, gripper agreement);
 action_cosine_by_goal[k-1] is the same cosine with the plan's frame k as the goal instead (a
 goal further ahead whose motion stands out of the planner's noise may steer the IDM better).
+With --reconstruction (a diagnostic beyond the paper) every planner is also started from the *true*
+change of each clip, noised to a low time (s = 0.01 with one DDIM step, and s = 0.1 with five), and
+its frames are compared with the truth: the mean over pixels of the largest channel error
+(normalised [-1, 1] units), apart for pixels the truth moves (largest channel change > 0.2) and
+static ones. A denoiser that keeps a nearly clean input should score near 0; a large error on
+moving pixels says the network cannot rebuild what it is given (the output layer's resolution).
 LPIPS / FID / FVD need pretrained networks that cannot be had offline and are left out.
 """
 from __future__ import annotations
@@ -115,6 +121,24 @@ def score(pred_rgb, pred_depth, true_rgb, true_depth, policy=None, cond_rgb=None
     return res
 
 
+RECONSTRUCTION_SETTINGS = ((0.01, 1), (0.1, 5))  # (start strength s, DDIM steps) of --reconstruction
+MOVING_THRESHOLD = 0.2  # largest channel change (normalised units) above which a true pixel "moves"
+
+
+def reconstruction_errors(sample, cond: np.ndarray, truth: np.ndarray) -> dict:
+    """--reconstruction: `sample(init_change, strength, steps) -> frames [N,K,H,W,C]` started from
+    the true change (truth - cond); cond [N,H,W,C], truth [N,K,H,W,C] in normalised units. Returns
+    {"s<s>_steps<n>": {"moving": e, "static": e}} with e the mean largest channel |frames - truth|."""
+    change = truth - cond[:, None]
+    moving = np.abs(change).max(-1) > MOVING_THRESHOLD
+    out = {}
+    for strength, steps in RECONSTRUCTION_SETTINGS:
+        err = np.abs(np.asarray(sample(change, strength, steps)) - truth).max(-1)
+        out[f"s{strength}_steps{steps}"] = {"moving": round(float(err[moving].mean()), 5) if moving.any() else None,
+                                            "static": round(float(err[~moving].mean()), 5)}
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ckpt", default="runs/planner", help="planner checkpoint (flow regulariser on)")
@@ -139,6 +163,8 @@ def main(argv=None):
                         "frame (beyond the paper); 0: off")
     p.add_argument("--retrieval", action="store_true",
                    help="also score the nearest training clip's motion (a diagnostic baseline; loads the train split)")
+    p.add_argument("--reconstruction", action="store_true",
+                   help="also sample every planner from the true change noised to a low time (a diagnostic)")
     a = p.parse_args(argv)
     if a.clips < 1 or a.batch < 1:
         p.error("--clips and --batch must be >= 1")
@@ -244,6 +270,21 @@ def main(argv=None):
                                                  init_strength=a.init_strength,
                                                  change_threshold=a.change_threshold)))
         g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
+        if a.reconstruction:
+            def from_truth(init, strength, n):
+                out = []
+                for lo in range(0, a.clips, a.batch):
+                    sl = slice(lo, lo + a.batch)
+                    keys = jax.random.split(jax.random.PRNGKey(a.seed + lo), len(clips["cond_rgbd"][sl]))
+                    out.append(np.asarray(planner.sample(
+                        params, keys, jnp.asarray(clips["cond_rgbd"][sl]), jnp.asarray(clips["lang_tokens"][sl]),
+                        jnp.asarray(clips["lang_mask"][sl]), num_steps=n, guidance=guidance, loop="python",
+                        hint=None if hints is None else jnp.asarray(hints[sl]), init=jnp.asarray(init[sl]),
+                        init_strength=strength)))
+                return np.concatenate(out)
+
+            report.setdefault("reconstruction", {})[name] = reconstruction_errors(
+                from_truth, np.asarray(clips["cond_rgbd"]), np.asarray(clips["frames_rgbd"]))
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
                                     "guidance": guidance, "init_strength": a.init_strength,

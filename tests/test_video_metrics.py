@@ -88,6 +88,30 @@ def test_change_metrics_hand_example():
         change_metrics(pred, true, cond[:, :2])
 
 
+def test_reconstruction_errors_hand_example():
+    """eval_planner --reconstruction: a sampler that returns its (true) init plus the conditioning
+    frame scores 0 everywhere; one that returns the conditioning frame (drops the change) misses
+    each moving pixel by its change and no static one; the sampler gets every (s, steps) setting."""
+    from experiments.eval_planner import RECONSTRUCTION_SETTINGS, reconstruction_errors
+
+    cond = np.zeros((1, 2, 2, 4), np.float32)
+    truth = np.zeros((1, 1, 2, 2, 4), np.float32)
+    truth[0, 0, 0, 0, 1] = 0.5  # one moving pixel (change 0.5 > 0.2), one barely changed (0.1), two static
+    truth[0, 0, 1, 1, 2] = 0.1
+    seen = []
+
+    def exact(init, strength, steps):
+        seen.append((strength, steps))
+        return cond[:, None] + init
+
+    got = reconstruction_errors(exact, cond, truth)
+    assert seen == list(RECONSTRUCTION_SETTINGS) and len(got) == len(RECONSTRUCTION_SETTINGS)
+    assert all(v == {"moving": 0.0, "static": 0.0} for v in got.values())
+    dropped = reconstruction_errors(lambda init, s, n: np.repeat(cond[:, None], 1, 1), cond, truth)
+    for v in dropped.values():
+        assert v["moving"] == 0.5 and abs(v["static"] - 0.1 / 3) < 1e-5
+
+
 def test_action_agreement_is_one_for_the_true_goal_and_lower_for_another():
     import jax
 
