@@ -285,7 +285,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.envs import scene
 
         planner = retrieval_planner_from_dataset(str(cfg.retrieval_data), size, num_frames=c.num_subgoals,
-                                                 stride=c.stride)
+                                                 stride=c.stride, tail_clips=bool(cfg.get("retrieval_tail_clips", False)))
         scene.check_appearance(planner.dataset_stats, f"the retrieval planner's data {cfg.retrieval_data!r}",
                                env.config.appearance())
     else:
@@ -297,7 +297,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
                                           init_strength=float(cfg.planner.init_strength),
                                           change_threshold=float(cfg.planner.change_threshold),
                                           sentences=task_sentences(str(cfg.planner.sentences)),
-                                          retrieval_data=str(cfg.retrieval_data))
+                                          retrieval_data=str(cfg.retrieval_data),
+                                          retrieval_tail_clips=bool(cfg.get("retrieval_tail_clips", False)))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "

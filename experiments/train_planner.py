@@ -48,7 +48,7 @@ def make_retrieval_hints(config, train_table):
     from clover_jax.control.retrieval_planner import RetrievalPlanner
 
     return RetrievalPlanner(train_table, num_frames=int(config.model.num_frames), stride=int(config.data.stride),
-                            require_all_tasks=False)
+                            require_all_tasks=False, tail_clips=bool(config.data.get("tail_clips", False)))
 
 
 def make_clip_loader(config, split: str, encoder=None, table=None, retrieval=None):
@@ -64,7 +64,8 @@ def make_clip_loader(config, split: str, encoder=None, table=None, retrieval=Non
     hints = retrieval.hint_fn(exclude_own_segment=split == "train") if retrieval is not None else None
     seed = int(config.train.seed) + (EVAL_SEED_OFFSET if split != "train" else 0)
     return PlannerClipLoader(table, int(config.train.batch_size), seed=seed, num_frames=int(config.model.num_frames),
-                             stride=int(config.data.stride), encoder=encoder, hints=hints)
+                             stride=int(config.data.stride), encoder=encoder, hints=hints,
+                             tail_clips=bool(config.data.get("tail_clips", False)))
 
 
 def write_samples(planner, params, batch: dict, norm: dict, config, path_stem: str, rng) -> None:

@@ -111,6 +111,15 @@ def test_planner_clips(table):
     assert np.all(np.diff(long.anchors) >= 0) and len(long.anchors) == len(table.seg_start)
     fb = long.batch_at(0)["frames_rgbd"]
     np.testing.assert_array_equal(fb[:, -1], fb[:, -2])
+    # tail clips (beyond the paper): every frame but a segment's last starts a clip, clamped futures
+    tail = PlannerClipLoader(table, 2, num_frames=K, stride=stride, encoder=HashEncoder(), tail_clips=True)
+    want = np.concatenate([np.arange(s, max(s + 1, e - 1)) for s, e in zip(table.seg_start, table.seg_end)])
+    np.testing.assert_array_equal(tail.anchors, want)
+    assert set(ld.anchors) < set(tail.anchors)
+    late = np.nonzero(tail.anchors == table.seg_end[0] - 2)[0]  # the first segment's second-to-last frame
+    fl = tail.clips_at(late)["frames_rgbd"][0]
+    for k in range(1, K):  # its future is the segment's last frame, repeated
+        np.testing.assert_array_equal(fl[k], fl[0])
     # determinism, epochs, resume
     again = PlannerClipLoader(table, 5, seed=1, num_frames=K, stride=stride, encoder=HashEncoder())
     other = PlannerClipLoader(table, 5, seed=2, num_frames=K, stride=stride, encoder=HashEncoder())
@@ -629,6 +638,10 @@ def test_retrieval_planner_finds_a_clip_in_its_own_table_through_a_desk_colour_c
     assert planner.tasks_without_clips and set(planner.tasks_without_clips).isdisjoint(table.seg_task)
     ld = PlannerClipLoader(table, 6, seed=3, num_frames=3, stride=2, encoder=HashEncoder(), stats=None)
     assert planner.num_clips == ld.num_anchors
+    with pytest.warns(UserWarning, match="copy-frame plans"):
+        tails = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, tail_clips=True)
+    assert tails.num_clips == PlannerClipLoader(table, 6, num_frames=3, stride=2, encoder=HashEncoder(),
+                                                tail_clips=True).num_anchors > planner.num_clips
     rows, _ = ld.sample_ids(0)
     clips = ld.clips_at(rows)
     np.testing.assert_array_equal(clips["frames_rgbd"], ld.batch_at(0)["frames_rgbd"])

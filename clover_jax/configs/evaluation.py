@@ -54,6 +54,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # the dataset whose train split the retrieval planner plans from (control.ablation_planner = "retrieval",
     # a diagnostic baseline beyond the paper: clover_jax.control.retrieval_planner)
     c.retrieval_data = "data/clover_rlds/1.0.0"
+    # beyond the paper, off: that table also holds the clips starting in a demonstration's last K * stride
+    # frames (their futures end on its final frame; clover_jax.data.loaders.planner_clip_anchors)
+    c.retrieval_tail_clips = False
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
     # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The

@@ -130,6 +130,9 @@ def _base() -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict()
     c.data.path = ""
     c.data.stride = 5
+    # beyond the paper, off: clips also start in a segment's last K * stride frames, their futures
+    # ending on its final frame repeated (clover_jax.data.loaders.planner_clip_anchors)
+    c.data.tail_clips = False
     return c
 
 

@@ -160,12 +160,13 @@ class DiffusionPlanner:
         return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng)
 
 
-def planner_from_checkpoint(path: str, retrieval_data: str = "", **kwargs) -> DiffusionPlanner:
+def planner_from_checkpoint(path: str, retrieval_data: str = "", retrieval_tail_clips: bool = False,
+                            **kwargs) -> DiffusionPlanner:
     """A DiffusionPlanner around the planner checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to DiffusionPlanner (defaults for
     num_steps / guidance from the checkpoint's sample config). retrieval_data: the dataset of a
     planner trained with a retrieval hint or sampled with init_strength < 1 (its train split is the
-    table; ignored otherwise)."""
+    table; ignored otherwise); retrieval_tail_clips: that table's `tail_clips`."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "planner checkpoint")
@@ -186,7 +187,8 @@ def planner_from_checkpoint(path: str, retrieval_data: str = "", **kwargs) -> Di
         kwargs["retrieval"] = retrieval_planner_from_dataset(retrieval_data, planner.image_size,
                                                              num_frames=planner.num_frames,
                                                              stride=int(meta["config"]["data"]["stride"]),
-                                                             for_model=meta.get("dataset_stats") or {})
+                                                             for_model=meta.get("dataset_stats") or {},
+                                                             tail_clips=retrieval_tail_clips)
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 

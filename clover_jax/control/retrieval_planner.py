@@ -59,11 +59,14 @@ class RetrievalPlanner:
     table: a `FrameTable` of the training split; num_frames K, stride: the clips' shape; stats:
     normalisation statistics (default: the table's `dataset_statistics`); pool: feature pooling.
     A task without a training clip is a ValueError, unless require_all_tasks=False: then its
-    episodes get the current frame as every sub-goal (a copy-frame plan).
+    episodes get the current frame as every sub-goal (a copy-frame plan). tail_clips (beyond the
+    paper, off): the table also holds the clips that start in a demonstration's last K * stride
+    frames, whose futures end on its final frame (`planner_clip_anchors`), so an episode near the
+    end of its task can find the demonstrations' end of it.
     """
 
     def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = 2,
-                 require_all_tasks: bool = True, chunk: int = 2048):
+                 require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False):
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
 
         if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
@@ -73,7 +76,8 @@ class RetrievalPlanner:
         self.num_frames, self.stride, self.pool = int(num_frames), int(stride), int(pool)
         self.dataset_stats = stats if stats is not None else dataset_statistics(table)
         self.norm = planner_depth_norm(self.dataset_stats)
-        anchors = planner_clip_anchors(table, self.num_frames, self.stride)
+        self.tail_clips = bool(tail_clips)
+        anchors = planner_clip_anchors(table, self.num_frames, self.stride, tail=self.tail_clips)
         fut = planner_clip_frames(table, anchors, self.num_frames, self.stride)
         names = np.asarray(table.seg_task, dtype=object)[table.frame_seg[anchors]]
         present = set(names)
@@ -150,7 +154,7 @@ class RetrievalPlanner:
 
 def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8, stride: int = 5,
                                    split: str = "train", require_all_tasks: bool = False,
-                                   for_model: dict | None = None) -> RetrievalPlanner:
+                                   for_model: dict | None = None, tail_clips: bool = False) -> RetrievalPlanner:
     """A RetrievalPlanner over split `split` of the dataset at `path`, decoded at `size` px (tasks
     the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks).
 
@@ -169,4 +173,4 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
         scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
         stats = for_model.get("dataset") or for_model
     return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
-                            stats=stats)
+                            stats=stats, tail_clips=tail_clips)

@@ -540,12 +540,18 @@ def _jnp():
     return jnp
 
 
-def planner_clip_anchors(table: FrameTable, num_frames: int, stride: int) -> np.ndarray:
+def planner_clip_anchors(table: FrameTable, num_frames: int, stride: int, tail: bool = False) -> np.ndarray:
     """Global frame indices int64 [N] where a planner clip may start: every frame of a segment whose
     K = num_frames frames at `stride` fit before the segment's last frame, or the segment's first
-    frame when none does."""
+    frame when none does. tail=True (beyond the paper): every frame of a segment but its last (the
+    first, for a one-frame segment), so clips also start in the task's last K * stride frames and
+    end on its final frame repeated (`planner_clip_frames` clamps): the motion of a task's end,
+    which the fitting clips never show (half the frames of the CPU dataset's segments)."""
     span = int(num_frames) * int(stride)
-    starts = [np.arange(s, max(s, e - 1 - span) + 1) for s, e in zip(table.seg_start, table.seg_end)]
+    if tail:
+        starts = [np.arange(s, max(s + 1, e - 1)) for s, e in zip(table.seg_start, table.seg_end)]
+    else:
+        starts = [np.arange(s, max(s, e - 1 - span) + 1) for s, e in zip(table.seg_start, table.seg_end)]
     return np.concatenate(starts).astype(np.int64)
 
 
@@ -572,12 +578,13 @@ class PlannerClipLoader(_IndexedLoader):
       hints: hints(cond_rgbd [B, H, W, 4], task_ids int [B], segments int [B]) -> [B, K, H, W, 4]
         (`RetrievalPlanner.hint_fn`; segments are the clips' segment ids in `table`).
       encoder: `.encode(list[str])` -> dict(tokens, mask, pooled) (default: project MiniLM).
+      tail_clips: clips also start in each segment's last K * stride frames (`planner_clip_anchors`).
       stats / norm_split: normalisation statistics (default: the train split's).
     """
 
     def __init__(self, table: FrameTable, batch_size: int, *, seed: int = 0, num_frames: int = 8, stride: int = 5,
                  encoder: Any = None, stats: dict | None = None, norm_split: str | None = "train", prefetch: int = 4,
-                 hints: Any = None):
+                 hints: Any = None, tail_clips: bool = False):
         super().__init__(table, batch_size, seed, prefetch)
         self.hints = hints
         if hints is not None:
@@ -590,7 +597,7 @@ class PlannerClipLoader(_IndexedLoader):
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
         self.num_frames, self.stride = int(num_frames), int(stride)
-        self.anchors = planner_clip_anchors(table, self.num_frames, self.stride)
+        self.anchors = planner_clip_anchors(table, self.num_frames, self.stride, tail=tail_clips)
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_percentiles",))
         self.norm = planner_depth_norm(self.stats)
         self.depth_lo, self.depth_hi = self.norm["depth_lo"], self.norm["depth_hi"]
