@@ -138,3 +138,17 @@ def test_action_agreement_is_one_for_the_true_goal_and_lower_for_another():
     swapped = action_agreement(policy, params, norm, cr, cd, plan_rgb[:, ::-1], plan_d[:, ::-1], tr, td)
     assert swapped["action_cosine_k1"] == pytest.approx(same["action_cosine_by_goal"][1], abs=1e-5)
     assert swapped["action_cosine_by_goal"][1] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_retrieval_phase_groups_hand_example():
+    """experiments.retrieval_phase: clips grouped by where they start in their segment."""
+    from experiments.retrieval_phase import PHASES, phase_rows
+
+    offset = np.array([0, 5, 20, 29, 30, 45, 95, 0])
+    seg_len = np.array([100, 100, 100, 100, 100, 100, 100, 8])
+    g = phase_rows(offset, seg_len)
+    assert tuple(g) == PHASES
+    np.testing.assert_array_equal(g["start"], [0, 7])
+    np.testing.assert_array_equal(g["20-29"], [2, 3])
+    np.testing.assert_array_equal(g["40-49"], [5])
+    np.testing.assert_array_equal(g["last 10"], [6, 7])  # a short segment's start is also in its last 10

@@ -1,0 +1,93 @@
+"""How well the retrieval planner's plans steer the IDM at each phase of a task (a diagnostic).
+
+  python -m experiments.retrieval_phase --policy checkpoints/policy_idm_ens3_cpu \
+      --data data/clover_rlds/1.0.0 --out docs/results/planner_s53/retrieval_phase.json
+
+Validation clips (scene D) are grouped by where they start in their demonstration segment: at its
+first frame (where the closed loop makes a subtask's first plan), 20-29 and 40-49 frames in, and
+in its last 10 frames (clips that run past the segment's end repeat its last frame). For each group
+and each retrieval table (with and without `tail_clips`, clover_jax.data.loaders.planner_clip_anchors)
+it reports the IDM's action agreement towards the lookup's plan frames against its action towards
+the true frame 1 (`experiments.eval_planner.action_agreement`) and the goal-embedding distance of
+the plan frames to the true ones, beside copy-frame's. A closed loop that plans again in the middle
+of a task (a second plan, or a receding horizon) is as good as the plans it gets there.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.reporting import emit_report
+
+PHASES = ("start", "20-29", "40-49", "last 10")
+
+
+def phase_rows(offset: np.ndarray, seg_len: np.ndarray) -> dict:
+    """Anchor rows of each phase group: offset [N] of each clip's first frame within its segment,
+    seg_len [N] that segment's length."""
+    return {"start": np.nonzero(offset == 0)[0], "20-29": np.nonzero((offset >= 20) & (offset < 30))[0],
+            "40-49": np.nonzero((offset >= 40) & (offset < 50))[0], "last 10": np.nonzero(seg_len - offset <= 10)[0]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--policy", default="checkpoints/policy_idm_ens3_cpu")
+    p.add_argument("--data", default="data/clover_rlds/1.0.0")
+    p.add_argument("--clips", type=int, default=96, help="clips per phase group (fewer where a group has fewer)")
+    p.add_argument("--num_frames", type=int, default=8)
+    p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="outputs/retrieval_phase.json")
+    a = p.parse_args(argv)
+    if a.clips < 1:
+        p.error("--clips must be >= 1")
+    from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner
+    from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
+    from clover_jax.envs import tasks
+    from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
+    from data_pipelines.rlds_dataset import default_encoder
+    from experiments.eval_planner import action_agreement, goal_distance
+
+    policy, params, meta = load_model_from_checkpoint(resolve_checkpoint_dir(a.policy, "--policy"))
+    norm, size, k = meta["dataset_stats"], policy.image_size, a.num_frames
+    val = FrameTable.load(a.data, "validation", height=size, width=size)
+    train = FrameTable.load(a.data, "train", height=size, width=size)
+    report = {"data": a.data, "policy": a.policy, "seed": a.seed, "num_frames": k, "stride": a.stride, "tables": {}}
+    encoder = default_encoder()
+    for tail in (False, True):
+        ret = RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False, tail_clips=tail)
+        ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=ret.dataset_stats, encoder=encoder,
+                               tail_clips=True)
+        seg = val.frame_seg[ld.anchors]
+        groups = phase_rows(ld.anchors - val.seg_start[seg], (val.seg_end - val.seg_start)[seg])
+        rng = np.random.default_rng(a.seed)
+        out = {}
+        for name in PHASES:
+            rows = np.sort(rng.choice(groups[name], min(a.clips, len(groups[name])), replace=False))
+            clips = ld.clips_at(rows)
+            tids = jnp.asarray([tasks.task_index(val.seg_task[s]) for s in seg[rows]], jnp.int32)
+            cr, cd = denormalize_planner_frames(clips["cond_rgbd"], ret.norm)
+            tr, td = denormalize_planner_frames(clips["frames_rgbd"], ret.norm)
+            plan = jax.jit(ret.plan)(ret.params, tids, Observed(obs={"rgb": jnp.asarray(cr), "depth": jnp.asarray(cd)}))
+            pr, pd = np.asarray(plan["rgb"]), np.asarray(plan["depth"])
+            agree = action_agreement(policy, params, norm, cr, cd, pr, pd, tr[:, 0], td[:, 0])
+            copy = goal_distance(policy, params, norm, np.repeat(cr[:, None], k, 1), np.repeat(cd[:, None], k, 1), tr, td)
+            out[name] = {"clips": int(len(rows)), **agree,
+                         "goal_embedding_distance": [round(float(x), 5) for x in goal_distance(policy, params, norm,
+                                                                                                 pr, pd, tr, td)],
+                         "copy_frame_goal_embedding_distance": [round(float(x), 5) for x in copy]}
+            print(f"tail_clips={tail} {name:8s} clips {len(rows)} action cosine by plan frame "
+                  f"{np.round(agree['action_cosine_by_goal'], 2)}", file=sys.stderr)
+        report["tables"]["tail_clips" if tail else "fitting_clips"] = {"train_clips": ret.num_clips, "phases": out}
+    emit_report(report, a.out)
+
+
+if __name__ == "__main__":
+    from clover_jax.compile_cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    main()
