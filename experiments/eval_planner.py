@@ -17,7 +17,8 @@ training clip of the same task whose conditioning frame is nearest, added to thi
 conditioning frame. It says how predictable the future is from one frame and the task at this
 data size, without learning. With --init_strength s < 1 (beyond the paper) every planner's sampler
 starts at time s * T from that same retrieved change, noised (SDEdit): the lookup refined by the
-model. With --change_threshold tau > 0 (beyond the paper) every planner's pixels whose change
+model. With --tail_clips that retrieval table also holds the clips that start in a demonstration's last
+K * stride frames (`clover_jax.data.loaders.planner_clip_anchors`, beyond the paper). With --change_threshold tau > 0 (beyond the paper) every planner's pixels whose change
 against the conditioning frame is at most tau in every channel are reset to it (the low-amplitude
 haze over the static scene; `clover_jax.models.planner.keep_large_changes`).
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
@@ -163,6 +164,9 @@ def main(argv=None):
                         "frame (beyond the paper); 0: off")
     p.add_argument("--retrieval", action="store_true",
                    help="also score the nearest training clip's motion (a diagnostic baseline; loads the train split)")
+    p.add_argument("--tail_clips", action="store_true",
+                   help="the retrieval table (--retrieval, --init_strength < 1, hinted planners) also holds the clips "
+                        "that start in a demonstration's last K * stride frames (beyond the paper)")
     p.add_argument("--reconstruction", action="store_true",
                    help="also sample every planner from the true change noised to a low time (a diagnostic)")
     a = p.parse_args(argv)
@@ -212,7 +216,7 @@ def main(argv=None):
         if (stride, k) not in retrievals:
             retrievals[stride, k] = RetrievalPlanner(FrameTable.load(a.data, "train", height=size, width=size),
                                                      num_frames=k, stride=stride, stats=stats,
-                                                     require_all_tasks=False)
+                                                     require_all_tasks=False, tail_clips=a.tail_clips)
         return retrievals[stride, k]
 
     def clip_task_ids(loader):
@@ -247,7 +251,7 @@ def main(argv=None):
                 r = jax.jit(ret.plan)(ret.params, clip_task_ids(loader), now)
                 report["methods"]["retrieval"] = score(np.asarray(r["rgb"]), np.asarray(r["depth"]), t_rgb, t_d, policy,
                                                        cond_rgb=c_rgb, cond_depth=c_d)
-                report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool,
+                report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool, "tail_clips": a.tail_clips,
                                        "tasks_without_clips": ret.tasks_without_clips}
         change = None
         if planner.uses_hint or a.init_strength < 1:  # the nearest training clip's change, as in the closed loop
@@ -288,6 +292,7 @@ def main(argv=None):
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
                                     "guidance": guidance, "init_strength": a.init_strength,
+                                    "retrieval_tail_clips": a.tail_clips if (planner.uses_hint or a.init_strength < 1) else None,
                                     "change_threshold": a.change_threshold,
                                     "skip_sigma_data": float(meta["config"]["diffusion"].get("skip_sigma_data", 0.0)),
                                     "flow_weight": meta["config"]["flow"]["weight"],
