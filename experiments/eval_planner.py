@@ -261,34 +261,27 @@ def main(argv=None):
         inits = change if a.init_strength < 1 else None
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
         guidance = float(meta["config"]["sample"]["guidance"] if a.guidance is None else a.guidance)
-        gen = []
-        t0 = time.time()
-        for lo in range(0, a.clips, a.batch):
-            sl = slice(lo, lo + a.batch)
-            keys = jax.random.split(jax.random.PRNGKey(a.seed + lo), len(clips["cond_rgbd"][sl]))
-            gen.append(np.asarray(planner.sample(params, keys, jnp.asarray(clips["cond_rgbd"][sl]),
-                                                 jnp.asarray(clips["lang_tokens"][sl]), jnp.asarray(clips["lang_mask"][sl]),
-                                                 num_steps=steps, guidance=guidance, loop="python",
-                                                 hint=None if hints is None else jnp.asarray(hints[sl]),
-                                                 init=None if inits is None else jnp.asarray(inits[sl]),
-                                                 init_strength=a.init_strength,
-                                                 change_threshold=a.change_threshold)))
-        g_rgb, g_d = denormalize_planner_frames(np.concatenate(gen), norm)
-        if a.reconstruction:
-            def from_truth(init, strength, n):
-                out = []
-                for lo in range(0, a.clips, a.batch):
-                    sl = slice(lo, lo + a.batch)
-                    keys = jax.random.split(jax.random.PRNGKey(a.seed + lo), len(clips["cond_rgbd"][sl]))
-                    out.append(np.asarray(planner.sample(
-                        params, keys, jnp.asarray(clips["cond_rgbd"][sl]), jnp.asarray(clips["lang_tokens"][sl]),
-                        jnp.asarray(clips["lang_mask"][sl]), num_steps=n, guidance=guidance, loop="python",
-                        hint=None if hints is None else jnp.asarray(hints[sl]), init=jnp.asarray(init[sl]),
-                        init_strength=strength)))
-                return np.concatenate(out)
 
+        def sample_clips(init, strength, n, change_threshold=0.0):
+            """The planner's frames for every clip, in batches of --batch, from `init` (None: noise)."""
+            out = []
+            for lo in range(0, a.clips, a.batch):
+                sl = slice(lo, lo + a.batch)
+                keys = jax.random.split(jax.random.PRNGKey(a.seed + lo), len(clips["cond_rgbd"][sl]))
+                out.append(np.asarray(planner.sample(
+                    params, keys, jnp.asarray(clips["cond_rgbd"][sl]), jnp.asarray(clips["lang_tokens"][sl]),
+                    jnp.asarray(clips["lang_mask"][sl]), num_steps=n, guidance=guidance, loop="python",
+                    hint=None if hints is None else jnp.asarray(hints[sl]),
+                    init=None if init is None else jnp.asarray(init[sl]), init_strength=strength,
+                    change_threshold=change_threshold)))
+            return np.concatenate(out)
+
+        t0 = time.time()
+        g_rgb, g_d = denormalize_planner_frames(sample_clips(inits, a.init_strength, steps, a.change_threshold), norm)
+        sampling_s = round(time.time() - t0, 1)
+        if a.reconstruction:
             report.setdefault("reconstruction", {})[name] = reconstruction_errors(
-                from_truth, np.asarray(clips["cond_rgbd"]), np.asarray(clips["frames_rgbd"]))
+                sample_clips, np.asarray(clips["cond_rgbd"]), np.asarray(clips["frames_rgbd"]))
         report["methods"][name] = score(g_rgb, g_d, t_rgb, t_d, policy, cond_rgb=c_rgb, cond_depth=c_d)
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
                                     "guidance": guidance, "init_strength": a.init_strength,
@@ -296,7 +289,7 @@ def main(argv=None):
                                     "change_threshold": a.change_threshold,
                                     "skip_sigma_data": float(meta["config"]["diffusion"].get("skip_sigma_data", 0.0)),
                                     "flow_weight": meta["config"]["flow"]["weight"],
-                                    "sampling_s": round(time.time() - t0, 1)}
+                                    "sampling_s": sampling_s}
         if a.samples:
             from clover_jax import visualize
 

@@ -57,32 +57,35 @@ def main(argv=None):
     val = FrameTable.load(a.data, "validation", height=size, width=size)
     train = FrameTable.load(a.data, "train", height=size, width=size)
     report = {"data": a.data, "policy": a.policy, "seed": a.seed, "num_frames": k, "stride": a.stride, "tables": {}}
-    encoder = default_encoder()
-    for tail in (False, True):
-        ret = RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False, tail_clips=tail)
-        ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=ret.dataset_stats, encoder=encoder,
-                               tail_clips=True)
-        seg = val.frame_seg[ld.anchors]
-        groups = phase_rows(ld.anchors - val.seg_start[seg], (val.seg_end - val.seg_start)[seg])
-        rng = np.random.default_rng(a.seed)
-        out = {}
-        for name in PHASES:
-            rows = np.sort(rng.choice(groups[name], min(a.clips, len(groups[name])), replace=False))
-            clips = ld.clips_at(rows)
-            tids = jnp.asarray([tasks.task_index(val.seg_task[s]) for s in seg[rows]], jnp.int32)
-            cr, cd = denormalize_planner_frames(clips["cond_rgbd"], ret.norm)
-            tr, td = denormalize_planner_frames(clips["frames_rgbd"], ret.norm)
-            plan = jax.jit(ret.plan)(ret.params, tids, Observed(obs={"rgb": jnp.asarray(cr), "depth": jnp.asarray(cd)}))
+    tables = {tail: RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False, tail_clips=tail)
+              for tail in (False, True)}
+    stats = tables[False].dataset_stats  # the train split's, the same for both tables
+    ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=stats, encoder=default_encoder(),
+                           tail_clips=True)
+    seg = val.frame_seg[ld.anchors]
+    groups = phase_rows(ld.anchors - val.seg_start[seg], (val.seg_end - val.seg_start)[seg])
+    rng = np.random.default_rng(a.seed)
+    out = {False: {}, True: {}}
+    for name in PHASES:
+        rows = np.sort(rng.choice(groups[name], min(a.clips, len(groups[name])), replace=False))
+        clips = ld.clips_at(rows)
+        tids = jnp.asarray([tasks.task_index(val.seg_task[s]) for s in seg[rows]], jnp.int32)
+        cr, cd = denormalize_planner_frames(clips["cond_rgbd"], ld.norm)
+        tr, td = denormalize_planner_frames(clips["frames_rgbd"], ld.norm)
+        now = Observed(obs={"rgb": jnp.asarray(cr), "depth": jnp.asarray(cd)})
+        copy = goal_distance(policy, params, norm, np.repeat(cr[:, None], k, 1), np.repeat(cd[:, None], k, 1), tr, td)
+        for tail, ret in tables.items():
+            plan = jax.jit(ret.plan)(ret.params, tids, now)
             pr, pd = np.asarray(plan["rgb"]), np.asarray(plan["depth"])
             agree = action_agreement(policy, params, norm, cr, cd, pr, pd, tr[:, 0], td[:, 0])
-            copy = goal_distance(policy, params, norm, np.repeat(cr[:, None], k, 1), np.repeat(cd[:, None], k, 1), tr, td)
-            out[name] = {"clips": int(len(rows)), **agree,
-                         "goal_embedding_distance": [round(float(x), 5) for x in goal_distance(policy, params, norm,
-                                                                                                 pr, pd, tr, td)],
-                         "copy_frame_goal_embedding_distance": [round(float(x), 5) for x in copy]}
+            out[tail][name] = {"clips": int(len(rows)), **agree,
+                               "goal_embedding_distance": [round(float(x), 5) for x in goal_distance(
+                                   policy, params, norm, pr, pd, tr, td)],
+                               "copy_frame_goal_embedding_distance": [round(float(x), 5) for x in copy]}
             print(f"tail_clips={tail} {name:8s} clips {len(rows)} action cosine by plan frame "
                   f"{np.round(agree['action_cosine_by_goal'], 2)}", file=sys.stderr)
-        report["tables"]["tail_clips" if tail else "fitting_clips"] = {"train_clips": ret.num_clips, "phases": out}
+    for tail, ret in tables.items():
+        report["tables"]["tail_clips" if tail else "fitting_clips"] = {"train_clips": ret.num_clips, "phases": out[tail]}
     emit_report(report, a.out)
 
 

@@ -3,8 +3,9 @@
 Every control step, for a batch of B episodes at once:
   1. Episodes whose replan flag is set, or that passed their last sub-goal (index == K; with
      plan_horizon H < K, beyond the paper and off by default, sub-goal H - 1: a receding horizon
-     that executes only the first H sub-goals of every plan), get a new plan of K sub-goal frames from the planner (one planner call for the batch, under `lax.cond`
-     on "any episode needs one", new plans taken where the mask is set). Each sub-goal is embedded
+     that executes only the first H sub-goals of every plan), get a new plan of K sub-goal frames
+     from the planner (one planner call for the batch, under `lax.cond` on "any episode needs
+     one", new plans taken where the mask is set). Each sub-goal is embedded
      with the policy's "goal" query; if max_k D(g(O_k), g(O_k+1)) > D_R the plan is unreachable and
      a replan is requested for the next step (this step still acts on it, as the release does).
   2. If D(g_cur(O_now), g_goal(O_sub)) < D_S the sub-goal index advances (optionally also after
