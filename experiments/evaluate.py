@@ -148,6 +148,14 @@ def markdown(report: dict) -> str:
     reach = methods_lib.describe_reach(report["config"]["control"])
     if reach:
         lines += [reach + "\n"]
+    cfg = report["config"]
+    uses_lookup = cfg["control"].get("ablation_planner") == "retrieval" or (
+        cfg["control"].get("ablation_planner") == "diffusion" and float(cfg.get("planner", {}).get("init_strength", 1)) < 1)
+    if uses_lookup and cfg.get("retrieval_tail_clips"):
+        first = int(cfg.get("retrieval_fitting_first_steps", 0))
+        lines += ["Retrieval table (beyond the paper): tail clips" + (
+            f"; a plan in a subtask's first {first} steps looks up only the clips that fit their demonstration"
+            if first else "") + ".\n"]
     space, data_space = report.get("action_space"), report.get("data_action_space")
     if space and space != data_space:
         lines += [f"Diagnostic: the env's action space is **{space}**, the policy's demonstrations (and the oracle "
@@ -285,7 +293,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.envs import scene
 
         planner = retrieval_planner_from_dataset(str(cfg.retrieval_data), size, num_frames=c.num_subgoals,
-                                                 stride=c.stride, tail_clips=bool(cfg.get("retrieval_tail_clips", False)))
+                                                 stride=c.stride, tail_clips=bool(cfg.get("retrieval_tail_clips", False)),
+                                                 fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)))
         scene.check_appearance(planner.dataset_stats, f"the retrieval planner's data {cfg.retrieval_data!r}",
                                env.config.appearance())
     else:
@@ -298,7 +307,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
                                           change_threshold=float(cfg.planner.change_threshold),
                                           sentences=task_sentences(str(cfg.planner.sentences)),
                                           retrieval_data=str(cfg.retrieval_data),
-                                          retrieval_tail_clips=bool(cfg.get("retrieval_tail_clips", False)))
+                                          retrieval_tail_clips=bool(cfg.get("retrieval_tail_clips", False)),
+                                          retrieval_fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "
@@ -348,6 +358,12 @@ def check_config(cfg) -> list:
         check_plan_horizon(cfg.control.plan_horizon, int(cfg.control.num_subgoals))
     except ValueError as e:
         raise ValueError(f"control.{e}") from None
+    from clover_jax.control.retrieval_planner import check_fitting_first_steps
+
+    try:
+        check_fitting_first_steps(cfg.get("retrieval_fitting_first_steps", 0), bool(cfg.get("retrieval_tail_clips", False)))
+    except ValueError as e:
+        raise ValueError(f"retrieval_{e}") from None
     if str(cfg.planner.sentences) not in ("validation", "train"):
         raise ValueError(f"planner.sentences must be 'validation' or 'train', got {cfg.planner.sentences!r}")
     if not 0.0 < float(cfg.planner.init_strength) <= 1.0:

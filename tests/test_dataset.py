@@ -670,6 +670,56 @@ def test_retrieval_planner_finds_a_clip_in_its_own_table_through_a_desk_colour_c
                                                                       "depth": jnp.ones((6, 8, 8))}))
 
 
+def test_a_subtasks_first_plans_look_up_only_fitting_clips(table):
+    """fitting_first_steps (beyond the paper): over a tail-clip table, a plan made within the
+    subtask's first N steps (the planner memory, steps since the subtask began, below N) never
+    takes a clip that does not fit its segment, even when its own conditioning frame is the query;
+    later plans do find that tail clip. The memory starts at 0 and counts steps; the switch is
+    refused without tail clips and for a negative or fractional N."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner
+    from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames
+    from clover_jax.envs import tasks
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ret = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, tail_clips=True,
+                               fitting_first_steps=2)
+        with pytest.raises(ValueError, match="needs tail_clips"):
+            RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, fitting_first_steps=2)
+        for bad in (-1, 1.5, True):
+            with pytest.raises(ValueError, match="non-negative integer"):
+                RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, tail_clips=True,
+                                 fitting_first_steps=bad)
+    assert ret.has_memory and 0 < ret.num_fitting_clips < ret.num_clips
+    fits = np.asarray(ret.params["fits"])
+    tail_rows = np.flatnonzero(~fits)[:4]
+    anchors = np.asarray(ret.params["cond"])[tail_rows]
+    tids = jnp.asarray(np.asarray(ret.params["task"])[tail_rows])
+    cond = normalize_planner_frames(table.rgb[anchors], table.depth[anchors], ret.norm)
+    rgb, depth = denormalize_planner_frames(cond, ret.norm)
+    now = Observed(obs={"rgb": jnp.asarray(rgb), "depth": jnp.asarray(depth)})
+    memory = ret.init_memory(tids, now)
+    np.testing.assert_array_equal(np.asarray(memory), 0)
+    early = np.asarray(jax.jit(ret._nearest)(ret.params, tids, jnp.asarray(cond), None, ret.fitting_only(memory))[0])
+    assert fits[early].all()
+    assert (np.asarray(ret.params["task"])[early] == np.asarray(tids)).all()
+    later = ret.update_memory(ret.update_memory(memory, now), now)
+    np.testing.assert_array_equal(np.asarray(later), 2)
+    found = np.asarray(jax.jit(ret._nearest)(ret.params, tids, jnp.asarray(cond), None, ret.fitting_only(later))[0])
+    feats = np.asarray(ret.params["feats"])
+    np.testing.assert_allclose(feats[found], feats[tail_rows], atol=1e-5)  # itself (or a twin frame)
+    first = jax.jit(ret.plan)(ret.params, tids, now, None, memory)
+    nb = ret._frames(ret.params, ret.params["fut"][early]) - ret._frames(ret.params, ret.params["cond"][early])[:, None]
+    want = denormalize_planner_frames(jnp.clip(jnp.asarray(cond)[:, None] + nb, -1, 1), ret.norm)[0]
+    np.testing.assert_allclose(np.asarray(first["rgb"]).astype(int), np.asarray(want).astype(int), atol=1)
+    assert ret.fitting_only(None) is None
+
+
 def test_retrieval_hints_leave_a_clips_own_segment_out(table):
     """The planner's retrieval hint (model.hint): over its own table a clip's nearest neighbour is
     the clip itself unless its segment is excluded, as the training loader does; then the hint is

@@ -192,6 +192,13 @@ def test_bad_method_settings_are_clear_errors():
         cfg.control.plan_horizon = horizon
         with pytest.raises(ValueError, match="control.plan_horizon must be an integer in 0..8"):
             check_config(cfg)
+    for steps, tail, msg in ((5, False, "needs tail_clips"), (-2, True, "non-negative integer")):
+        cfg = eval_config("cpu")
+        cfg.retrieval_fitting_first_steps, cfg.retrieval_tail_clips = steps, tail
+        with pytest.raises(ValueError, match="retrieval_fitting_first_steps"):
+            check_config(cfg)
+        with pytest.raises(ValueError, match=msg):
+            check_config(cfg)
 
 
 def _controller(idm, **kw):

@@ -236,6 +236,22 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     np.testing.assert_allclose(np.asarray(seen["init"]), np.asarray(want), atol=1e-6)
     assert seen["init_strength"] == 0.5 and seen["hint"] is None and float(jnp.abs(want).max()) > 0
     assert seen["change_threshold"] == 0.1 and plain.change_threshold == 0.0
+    # fitting_first_steps: the planner keeps the lookup's memory and hands it to the lookup
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        phased = planner_from_checkpoint(workdir, retrieval_data=dataset, encoder=HashEncoder(), loop="scan",
+                                         num_steps=2, init_strength=0.5, retrieval_tail_clips=True,
+                                         retrieval_fitting_first_steps=3)
+    assert phased.has_memory and not planner.has_memory and not plain.has_memory
+    memory = phased.update_memory(phased.init_memory(jnp.asarray(tids), None), None)
+    np.testing.assert_array_equal(np.asarray(memory), 1)
+    phased.planner.sample = spy
+    try:
+        phased.plan_from_frames(phased.params, tids, rgb, depth, keys, memory=memory)
+    finally:
+        phased.planner.sample = real
+    want = phased.retrieval.change(phased.params["retrieval"], jnp.asarray(tids), seen["cond"], memory=memory)
+    np.testing.assert_allclose(np.asarray(seen["init"]), np.asarray(want), atol=1e-6)
     with pytest.raises(ValueError, match="change threshold"):
         DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), change_threshold=-1.0)
     with pytest.raises(ValueError, match="needs the retrieval"):

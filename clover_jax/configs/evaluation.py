@@ -57,6 +57,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # beyond the paper, off: that table also holds the clips starting in a demonstration's last K * stride
     # frames (their futures end on its final frame; clover_jax.data.loaders.planner_clip_anchors)
     c.retrieval_tail_clips = False
+    # beyond the paper, off (needs retrieval_tail_clips): plans made in a subtask's first N steps look up only
+    # the clips that fit their demonstration (RetrievalPlanner.fitting_first_steps)
+    c.retrieval_fitting_first_steps = 0
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
     # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The

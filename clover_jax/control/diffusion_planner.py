@@ -98,6 +98,8 @@ class DiffusionPlanner:
                                  f"{retrieval.image_size} px; the planner makes {planner.num_frames} frames of "
                                  f"{planner.image_size} px")
             self.params = {"net": params, "retrieval": retrieval.params}
+        # the lookup's memory (its fitting_first_steps), kept by the controller through this planner
+        self.has_memory = bool(getattr(retrieval, "has_memory", False))
         planner.diffusion.timesteps(int(num_steps), planner.diffusion.start_time(init_strength))
         if not np.isfinite(guidance) or guidance < 0:
             raise ValueError(f"guidance weight must be finite and >= 0, got {guidance}")
@@ -131,8 +133,16 @@ class DiffusionPlanner:
             raise ValueError(f"observations must be rgb [B, {s}, {s}, 3] and depth [B, {s}, {s}] (the planner's image "
                              f"size), got {tuple(rgb.shape)} and {tuple(depth.shape)}")
 
-    def plan_from_frames(self, params, task_ids: jax.Array, rgb: jax.Array, depth: jax.Array, rng: jax.Array) -> dict:
-        """rgb uint8 [B, H, W, 3], depth metres [B, H, W] -> plan dict (see the module docstring)."""
+    def init_memory(self, task_ids, states):
+        return self.retrieval.init_memory(task_ids, states)
+
+    def update_memory(self, memory, states):
+        return self.retrieval.update_memory(memory, states)
+
+    def plan_from_frames(self, params, task_ids: jax.Array, rgb: jax.Array, depth: jax.Array, rng: jax.Array,
+                         memory=None) -> dict:
+        """rgb uint8 [B, H, W, 3], depth metres [B, H, W] -> plan dict (see the module docstring);
+        memory: the retrieval table's (RetrievalPlanner.fitting_only)."""
         self.check_observation(rgb, depth)
         task_ids = jnp.asarray(task_ids, jnp.int32)
         if not isinstance(task_ids, jax.core.Tracer):
@@ -143,7 +153,7 @@ class DiffusionPlanner:
         change = None
         if self.retrieval is not None:
             params, table = params["net"], params["retrieval"]
-            change = self.retrieval.change(table, task_ids, cond)
+            change = self.retrieval.change(table, task_ids, cond, memory=memory)
         frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
                                      num_steps=self.num_steps, guidance=self.guidance, loop=self.loop,
                                      chunk=self.chunk, hint=change if self.planner.uses_hint else None,
@@ -152,21 +162,22 @@ class DiffusionPlanner:
         out_rgb, out_depth = denormalize_planner_frames(frames, self.norm)
         return {"rgb": out_rgb, "depth": out_depth}
 
-    def plan(self, params, task_ids: jax.Array, states, rng: jax.Array) -> dict:
+    def plan(self, params, task_ids: jax.Array, states, rng: jax.Array, memory=None) -> dict:
         """Batched: task_ids [B], states [B], rng [B, 2] -> rgb [B, K, H, W, 3], depth [B, K, H, W]."""
         obs = states.obs
         if "rgb" not in obs or "depth" not in obs:
             raise ValueError("the diffusion planner needs RGB-D observations: build the env with EnvConfig(image_size=...)")
-        return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng)
+        return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng, memory=memory)
 
 
 def planner_from_checkpoint(path: str, retrieval_data: str = "", retrieval_tail_clips: bool = False,
-                            **kwargs) -> DiffusionPlanner:
+                            retrieval_fitting_first_steps: int = 0, **kwargs) -> DiffusionPlanner:
     """A DiffusionPlanner around the planner checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to DiffusionPlanner (defaults for
     num_steps / guidance from the checkpoint's sample config). retrieval_data: the dataset of a
     planner trained with a retrieval hint or sampled with init_strength < 1 (its train split is the
-    table; ignored otherwise); retrieval_tail_clips: that table's `tail_clips`."""
+    table; ignored otherwise); retrieval_tail_clips, retrieval_fitting_first_steps: that table's
+    `tail_clips` and `fitting_first_steps`."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "planner checkpoint")
@@ -188,7 +199,8 @@ def planner_from_checkpoint(path: str, retrieval_data: str = "", retrieval_tail_
                                                              num_frames=planner.num_frames,
                                                              stride=int(meta["config"]["data"]["stride"]),
                                                              for_model=meta.get("dataset_stats") or {},
-                                                             tail_clips=retrieval_tail_clips)
+                                                             tail_clips=retrieval_tail_clips,
+                                                             fitting_first_steps=retrieval_fitting_first_steps)
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 
