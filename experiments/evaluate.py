@@ -151,11 +151,14 @@ def markdown(report: dict) -> str:
     cfg = report["config"]
     uses_lookup = cfg["control"].get("ablation_planner") == "retrieval" or (
         cfg["control"].get("ablation_planner") == "diffusion" and float(cfg.get("planner", {}).get("init_strength", 1)) < 1)
-    if uses_lookup and cfg.get("retrieval_tail_clips"):
-        first = int(cfg.get("retrieval_fitting_first_steps", 0))
-        lines += ["Retrieval table (beyond the paper): tail clips" + (
-            f"; a plan in a subtask's first {first} steps looks up only the clips that fit their demonstration"
-            if first else "") + ".\n"]
+    if uses_lookup:
+        first, weight = int(cfg.get("retrieval_fitting_first_steps", 0)), float(cfg.get("retrieval_object_weight", 0))
+        extras = (["tail clips"] if cfg.get("retrieval_tail_clips") else []) + (
+            [f"a plan in a subtask's first {first} steps looks up only the clips that fit their demonstration"]
+            if first else []) + ([f"the task's block position weighs in the lookup (object_weight {weight:g})"]
+                                 if weight else [])
+        if extras:
+            lines += ["Retrieval table (beyond the paper): " + "; ".join(extras) + ".\n"]
     space, data_space = report.get("action_space"), report.get("data_action_space")
     if space and space != data_space:
         lines += [f"Diagnostic: the env's action space is **{space}**, the policy's demonstrations (and the oracle "
@@ -294,7 +297,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
 
         planner = retrieval_planner_from_dataset(str(cfg.retrieval_data), size, num_frames=c.num_subgoals,
                                                  stride=c.stride, tail_clips=bool(cfg.get("retrieval_tail_clips", False)),
-                                                 fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)))
+                                                 fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)),
+                                                 object_weight=float(cfg.get("retrieval_object_weight", 0.0)))
         scene.check_appearance(planner.dataset_stats, f"the retrieval planner's data {cfg.retrieval_data!r}",
                                env.config.appearance())
     else:
@@ -308,7 +312,8 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
                                           sentences=task_sentences(str(cfg.planner.sentences)),
                                           retrieval_data=str(cfg.retrieval_data),
                                           retrieval_tail_clips=bool(cfg.get("retrieval_tail_clips", False)),
-                                          retrieval_fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)))
+                                          retrieval_fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)),
+                                          retrieval_object_weight=float(cfg.get("retrieval_object_weight", 0.0)))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "
@@ -358,10 +363,14 @@ def check_config(cfg) -> list:
         check_plan_horizon(cfg.control.plan_horizon, int(cfg.control.num_subgoals))
     except ValueError as e:
         raise ValueError(f"control.{e}") from None
-    from clover_jax.control.retrieval_planner import check_fitting_first_steps
+    from clover_jax.control.retrieval_planner import check_fitting_first_steps, check_object_weight
 
     try:
         check_fitting_first_steps(cfg.get("retrieval_fitting_first_steps", 0), bool(cfg.get("retrieval_tail_clips", False)))
+    except ValueError as e:
+        raise ValueError(f"retrieval_{e}") from None
+    try:
+        check_object_weight(cfg.get("retrieval_object_weight", 0.0))
     except ValueError as e:
         raise ValueError(f"retrieval_{e}") from None
     if str(cfg.planner.sentences) not in ("validation", "train"):

@@ -11,6 +11,10 @@ it reports the IDM's action agreement towards the lookup's plan frames against i
 the true frame 1 (`experiments.eval_planner.action_agreement`) and the goal-embedding distance of
 the plan frames to the true ones, beside copy-frame's. A closed loop that plans again in the middle
 of a task (a second plan, or a receding horizon) is as good as the plans it gets there.
+
+--object_weights W1,W2 adds tail-clip tables whose lookup also weighs where the task's block is
+(RetrievalPlanner.object_weight); --tasks blocks draws the clips from the tasks that name a block
+only (rotate, push, lift), where that term acts.
 """
 from __future__ import annotations
 
@@ -41,11 +45,18 @@ def main(argv=None):
     p.add_argument("--num_frames", type=int, default=8)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--object_weights", default="", help="comma-separated object_weight values for extra "
+                   "tail-clip tables (beyond the paper)")
+    p.add_argument("--tasks", default="all", choices=("all", "blocks"), help="which tasks' clips are scored")
     p.add_argument("--out", default="outputs/retrieval_phase.json")
     a = p.parse_args(argv)
     if a.clips < 1:
         p.error("--clips must be >= 1")
-    from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner
+    try:
+        weights = [float(w) for w in a.object_weights.split(",") if w.strip()]
+    except ValueError:
+        p.error(f"--object_weights must be comma-separated numbers, got {a.object_weights!r}")
+    from clover_jax.control.retrieval_planner import TASK_BLOCK, Observed, RetrievalPlanner, check_object_weight
     from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
     from clover_jax.envs import tasks
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
@@ -56,16 +67,27 @@ def main(argv=None):
     norm, size, k = meta["dataset_stats"], policy.image_size, a.num_frames
     val = FrameTable.load(a.data, "validation", height=size, width=size)
     train = FrameTable.load(a.data, "train", height=size, width=size)
+    for w in weights:
+        check_object_weight(w)
     report = {"data": a.data, "policy": a.policy, "seed": a.seed, "num_frames": k, "stride": a.stride, "tables": {}}
-    tables = {tail: RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False, tail_clips=tail)
-              for tail in (False, True)}
-    stats = tables[False].dataset_stats  # the train split's, the same for both tables
+    if a.tasks != "all":
+        report["tasks"] = a.tasks
+    tables = {"fitting_clips": RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False),
+              "tail_clips": RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False,
+                                             tail_clips=True)}
+    for w in weights:
+        tables[f"tail_clips_object{w:g}"] = RetrievalPlanner(train, num_frames=k, stride=a.stride,
+                                                             require_all_tasks=False, tail_clips=True, object_weight=w)
+    stats = tables["fitting_clips"].dataset_stats  # the train split's, the same for every table
     ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=stats, encoder=default_encoder(),
                            tail_clips=True)
     seg = val.frame_seg[ld.anchors]
     groups = phase_rows(ld.anchors - val.seg_start[seg], (val.seg_end - val.seg_start)[seg])
+    if a.tasks == "blocks":
+        names_block = TASK_BLOCK[[tasks.task_index(val.seg_task[s]) for s in seg]] >= 0
+        groups = {g: r[names_block[r]] for g, r in groups.items()}
     rng = np.random.default_rng(a.seed)
-    out = {False: {}, True: {}}
+    out = {name: {} for name in tables}
     for name in PHASES:
         rows = np.sort(rng.choice(groups[name], min(a.clips, len(groups[name])), replace=False))
         clips = ld.clips_at(rows)
@@ -74,18 +96,18 @@ def main(argv=None):
         tr, td = denormalize_planner_frames(clips["frames_rgbd"], ld.norm)
         now = Observed(obs={"rgb": jnp.asarray(cr), "depth": jnp.asarray(cd)})
         copy = goal_distance(policy, params, norm, np.repeat(cr[:, None], k, 1), np.repeat(cd[:, None], k, 1), tr, td)
-        for tail, ret in tables.items():
+        for table, ret in tables.items():
             plan = jax.jit(ret.plan)(ret.params, tids, now)
             pr, pd = np.asarray(plan["rgb"]), np.asarray(plan["depth"])
             agree = action_agreement(policy, params, norm, cr, cd, pr, pd, tr[:, 0], td[:, 0])
-            out[tail][name] = {"clips": int(len(rows)), **agree,
+            out[table][name] = {"clips": int(len(rows)), **agree,
                                "goal_embedding_distance": [round(float(x), 5) for x in goal_distance(
                                    policy, params, norm, pr, pd, tr, td)],
                                "copy_frame_goal_embedding_distance": [round(float(x), 5) for x in copy]}
-            print(f"tail_clips={tail} {name:8s} clips {len(rows)} action cosine by plan frame "
+            print(f"{table} {name:8s} clips {len(rows)} action cosine by plan frame "
                   f"{np.round(agree['action_cosine_by_goal'], 2)}", file=sys.stderr)
-    for tail, ret in tables.items():
-        report["tables"]["tail_clips" if tail else "fitting_clips"] = {"train_clips": ret.num_clips, "phases": out[tail]}
+    for table, ret in tables.items():
+        report["tables"][table] = {"train_clips": ret.num_clips, "phases": out[table]}
     emit_report(report, a.out)
 
 

@@ -720,6 +720,68 @@ def test_a_subtasks_first_plans_look_up_only_fitting_clips(table):
     assert ret.fitting_only(None) is None
 
 
+def test_block_centroids_find_each_block_by_its_colour_and_the_lookup_weighs_them(table):
+    """object_weight (beyond the paper): block_centroids finds each block's centre from colour
+    alone, under shading and beside other colours, and says when a block is not seen; with a
+    large weight the lookup takes, among a task's clips, the one whose block sits where the query's
+    does, and with weight 0 it ignores the blocks. Bad weights are refused."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import (TASK_BLOCK, RetrievalPlanner, block_centroids,
+                                                      object_cost)
+    from clover_jax.envs import scene, tasks
+
+    n = 16
+    rgb = np.full((2, n, n, 3), 0.7, np.float32) * np.array([1.0, 0.97, 0.9], np.float32)  # a desk
+    rgb[0, 2:5, 10:13] = 0.6 * np.asarray(scene.BLOCK_RGBA["red"][:3])  # shaded red, rows 2-4, cols 10-12
+    rgb[0, 8:10, 1:3] = np.asarray(scene.BLOCK_RGBA["pink"][:3])
+    rgb[0, 12:14, 12:14] = (0.65, 0.45, 0.30)  # the drawer's wood is not a block
+    frames = np.concatenate([rgb * 2 - 1, np.zeros((2, n, n, 1), np.float32)], -1)
+    centre, seen = block_centroids(frames)
+    np.testing.assert_array_equal(seen, [[True, False, True], [False, False, False]])
+    np.testing.assert_allclose(centre[0, 0], [3.5 / n, 11.5 / n], atol=1e-6)
+    np.testing.assert_allclose(centre[0, 2], [9.0 / n, 2.0 / n], atol=1e-6)
+    cj, sj = block_centroids(jnp.asarray(frames))
+    np.testing.assert_allclose(np.asarray(cj), centre, atol=1e-6)
+    cost = np.asarray(object_cost(jnp.asarray([[0.1, 0.2], [0.5, 0.5]]), jnp.asarray([True, False]),
+                                  jnp.asarray([[[0.1, 0.5], [0.3, 0.3]]] * 2), jnp.asarray([[True, False]] * 2)))
+    np.testing.assert_allclose(cost, [[0.09, 0.5], [0.5, 0.0]], atol=1e-6)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        heavy = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=1e6)
+        plain = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False)
+        for bad in (-1.0, float("nan"), True):
+            with pytest.raises(ValueError, match="object_weight"):
+                RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=bad)
+    task_of = np.asarray(heavy.params["task"])
+    tid = next(t for t in np.unique(task_of) if TASK_BLOCK[t] >= 0)
+    rows = np.flatnonzero(task_of == tid)
+    assert len(rows) > 1, tasks.TASK_NAMES[tid]
+    b = TASK_BLOCK[tid]
+    # every clip of the task sees its block in the top-left corner but one, which sees it where the query does
+    target, query_row = rows[len(rows) // 2], rows[0]
+    qframe = heavy._frames(heavy.params, heavy.params["cond"][query_row][None])
+    qc, qs = block_centroids(qframe)
+    bc = np.asarray(heavy.params["block_centre"]).copy()
+    bs = np.asarray(heavy.params["block_seen"]).copy()
+    bc[rows, b], bs[rows, b] = (0.0, 0.0), True
+    if bool(qs[0, b]):
+        bc[target, b] = np.asarray(qc[0, b])
+    else:
+        bs[target, b] = False
+    params = dict(heavy.params, block_centre=jnp.asarray(bc), block_seen=jnp.asarray(bs))
+    ids = jnp.asarray([tid], jnp.int32)
+    assert int(jax.jit(heavy.neighbours)(params, ids, qframe)[0]) == target
+    feats = np.asarray(plain.params["feats"])
+    got = int(jax.jit(plain.neighbours)(dict(plain.params, block_centre=params["block_centre"],
+                                             block_seen=params["block_seen"]), ids, qframe)[0])
+    np.testing.assert_allclose(feats[got], feats[query_row], atol=1e-5)  # itself (or a twin frame)
+
+
 def test_retrieval_hints_leave_a_clips_own_segment_out(table):
     """The planner's retrieval hint (model.hint): over its own table a clip's nearest neighbour is
     the clip itself unless its segment is excluded, as the training loader does; then the hint is

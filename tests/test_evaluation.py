@@ -192,6 +192,10 @@ def test_bad_method_settings_are_clear_errors():
         cfg.control.plan_horizon = horizon
         with pytest.raises(ValueError, match="control.plan_horizon must be an integer in 0..8"):
             check_config(cfg)
+    cfg = eval_config("cpu")
+    cfg.retrieval_object_weight = -1.0
+    with pytest.raises(ValueError, match="retrieval_object_weight must be a finite number"):
+        check_config(cfg)
     for steps, tail, msg in ((5, False, "needs tail_clips"), (-2, True, "non-negative integer")):
         cfg = eval_config("cpu")
         cfg.retrieval_fitting_first_steps, cfg.retrieval_tail_clips = steps, tail

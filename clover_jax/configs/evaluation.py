@@ -60,6 +60,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # beyond the paper, off (needs retrieval_tail_clips): plans made in a subtask's first N steps look up only
     # the clips that fit their demonstration (RetrievalPlanner.fitting_first_steps)
     c.retrieval_fitting_first_steps = 0
+    # beyond the paper, off: the lookup also weighs how far the task's block is from where it is in each clip's
+    # first frame (RetrievalPlanner.object_weight; squared image fractions in feature-distance units)
+    c.retrieval_object_weight = 0.0
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
     # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The

@@ -28,7 +28,15 @@ import numpy as np
 from flax import struct
 
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
-from clover_jax.envs import tasks
+from clover_jax.envs import layout, scene, tasks
+
+# the block each task acts on (index into layout.BLOCKS), -1 for a task that names none
+TASK_BLOCK = np.asarray([next((i for i, c in enumerate(layout.BLOCKS) if f"_{c}_" in f"_{t}_"), -1)
+                         for t in tasks.TASK_NAMES], np.int32)
+# a block whose chromaticity (rgb / sum) is within this of its material's, and bright enough
+BLOCK_CHROMA_TOL, BLOCK_MIN_BRIGHTNESS = 0.08, 0.3
+# the object term's cost (squared image fractions) when the block is seen in one frame only
+BLOCK_SEEN_IN_ONE = 0.5
 
 
 @struct.dataclass
@@ -51,6 +59,48 @@ def retrieval_features(rgbd, pool: int = 2):
     x = x[:, : h - h % pool, : w - w % pool]
     x = x.reshape(n, h // pool, pool, w // pool, pool, 4).mean(axis=(2, 4))
     return x.reshape(n, -1)
+
+
+def block_centroids(rgbd, min_pixels: int = 2):
+    """Where each block is in planner frames rgbd [N, H, W, 4] (normalised, [-1, 1]; numpy or jax):
+    (centre float32 [N, 3, 2] as (row, column) fractions of the image, seen bool [N, 3]), blocks in
+    layout.BLOCKS order. A block's pixels are those whose chromaticity is within BLOCK_CHROMA_TOL of
+    its material colour's (the renderer shades each face by one factor, so the chromaticity holds);
+    it is seen with at least `min_pixels` of them (a hidden block's centre is 0.5, 0.5)."""
+    xp = jnp if isinstance(rgbd, jax.Array) else np
+    n, h, w, _ = rgbd.shape
+    rgb = (xp.asarray(rgbd[..., :3], dtype=xp.float32) + 1.0) * 0.5
+    total = rgb.sum(-1, keepdims=True)
+    chroma = rgb / xp.maximum(total, 1e-3)
+    ref = np.stack([np.asarray(scene.BLOCK_RGBA[c][:3], np.float32) for c in layout.BLOCKS])
+    ref = ref / ref.sum(-1, keepdims=True)  # [3, 3]
+    mask = (xp.linalg.norm(chroma[:, :, :, None] - ref, axis=-1) < BLOCK_CHROMA_TOL) & (total > BLOCK_MIN_BRIGHTNESS)
+    mask = mask.astype(xp.float32)  # [N, H, W, 3]
+    count = mask.sum((1, 2))  # [N, 3]
+    rows = (np.arange(h, dtype=np.float32) + 0.5) / h
+    cols = (np.arange(w, dtype=np.float32) + 0.5) / w
+    safe = xp.maximum(count, 1.0)
+    r = (mask * rows[None, :, None, None]).sum((1, 2)) / safe
+    c = (mask * cols[None, None, :, None]).sum((1, 2)) / safe
+    seen = count >= min_pixels
+    centre = xp.where(seen[..., None], xp.stack([r, c], axis=-1), 0.5)
+    return centre.astype(xp.float32), seen
+
+
+def object_cost(centre_q, seen_q, centre_c, seen_c):
+    """The object term of the lookup's distance, [B, N]: squared image-fraction distance between a
+    query's target block (centre_q [B, 2], seen_q [B]) and each clip's same block (centre_c [B, N, 2],
+    seen_c [B, N]); BLOCK_SEEN_IN_ONE when only one of the two frames shows it, 0 when neither."""
+    both = seen_q[:, None] & seen_c
+    d2 = ((centre_q[:, None] - centre_c) ** 2).sum(-1)
+    return jnp.where(both, d2, jnp.where(seen_q[:, None] ^ seen_c, BLOCK_SEEN_IN_ONE, 0.0))
+
+
+def check_object_weight(weight) -> float:
+    """The validated `object_weight` (see RetrievalPlanner): a finite number >= 0."""
+    if isinstance(weight, bool) or not np.isfinite(float(weight)) or float(weight) < 0:
+        raise ValueError(f"object_weight must be a finite number >= 0 (0 = off), got {weight!r}")
+    return float(weight)
 
 
 def check_fitting_first_steps(steps, tail_clips: bool) -> int:
@@ -82,11 +132,17 @@ class RetrievalPlanner:
     start frame while showing the end of a task). The planner then keeps per-episode memory, the
     steps since the subtask began (int32 [B]; `init_memory`, `update_memory`, the controller's
     planner-memory protocol).
+
+    object_weight w (beyond the paper, 0 = off): for a task that names a block, the lookup's
+    distance also counts w times the squared distance (in image fractions) between that block's
+    centre in the current frame and in the clip's first frame (`block_centroids`, from colour
+    alone), so the clip shows the arm going where this episode's block is, not where a
+    demonstration's was.
     """
 
     def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = 2,
                  require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False,
-                 fitting_first_steps: int = 0):
+                 fitting_first_steps: int = 0, object_weight: float = 0.0):
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
 
         if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
@@ -99,6 +155,7 @@ class RetrievalPlanner:
         self.tail_clips = bool(tail_clips)
         self.fitting_first_steps = check_fitting_first_steps(fitting_first_steps, self.tail_clips)
         self.has_memory = self.fitting_first_steps > 0
+        self.object_weight = check_object_weight(object_weight)
         anchors = planner_clip_anchors(table, self.num_frames, self.stride, tail=self.tail_clips)
         fits = np.isin(anchors, planner_clip_anchors(table, self.num_frames, self.stride))
         fut = planner_clip_frames(table, anchors, self.num_frames, self.stride)
@@ -111,16 +168,23 @@ class RetrievalPlanner:
             warnings.warn(f"no training clip of task(s) {missing} in {table.path!r} ({table.split}): their "
                           "episodes get copy-frame plans", stacklevel=2)
         self.tasks_without_clips = missing
-        feats = np.concatenate([
-            retrieval_features(normalize_planner_frames(table.rgb[anchors[lo:lo + chunk]],
-                                                        table.depth[anchors[lo:lo + chunk]], self.norm), self.pool)
-            for lo in range(0, len(anchors), chunk)])
+        feats, centres, seen = [], [], []
+        for lo in range(0, len(anchors), chunk):
+            frames = normalize_planner_frames(table.rgb[anchors[lo:lo + chunk]], table.depth[anchors[lo:lo + chunk]],
+                                              self.norm)
+            feats.append(retrieval_features(frames, self.pool))
+            c, v = block_centroids(frames)
+            centres.append(c)
+            seen.append(v)
+        feats = np.concatenate(feats)
         self.image_size = int(table.height)
         self.params = {"rgb": jnp.asarray(table.rgb), "depth": jnp.asarray(table.depth, jnp.float32),
                        "feats": jnp.asarray(feats), "feat_sq": jnp.asarray((feats ** 2).sum(-1)),
                        "task": jnp.asarray([tasks.task_index(t) for t in names], jnp.int32),
                        "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
-                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32), "fits": jnp.asarray(fits)}
+                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32), "fits": jnp.asarray(fits),
+                       "block_centre": jnp.asarray(np.concatenate(centres)),
+                       "block_seen": jnp.asarray(np.concatenate(seen))}
         self.num_clips = int(len(anchors))
         self.num_fitting_clips = int(fits.sum())
 
@@ -132,7 +196,17 @@ class RetrievalPlanner:
         fitting_only bool [B]: those rows look up only clips that fit their segment."""
         q = retrieval_features(rgbd, self.pool)
         d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
-        ok = params["task"][None] == jnp.asarray(task_ids, jnp.int32)[:, None]
+        task_ids = jnp.asarray(task_ids, jnp.int32)
+        if self.object_weight:
+            block = jnp.asarray(TASK_BLOCK)[task_ids]  # [B]
+            has = block >= 0
+            b = jnp.maximum(block, 0)
+            cq, vq = block_centroids(rgbd)
+            rows = jnp.arange(task_ids.shape[0])
+            cost = object_cost(cq[rows, b], vq[rows, b], jnp.moveaxis(params["block_centre"][:, b], 1, 0),
+                               params["block_seen"][:, b].T)
+            d = d + self.object_weight * jnp.where(has[:, None], cost, 0.0)
+        ok = params["task"][None] == task_ids[:, None]
         if exclude_seg is not None:
             ok = ok & (params["seg"][None] != jnp.asarray(exclude_seg, jnp.int32)[:, None])
         if fitting_only is not None:
@@ -196,7 +270,7 @@ class RetrievalPlanner:
 def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8, stride: int = 5,
                                    split: str = "train", require_all_tasks: bool = False,
                                    for_model: dict | None = None, tail_clips: bool = False,
-                                   fitting_first_steps: int = 0) -> RetrievalPlanner:
+                                   fitting_first_steps: int = 0, object_weight: float = 0.0) -> RetrievalPlanner:
     """A RetrievalPlanner over split `split` of the dataset at `path`, decoded at `size` px (tasks
     the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks).
 
@@ -215,4 +289,5 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
         scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
         stats = for_model.get("dataset") or for_model
     return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
-                            stats=stats, tail_clips=tail_clips, fitting_first_steps=fitting_first_steps)
+                            stats=stats, tail_clips=tail_clips, fitting_first_steps=fitting_first_steps,
+                            object_weight=object_weight)
