@@ -757,6 +757,7 @@ def test_block_centroids_find_each_block_by_its_colour_and_the_lookup_weighs_the
         for bad in (-1.0, float("nan"), True):
             with pytest.raises(ValueError, match="object_weight"):
                 RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=bad)
+    assert "block_centre" in heavy.params and "block_centre" not in plain.params  # built only when used
     task_of = np.asarray(heavy.params["task"])
     tid = next(t for t in np.unique(task_of) if TASK_BLOCK[t] >= 0)
     rows = np.flatnonzero(task_of == tid)

@@ -65,8 +65,8 @@ def block_centroids(rgbd, min_pixels: int = 2):
     """Where each block is in planner frames rgbd [N, H, W, 4] (normalised, [-1, 1]; numpy or jax):
     (centre float32 [N, 3, 2] as (row, column) fractions of the image, seen bool [N, 3]), blocks in
     layout.BLOCKS order. A block's pixels are those whose chromaticity is within BLOCK_CHROMA_TOL of
-    its material colour's (the renderer shades each face by one factor, so the chromaticity holds);
-    it is seen with at least `min_pixels` of them (a hidden block's centre is 0.5, 0.5)."""
+    its material colour's (shading scales a pixel's colour, which keeps its chromaticity); it is
+    seen with at least `min_pixels` of them (a hidden block's centre is 0.5, 0.5)."""
     xp = jnp if isinstance(rgbd, jax.Array) else np
     n, h, w, _ = rgbd.shape
     rgb = (xp.asarray(rgbd[..., :3], dtype=xp.float32) + 1.0) * 0.5
@@ -173,18 +173,20 @@ class RetrievalPlanner:
             frames = normalize_planner_frames(table.rgb[anchors[lo:lo + chunk]], table.depth[anchors[lo:lo + chunk]],
                                               self.norm)
             feats.append(retrieval_features(frames, self.pool))
-            c, v = block_centroids(frames)
-            centres.append(c)
-            seen.append(v)
+            if self.object_weight:  # only then: it costs as much as the features
+                c, v = block_centroids(frames)
+                centres.append(c)
+                seen.append(v)
         feats = np.concatenate(feats)
         self.image_size = int(table.height)
         self.params = {"rgb": jnp.asarray(table.rgb), "depth": jnp.asarray(table.depth, jnp.float32),
                        "feats": jnp.asarray(feats), "feat_sq": jnp.asarray((feats ** 2).sum(-1)),
                        "task": jnp.asarray([tasks.task_index(t) for t in names], jnp.int32),
                        "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
-                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32), "fits": jnp.asarray(fits),
-                       "block_centre": jnp.asarray(np.concatenate(centres)),
-                       "block_seen": jnp.asarray(np.concatenate(seen))}
+                       "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32), "fits": jnp.asarray(fits)}
+        if self.object_weight:
+            self.params.update(block_centre=jnp.asarray(np.concatenate(centres)),
+                               block_seen=jnp.asarray(np.concatenate(seen)))
         self.num_clips = int(len(anchors))
         self.num_fitting_clips = int(fits.sum())
 
