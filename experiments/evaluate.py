@@ -139,6 +139,14 @@ def row_report(row, result: dict, chains: list, *, chain_seed: int | None, check
                                steps=result["steps"], extra=extra)
 
 
+def lookup_options(cfg) -> dict:
+    """The retrieval lookup's options (RetrievalPlanner keyword arguments) from an evaluation
+    config or a report's config: its `retrieval_<option>` fields, defaults where absent."""
+    from clover_jax.control.retrieval_planner import LOOKUP_DEFAULTS
+
+    return {k: cfg.get(f"retrieval_{k}", v) for k, v in LOOKUP_DEFAULTS.items()}
+
+
 def markdown(report: dict) -> str:
     from clover_jax.evaluation import stats
 
@@ -149,14 +157,13 @@ def markdown(report: dict) -> str:
     if reach:
         lines += [reach + "\n"]
     cfg = report["config"]
-    uses_lookup = cfg["control"].get("ablation_planner") == "retrieval" or (
-        cfg["control"].get("ablation_planner") == "diffusion" and float(cfg.get("planner", {}).get("init_strength", 1)) < 1)
+    # reports before "uses_lookup" was recorded: a hinted planner's lookup is not seen from the config
+    uses_lookup = report.get("uses_lookup", cfg["control"].get("ablation_planner") == "retrieval" or (
+        cfg["control"].get("ablation_planner") == "diffusion" and float(cfg.get("planner", {}).get("init_strength", 1)) < 1))
     if uses_lookup:
-        first, weight = int(cfg.get("retrieval_fitting_first_steps", 0)), float(cfg.get("retrieval_object_weight", 0))
-        extras = (["tail clips"] if cfg.get("retrieval_tail_clips") else []) + (
-            [f"a plan in a subtask's first {first} steps looks up only the clips that fit their demonstration"]
-            if first else []) + ([f"the task's block position weighs in the lookup (object_weight {weight:g})"]
-                                 if weight else [])
+        from clover_jax.control.retrieval_planner import describe_lookup
+
+        extras = describe_lookup(lookup_options(cfg))
         if extras:
             lines += ["Retrieval table (beyond the paper): " + "; ".join(extras) + ".\n"]
     space, data_space = report.get("action_space"), report.get("data_action_space")
@@ -296,9 +303,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
         from clover_jax.envs import scene
 
         planner = retrieval_planner_from_dataset(str(cfg.retrieval_data), size, num_frames=c.num_subgoals,
-                                                 stride=c.stride, tail_clips=bool(cfg.get("retrieval_tail_clips", False)),
-                                                 fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)),
-                                                 object_weight=float(cfg.get("retrieval_object_weight", 0.0)))
+                                                 stride=c.stride, lookup=lookup_options(cfg))
         scene.check_appearance(planner.dataset_stats, f"the retrieval planner's data {cfg.retrieval_data!r}",
                                env.config.appearance())
     else:
@@ -310,10 +315,7 @@ def _build_controller(planner_kind: str, cfg, env, *, size: int):
                                           init_strength=float(cfg.planner.init_strength),
                                           change_threshold=float(cfg.planner.change_threshold),
                                           sentences=task_sentences(str(cfg.planner.sentences)),
-                                          retrieval_data=str(cfg.retrieval_data),
-                                          retrieval_tail_clips=bool(cfg.get("retrieval_tail_clips", False)),
-                                          retrieval_fitting_first_steps=int(cfg.get("retrieval_fitting_first_steps", 0)),
-                                          retrieval_object_weight=float(cfg.get("retrieval_object_weight", 0.0)))
+                                          retrieval_data=str(cfg.retrieval_data), lookup=lookup_options(cfg))
         check_planner_matches_policy(planner, size, env.config.appearance())
         if planner.num_frames < c.num_subgoals:
             raise ValueError(f"control.num_subgoals = {c.num_subgoals} but the planner generates "
@@ -363,14 +365,10 @@ def check_config(cfg) -> list:
         check_plan_horizon(cfg.control.plan_horizon, int(cfg.control.num_subgoals))
     except ValueError as e:
         raise ValueError(f"control.{e}") from None
-    from clover_jax.control.retrieval_planner import check_fitting_first_steps, check_object_weight
+    from clover_jax.control.retrieval_planner import check_lookup_options
 
     try:
-        check_fitting_first_steps(cfg.get("retrieval_fitting_first_steps", 0), bool(cfg.get("retrieval_tail_clips", False)))
-    except ValueError as e:
-        raise ValueError(f"retrieval_{e}") from None
-    try:
-        check_object_weight(cfg.get("retrieval_object_weight", 0.0))
+        check_lookup_options(lookup_options(cfg))
     except ValueError as e:
         raise ValueError(f"retrieval_{e}") from None
     if str(cfg.planner.sentences) not in ("validation", "train"):
@@ -478,13 +476,15 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     env, data_cfg = evaluation_env(cfg, ckpt_key)
     size = env.config.image_size
     t0 = time.time()
-    reports, walls, videos = {}, {}, []
+    reports, walls, videos, uses_lookup = {}, {}, [], False
     groups = {}
     for row in rows:
         groups.setdefault(row.planner, []).append(row)
     for planner_kind, group in groups.items():
         t = time.time()
         ctrl = build_controller(planner_kind, cfg, env, size=size)
+        planner = getattr(ctrl, "planner", None)  # the retrieval planner, or a diffusion planner with its table
+        uses_lookup |= planner_kind == "retrieval" or getattr(planner, "retrieval", None) is not None
         res = evaluate_rows(env, ctrl, group, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
                             batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
         if planner_kind is not None and int(cfg.videos) > 0 and video_dir:
@@ -503,7 +503,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
         ("idm_ckpt", any(r.planner for r in rows)), ("bc_ckpt", any(r.planner is None for r in rows)),
         ("planner_ckpt", any(r.planner == "diffusion" for r in rows))) if used}
     return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents, "num_chains": len(chains),
-            "methods": reports, "reference": ref, "paired_vs_reference": paired,
+            "methods": reports, "reference": ref, "paired_vs_reference": paired, "uses_lookup": uses_lookup,
             "action_space": action_space(env.config), "data_action_space": action_space(data_cfg),
             "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls, "videos": videos,
             "device": str(jax.devices()[0].platform), "host": host_description()}

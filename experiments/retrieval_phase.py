@@ -13,8 +13,10 @@ the plan frames to the true ones, beside copy-frame's. A closed loop that plans 
 of a task (a second plan, or a receding horizon) is as good as the plans it gets there.
 
 --object_weights W1,W2 adds tail-clip tables whose lookup also weighs where the task's block is
-(RetrievalPlanner.object_weight); --tasks blocks draws the clips from the tasks that name a block
-only (rotate, push, lift), where that term acts.
+(RetrievalPlanner.object_weight); --block_shifts full,ramp adds, for each of those, the same table
+with the clip's change moved by its block's offset (RetrievalPlanner.block_shift); --tasks blocks
+draws the clips from the tasks that name a block only (rotate, push, lift), where those terms act.
+Tables of the same split share one copy of its frames.
 """
 from __future__ import annotations
 
@@ -47,6 +49,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--object_weights", default="", help="comma-separated object_weight values for extra "
                    "tail-clip tables (beyond the paper)")
+    p.add_argument("--block_shifts", default="", help="comma-separated block_shift modes (full, ramp) added to "
+                   "each --object_weights table")
     p.add_argument("--tasks", default="all", choices=("all", "blocks"), help="which tasks' clips are scored")
     p.add_argument("--out", default="outputs/retrieval_phase.json")
     a = p.parse_args(argv)
@@ -56,7 +60,8 @@ def main(argv=None):
         weights = [float(w) for w in a.object_weights.split(",") if w.strip()]
     except ValueError:
         p.error(f"--object_weights must be comma-separated numbers, got {a.object_weights!r}")
-    from clover_jax.control.retrieval_planner import TASK_BLOCK, Observed, RetrievalPlanner, check_object_weight
+    from clover_jax.control.retrieval_planner import (TASK_BLOCK, Observed, RetrievalPlanner, check_block_shift,
+                                                      check_object_weight)
     from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
     from clover_jax.envs import tasks
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
@@ -67,8 +72,16 @@ def main(argv=None):
     norm, size, k = meta["dataset_stats"], policy.image_size, a.num_frames
     val = FrameTable.load(a.data, "validation", height=size, width=size)
     train = FrameTable.load(a.data, "train", height=size, width=size)
-    for w in weights:
-        check_object_weight(w)
+    shifts = [m.strip() for m in a.block_shifts.split(",") if m.strip()]
+    try:
+        for w in weights:
+            check_object_weight(w)
+        for m in shifts:
+            check_block_shift(m, 1.0)
+    except ValueError as e:
+        p.error(str(e))
+    if shifts and not weights:
+        p.error("--block_shifts needs --object_weights (the shift uses the object term's block centres)")
     report = {"data": a.data, "policy": a.policy, "seed": a.seed, "num_frames": k, "stride": a.stride, "tables": {}}
     if a.tasks != "all":
         report["tasks"] = a.tasks
@@ -76,8 +89,13 @@ def main(argv=None):
               "tail_clips": RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False,
                                              tail_clips=True)}
     for w in weights:
-        tables[f"tail_clips_object{w:g}"] = RetrievalPlanner(train, num_frames=k, stride=a.stride,
-                                                             require_all_tasks=False, tail_clips=True, object_weight=w)
+        tables[f"tail_clips_object{w:g}"] = obj = RetrievalPlanner(train, num_frames=k, stride=a.stride,
+                                                                   require_all_tasks=False, tail_clips=True, object_weight=w)
+        for m in shifts:
+            tables[f"tail_clips_object{w:g}_shift_{m}"] = obj.with_block_shift(m)
+    first = tables["fitting_clips"].params
+    for ret in tables.values():  # the same split's frames: one copy (several GB at the CPU preset)
+        ret.params["rgb"], ret.params["depth"] = first["rgb"], first["depth"]
     stats = tables["fitting_clips"].dataset_stats  # the train split's, the same for every table
     ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=stats, encoder=default_encoder(),
                            tail_clips=True)

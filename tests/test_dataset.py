@@ -720,6 +720,70 @@ def test_a_subtasks_first_plans_look_up_only_fitting_clips(table):
     assert ret.fitting_only(None) is None
 
 
+def test_block_shift_moves_the_clips_change_by_its_blocks_offset(table):
+    """block_shift (beyond the paper): shift_frames moves frames by whole pixels with zeros where
+    they come from outside; with the object term, "full" moves every frame of the nearest clip's
+    change by the offset between the query's block and the clip's, "ramp" frame k by k / K of it;
+    without a block seen in both frames nothing moves. Bad settings are refused."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import (TASK_BLOCK, RetrievalPlanner, block_centroids,
+                                                      check_lookup_options, shift_frames)
+    from clover_jax.envs import layout, scene
+
+    x = np.zeros((1, 2, 5, 6, 1), np.float32)
+    x[0, :, 1, 2] = 1.0
+    got = np.asarray(shift_frames(jnp.asarray(x), jnp.asarray([[[2, -1], [-3, 0]]], jnp.int32)))
+    assert got[0, 0, 3, 1, 0] == 1.0 and got[0, 0].sum() == 1.0
+    assert got[0, 1].sum() == 0.0  # moved out of the image
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        planners = {m: RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=1e6,
+                                        block_shift=m) for m in ("off", "full", "ramp")}
+        for bad, msg in ((dict(block_shift="full"), "needs object_weight"),
+                         (dict(block_shift="up", object_weight=1.0), "must be one of")):
+            with pytest.raises(ValueError, match=msg):
+                RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, **bad)
+    with pytest.raises(ValueError, match="unknown retrieval lookup option"):
+        check_lookup_options({"block_weight": 1.0})
+    off = planners["off"]
+    h = off.image_size
+    task_of = np.asarray(off.params["task"])
+    tid = next(t for t in np.unique(task_of) if TASK_BLOCK[t] >= 0 and (task_of == t).sum() > 1)
+    b = TASK_BLOCK[tid]
+    rows = np.flatnonzero(task_of == tid)
+    query_row, target = rows[0], rows[-1]
+    qframe = np.asarray(off._frames(off.params, off.params["cond"][query_row][None])).copy()
+    qframe[0, 4:6, 6:8, :3] = np.asarray(scene.BLOCK_RGBA[layout.BLOCKS[b]][:3]) * 2 - 1  # the block, painted in
+    qframe = jnp.asarray(qframe)
+    qc, qs = block_centroids(qframe)
+    assert bool(qs[0, b])
+    # the target clip's block sits 2 rows above and 1 column right of the query's; the others far off
+    bc, bs = np.asarray(off.params["block_centre"]).copy(), np.asarray(off.params["block_seen"]).copy()
+    bc[rows, b], bs[rows, b] = (0.0, 0.0), True
+    bc[target, b] = np.asarray(qc[0, b]) + np.asarray([-2.0, 1.0]) / h
+    params = dict(off.params, block_centre=jnp.asarray(bc), block_seen=jnp.asarray(bs))
+    ids = jnp.asarray([tid], jnp.int32)
+    assert int(jax.jit(off.neighbours)(params, ids, qframe)[0]) == target
+    base = jax.jit(off.change)(params, ids, qframe)
+    assert float(jnp.abs(base).max()) > 0
+    full = jax.jit(planners["full"].change)(params, ids, qframe)
+    np.testing.assert_allclose(np.asarray(full), np.asarray(shift_frames(base, jnp.asarray([[[2, -1]] * 3]))), atol=1e-6)
+    ramp = jax.jit(planners["ramp"].change)(params, ids, qframe)  # round(k / 3 * (2, -1)): (1, 0), (1, -1), (2, -1)
+    np.testing.assert_allclose(np.asarray(ramp), np.asarray(shift_frames(base, jnp.asarray([[[1, 0], [1, -1], [2, -1]]]))),
+                               atol=1e-6)
+    # a task that names no block is left where it is
+    other = next(t for t in np.unique(task_of) if TASK_BLOCK[t] < 0)
+    oframe = off._frames(off.params, off.params["cond"][np.flatnonzero(task_of == other)[0]][None])
+    oid = jnp.asarray([other], jnp.int32)
+    np.testing.assert_allclose(np.asarray(jax.jit(planners["full"].change)(params, oid, oframe)),
+                               np.asarray(jax.jit(off.change)(params, oid, oframe)), atol=1e-6)
+
+
 def test_block_centroids_find_each_block_by_its_colour_and_the_lookup_weighs_them(table):
     """object_weight (beyond the paper): block_centroids finds each block's centre from colour
     alone, under shading and beside other colours, and says when a block is not seen; with a

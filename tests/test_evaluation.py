@@ -203,6 +203,28 @@ def test_bad_method_settings_are_clear_errors():
             check_config(cfg)
         with pytest.raises(ValueError, match=msg):
             check_config(cfg)
+    for shift, weight, msg in (("full", 0.0, "needs object_weight"), ("left", 1000.0, "must be one of")):
+        cfg = eval_config("cpu")
+        cfg.retrieval_block_shift, cfg.retrieval_object_weight = shift, weight
+        with pytest.raises(ValueError, match=f"retrieval_block_shift.*{msg}"):
+            check_config(cfg)
+
+
+def test_the_lookup_options_are_read_once_from_the_config_and_named_in_reports():
+    """lookup_options: the config's retrieval_<option> fields as RetrievalPlanner takes them (a
+    report's config without the newer fields reads as off), and describe_lookup names the ones on."""
+    from clover_jax.control.retrieval_planner import LOOKUP_DEFAULTS, describe_lookup
+    from experiments.evaluate import lookup_options
+
+    cfg = eval_config("cpu")
+    assert lookup_options(cfg) == LOOKUP_DEFAULTS and describe_lookup(lookup_options(cfg)) == []
+    cfg.retrieval_tail_clips, cfg.retrieval_object_weight, cfg.retrieval_block_shift = True, 1000.0, "ramp"
+    opts = lookup_options(cfg)
+    assert opts == {"tail_clips": True, "fitting_first_steps": 0, "object_weight": 1000.0, "block_shift": "ramp"}
+    words = describe_lookup(opts)
+    assert words[0] == "tail clips" and "object_weight 1000" in words[1] and "block_shift ramp" in words[2]
+    old = {k: v for k, v in json.loads(cfg.to_json()).items() if k != "retrieval_block_shift"}  # an older report
+    assert lookup_options(old)["block_shift"] == "off"
 
 
 def _controller(idm, **kw):

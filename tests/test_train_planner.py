@@ -240,8 +240,8 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         phased = planner_from_checkpoint(workdir, retrieval_data=dataset, encoder=HashEncoder(), loop="scan",
-                                         num_steps=2, init_strength=0.5, retrieval_tail_clips=True,
-                                         retrieval_fitting_first_steps=3)
+                                         num_steps=2, init_strength=0.5,
+                                         lookup={"tail_clips": True, "fitting_first_steps": 3})
     assert phased.has_memory and not planner.has_memory and not plain.has_memory
     memory = phased.update_memory(phased.init_memory(jnp.asarray(tids), None), None)
     np.testing.assert_array_equal(np.asarray(memory), 1)

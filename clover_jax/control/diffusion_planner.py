@@ -170,15 +170,14 @@ class DiffusionPlanner:
         return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng, memory=memory)
 
 
-def planner_from_checkpoint(path: str, retrieval_data: str = "", retrieval_tail_clips: bool = False,
-                            retrieval_fitting_first_steps: int = 0, retrieval_object_weight: float = 0.0,
+def planner_from_checkpoint(path: str, retrieval_data: str = "", lookup: dict | None = None,
                             **kwargs) -> DiffusionPlanner:
     """A DiffusionPlanner around the planner checkpoint at `path` (a training workdir, its
     checkpoints/ folder, or an exported model folder); kwargs go to DiffusionPlanner (defaults for
     num_steps / guidance from the checkpoint's sample config). retrieval_data: the dataset of a
     planner trained with a retrieval hint or sampled with init_strength < 1 (its train split is the
-    table; ignored otherwise); retrieval_tail_clips, retrieval_fitting_first_steps,
-    retrieval_object_weight: that table's `tail_clips`, `fitting_first_steps` and `object_weight`."""
+    table; ignored otherwise); lookup: that table's options beyond the paper
+    (`clover_jax.control.retrieval_planner.check_lookup_options`)."""
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
 
     d = resolve_checkpoint_dir(path, "planner checkpoint")
@@ -200,9 +199,7 @@ def planner_from_checkpoint(path: str, retrieval_data: str = "", retrieval_tail_
                                                              num_frames=planner.num_frames,
                                                              stride=int(meta["config"]["data"]["stride"]),
                                                              for_model=meta.get("dataset_stats") or {},
-                                                             tail_clips=retrieval_tail_clips,
-                                                             fitting_first_steps=retrieval_fitting_first_steps,
-                                                             object_weight=retrieval_object_weight)
+                                                             lookup=lookup)
     return DiffusionPlanner(planner, params, meta.get("dataset_stats") or {}, **kwargs)
 
 

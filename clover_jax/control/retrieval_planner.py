@@ -96,6 +96,65 @@ def object_cost(centre_q, seen_q, centre_c, seen_c):
     return jnp.where(both, d2, jnp.where(seen_q[:, None] ^ seen_c, BLOCK_SEEN_IN_ONE, 0.0))
 
 
+BLOCK_SHIFTS = ("off", "full", "ramp")
+
+
+def check_block_shift(mode, object_weight: float) -> str:
+    """The validated `block_shift` (see RetrievalPlanner): one of BLOCK_SHIFTS, and on only with
+    the object term (the block centres it needs are computed for it)."""
+    if mode not in BLOCK_SHIFTS:
+        raise ValueError(f"block_shift must be one of {BLOCK_SHIFTS}, got {mode!r}")
+    if mode != "off" and not object_weight:
+        raise ValueError(f"block_shift {mode!r} moves the clip's change by its block's offset, which the object "
+                         "term finds: it needs object_weight > 0 (retrieval_object_weight)")
+    return mode
+
+
+def shift_frames(x, offset):
+    """x [B, K, H, W, C] moved by offset int32 [B, K, 2] (rows, columns; + is down / right) pixels:
+    out[b, k, i, j] = x[b, k, i - dy, j - dx], zero where that falls outside the image."""
+    _, _, h, w, _ = x.shape
+    ys = jnp.arange(h)[None, None] - offset[..., :1]  # [B, K, H]
+    xs = jnp.arange(w)[None, None] - offset[..., 1:]  # [B, K, W]
+    valid = ((ys >= 0) & (ys < h))[..., :, None] & ((xs >= 0) & (xs < w))[..., None, :]
+    rows = jnp.take_along_axis(x, jnp.clip(ys, 0, h - 1)[..., None, None], axis=2)
+    out = jnp.take_along_axis(rows, jnp.clip(xs, 0, w - 1)[:, :, None, :, None], axis=3)
+    return jnp.where(valid[..., None], out, 0.0)
+
+
+# the lookup's options beyond the paper (RetrievalPlanner keyword arguments) and their "off" values
+LOOKUP_DEFAULTS = {"tail_clips": False, "fitting_first_steps": 0, "object_weight": 0.0, "block_shift": "off"}
+
+
+def check_lookup_options(options: dict | None) -> dict:
+    """The validated lookup options (a subset of LOOKUP_DEFAULTS' keys, the rest their defaults),
+    as RetrievalPlanner takes them; an unknown key or a bad value is a ValueError naming it."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(LOOKUP_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown retrieval lookup option(s) {unknown}; known: {sorted(LOOKUP_DEFAULTS)}")
+    out = {**LOOKUP_DEFAULTS, **options}
+    out["tail_clips"] = bool(out["tail_clips"])
+    out["fitting_first_steps"] = check_fitting_first_steps(out["fitting_first_steps"], out["tail_clips"])
+    out["object_weight"] = check_object_weight(out["object_weight"])
+    out["block_shift"] = check_block_shift(out["block_shift"], out["object_weight"])
+    return out
+
+
+def describe_lookup(options: dict) -> list[str]:
+    """The non-default lookup options in words (for reports)."""
+    o = {**LOOKUP_DEFAULTS, **options}
+    out = ["tail clips"] if o["tail_clips"] else []
+    if o["fitting_first_steps"]:
+        out.append(f"a plan in a subtask's first {o['fitting_first_steps']} steps looks up only the clips that "
+                   "fit their demonstration")
+    if o["object_weight"]:
+        out.append(f"the task's block position weighs in the lookup (object_weight {float(o['object_weight']):g})")
+    if o["block_shift"] != "off":
+        out.append(f"the clip's change is moved by its block's offset (block_shift {o['block_shift']})")
+    return out
+
+
 def check_object_weight(weight) -> float:
     """The validated `object_weight` (see RetrievalPlanner): a finite number >= 0."""
     if isinstance(weight, bool) or not np.isfinite(float(weight)) or float(weight) < 0:
@@ -138,11 +197,17 @@ class RetrievalPlanner:
     centre in the current frame and in the clip's first frame (`block_centroids`, from colour
     alone), so the clip shows the arm going where this episode's block is, not where a
     demonstration's was.
+
+    block_shift (beyond the paper, "off"; needs object_weight): the nearest clip's block still sits
+    a few pixels from this episode's (blocks are 4-6 px wide at 64 px), so its arm reaches beside
+    it. "full" moves the clip's change (every frame) by the pixel offset between the two block
+    centres, "ramp" moves frame k by k / K of it (the first frames stay where the current arm is,
+    the last reach the block). Only for a task that names a block, seen in both frames.
     """
 
     def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = 2,
                  require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False,
-                 fitting_first_steps: int = 0, object_weight: float = 0.0):
+                 fitting_first_steps: int = 0, object_weight: float = 0.0, block_shift: str = "off"):
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
 
         if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
@@ -156,6 +221,7 @@ class RetrievalPlanner:
         self.fitting_first_steps = check_fitting_first_steps(fitting_first_steps, self.tail_clips)
         self.has_memory = self.fitting_first_steps > 0
         self.object_weight = check_object_weight(object_weight)
+        self.block_shift = check_block_shift(block_shift, self.object_weight)
         anchors = planner_clip_anchors(table, self.num_frames, self.stride, tail=self.tail_clips)
         fits = np.isin(anchors, planner_clip_anchors(table, self.num_frames, self.stride))
         fut = planner_clip_frames(table, anchors, self.num_frames, self.stride)
@@ -190,11 +256,21 @@ class RetrievalPlanner:
         self.num_clips = int(len(anchors))
         self.num_fitting_clips = int(fits.sum())
 
+    def with_block_shift(self, mode: str) -> "RetrievalPlanner":
+        """This planner with another `block_shift`, sharing its table (params) and block centres."""
+        import copy
+
+        out = copy.copy(self)
+        out.block_shift = check_block_shift(mode, self.object_weight)
+        return out
+
     def _frames(self, params, idx):
         return normalize_planner_frames(params["rgb"][idx], params["depth"][idx], self.norm)
 
     def _nearest(self, params, task_ids, rgbd, exclude_seg, fitting_only=None):
-        """(rows [B], found bool [B]): the nearest admissible clips, and whether there was one;
+        """(rows [B], found bool [B], block offset float32 [B, 2]): the nearest admissible clips,
+        whether there was one, and (with the object term) the task's block centre in rgbd minus its
+        centre in the clip's first frame, in image fractions (0 without a block seen in both);
         fitting_only bool [B]: those rows look up only clips that fit their segment."""
         q = retrieval_features(rgbd, self.pool)
         d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
@@ -205,8 +281,8 @@ class RetrievalPlanner:
             b = jnp.maximum(block, 0)
             cq, vq = block_centroids(rgbd)
             rows = jnp.arange(task_ids.shape[0])
-            cost = object_cost(cq[rows, b], vq[rows, b], jnp.moveaxis(params["block_centre"][:, b], 1, 0),
-                               params["block_seen"][:, b].T)
+            cc, vc = jnp.moveaxis(params["block_centre"][:, b], 1, 0), params["block_seen"][:, b].T  # [B, N, .]
+            cost = object_cost(cq[rows, b], vq[rows, b], cc, vc)
             d = d + self.object_weight * jnp.where(has[:, None], cost, 0.0)
         ok = params["task"][None] == task_ids[:, None]
         if exclude_seg is not None:
@@ -214,7 +290,12 @@ class RetrievalPlanner:
         if fitting_only is not None:
             ok = ok & (params["fits"][None] | ~jnp.asarray(fitting_only, bool)[:, None])
         d = jnp.where(ok, d, jnp.inf)
-        return jnp.argmin(d, axis=1), jnp.isfinite(jnp.min(d, axis=1))
+        j = jnp.argmin(d, axis=1)
+        offset = jnp.zeros((task_ids.shape[0], 2), jnp.float32)
+        if self.object_weight:
+            both = has & vq[rows, b] & vc[rows, j]
+            offset = jnp.where(both[:, None], cq[rows, b] - cc[rows, j], 0.0)
+        return j, jnp.isfinite(jnp.min(d, axis=1)), offset
 
     def neighbours(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
         """Rows [B] of the nearest same-task clips to normalised frames rgbd [B, H, W, 4]; with
@@ -239,11 +320,18 @@ class RetrievalPlanner:
     def change(self, params, task_ids, rgbd, exclude_seg=None, memory=None) -> jax.Array:
         """The nearest same-task clip's change against its own conditioning frame, [B, K, H, W, 4]
         in normalised units, for normalised frames rgbd [B, H, W, 4] (zeros for a task without a
-        clip, or without one outside the excluded segment); memory: see `fitting_only`."""
-        j, found = self._nearest(params, task_ids, rgbd, exclude_seg, self.fitting_only(memory))
+        clip, or without one outside the excluded segment), moved by `block_shift`; memory: see
+        `fitting_only`."""
+        j, found, offset = self._nearest(params, task_ids, rgbd, exclude_seg, self.fitting_only(memory))
         nb_cond = self._frames(params, params["cond"][j])
         nb_fut = self._frames(params, params["fut"][j])
-        return jnp.where(found[:, None, None, None, None], nb_fut - nb_cond[:, None], 0.0)
+        change = nb_fut - nb_cond[:, None]
+        if self.block_shift != "off":
+            k, h, w = change.shape[1:4]
+            frac = jnp.ones(k) if self.block_shift == "full" else jnp.arange(1, k + 1) / k
+            pixels = offset[:, None] * frac[None, :, None] * jnp.asarray([h, w], jnp.float32)
+            change = shift_frames(change, jnp.round(pixels).astype(jnp.int32))
+        return jnp.where(found[:, None, None, None, None], change, 0.0)
 
     def hint_fn(self, exclude_own_segment: bool):
         """hints(cond_rgbd [B, H, W, 4] numpy, task_ids [B], segments [B]) -> numpy [B, K, H, W, 4]:
@@ -271,10 +359,10 @@ class RetrievalPlanner:
 
 def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8, stride: int = 5,
                                    split: str = "train", require_all_tasks: bool = False,
-                                   for_model: dict | None = None, tail_clips: bool = False,
-                                   fitting_first_steps: int = 0, object_weight: float = 0.0) -> RetrievalPlanner:
+                                   for_model: dict | None = None, lookup: dict | None = None) -> RetrievalPlanner:
     """A RetrievalPlanner over split `split` of the dataset at `path`, decoded at `size` px (tasks
-    the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks).
+    the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks);
+    lookup: its options beyond the paper (`check_lookup_options`; default all off).
 
     for_model: the dataset_stats of a model checkpoint that consumes the plans (a hinted or
     retrieval-initialised diffusion planner): the frames are then normalised with the model's
@@ -285,11 +373,11 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
 
     if not path:
         raise ValueError("the retrieval planner needs a dataset path (config: retrieval_data)")
+    lookup = check_lookup_options(lookup)  # before the table is read
     table = FrameTable.load(path, split, height=size, width=size)
     stats = None
     if for_model:  # a checkpoint that records no statistics leaves the table's own
         scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
         stats = for_model.get("dataset") or for_model
     return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
-                            stats=stats, tail_clips=tail_clips, fitting_first_steps=fitting_first_steps,
-                            object_weight=object_weight)
+                            stats=stats, **lookup)
