@@ -60,8 +60,20 @@ def main(argv=None):
         weights = [float(w) for w in a.object_weights.split(",") if w.strip()]
     except ValueError:
         p.error(f"--object_weights must be comma-separated numbers, got {a.object_weights!r}")
-    from clover_jax.control.retrieval_planner import (TASK_BLOCK, Observed, RetrievalPlanner, check_block_shift,
+    from clover_jax.control.retrieval_planner import (BLOCK_SHIFTS, TASK_BLOCK, Observed, RetrievalPlanner,
                                                       check_object_weight)
+
+    shifts = [m.strip() for m in a.block_shifts.split(",") if m.strip()]
+    try:
+        for w in weights:
+            check_object_weight(w)
+    except ValueError as e:
+        p.error(str(e))
+    bad = [m for m in shifts if m not in BLOCK_SHIFTS or m == "off"]
+    if bad:
+        p.error(f"--block_shifts takes modes from {BLOCK_SHIFTS[1:]}, got {bad}")
+    if shifts and not weights:
+        p.error("--block_shifts needs --object_weights (the shift uses the object term's block centres)")
     from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
     from clover_jax.envs import tasks
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
@@ -72,30 +84,26 @@ def main(argv=None):
     norm, size, k = meta["dataset_stats"], policy.image_size, a.num_frames
     val = FrameTable.load(a.data, "validation", height=size, width=size)
     train = FrameTable.load(a.data, "train", height=size, width=size)
-    shifts = [m.strip() for m in a.block_shifts.split(",") if m.strip()]
-    try:
-        for w in weights:
-            check_object_weight(w)
-        for m in shifts:
-            check_block_shift(m, 1.0)
-    except ValueError as e:
-        p.error(str(e))
-    if shifts and not weights:
-        p.error("--block_shifts needs --object_weights (the shift uses the object term's block centres)")
     report = {"data": a.data, "policy": a.policy, "seed": a.seed, "num_frames": k, "stride": a.stride, "tables": {}}
     if a.tasks != "all":
         report["tasks"] = a.tasks
-    tables = {"fitting_clips": RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False),
-              "tail_clips": RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False,
-                                             tail_clips=True)}
+    tables: dict = {}
+
+    def lookup_table(**options):
+        """A RetrievalPlanner over the train split whose frames are the first table's: one copy
+        (several GB at the CPU preset), each new one dropped as soon as it is built."""
+        ret = RetrievalPlanner(train, num_frames=k, stride=a.stride, require_all_tasks=False, **options)
+        if tables:
+            first = next(iter(tables.values())).params
+            ret.params["rgb"], ret.params["depth"] = first["rgb"], first["depth"]
+        return ret
+
+    tables["fitting_clips"] = lookup_table()
+    tables["tail_clips"] = lookup_table(tail_clips=True)
     for w in weights:
-        tables[f"tail_clips_object{w:g}"] = obj = RetrievalPlanner(train, num_frames=k, stride=a.stride,
-                                                                   require_all_tasks=False, tail_clips=True, object_weight=w)
-        for m in shifts:
+        tables[f"tail_clips_object{w:g}"] = obj = lookup_table(tail_clips=True, object_weight=w)
+        for m in shifts:  # the same table (params) with another shift
             tables[f"tail_clips_object{w:g}_shift_{m}"] = obj.with_block_shift(m)
-    first = tables["fitting_clips"].params
-    for ret in tables.values():  # the same split's frames: one copy (several GB at the CPU preset)
-        ret.params["rgb"], ret.params["depth"] = first["rgb"], first["depth"]
     stats = tables["fitting_clips"].dataset_stats  # the train split's, the same for every table
     ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=stats, encoder=default_encoder(),
                            tail_clips=True)
