@@ -887,3 +887,72 @@ def test_retrieval_hints_leave_a_clips_own_segment_out(table):
     # another split's clips: segment ids are ignored, the nearest clip of the task is taken
     free = ret.hint_fn(exclude_own_segment=False)(batch["cond_rgbd"], np.asarray(tids), seg)
     np.testing.assert_allclose(free, np.asarray(jax.jit(ret.change)(ret.params, tids, cond)), atol=1e-6)
+
+
+def test_lookup_goals_show_the_lookups_plan_frame_from_another_demonstration(table):
+    """LookupGoals (beyond the paper): for every frame, the nearest clip of the same task from
+    another segment, its plan frame rendered as RetrievalPlanner renders a plan (the same frames as
+    `change` with the frame's own segment excluded), cached beside the data; PolicyPairLoader swaps
+    that share of goal images for them, keeping labels, and reports it. Bad settings are refused."""
+    import glob
+    import warnings
+
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import LookupGoals, RetrievalPlanner, lookup_goal_index
+    from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, normalize_policy_frames
+    from clover_jax.envs.tasks import task_index
+
+    for f in glob.glob(os.path.join(table.path, "lookup-goals-train-*.npz")):
+        os.remove(f)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the tiny data lacks most tasks
+        goals = LookupGoals(table, {"object_weight": 1.0}, plan_frame=2, num_frames=3, stride=2, progress=False)
+        planner = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=1.0)
+    idx, seg = goals.index, table.frame_seg
+    t = np.flatnonzero(idx["found"])
+    assert 0 < len(t) and goals.steps == 4
+    seg_task = np.asarray(table.seg_task)
+    assert (seg[idx["cond"][t]] != seg[t]).all() and (seg_task[seg[idx["cond"][t]]] == seg_task[seg[t]]).all()
+    np.testing.assert_array_equal(idx["fut"][t], np.minimum(idx["cond"][t] + 4, table.seg_end[seg[idx["cond"][t]]] - 1))
+    for u in np.flatnonzero(~idx["found"]):  # nothing to find: no other segment of the task has a clip
+        clip_segs = np.asarray(planner.params["seg"])[np.asarray(planner.params["task"]) == task_index(seg_task[seg[u]])]
+        assert set(clip_segs.tolist()) <= {int(seg[u])}
+    ts = t[:: max(1, len(t) // 7)]
+    cur = normalize_planner_frames(table.rgb[ts], table.depth[ts], planner.norm)
+    ids = jnp.asarray([task_index(x) for x in seg_task[seg[ts]]], jnp.int32)
+    change = planner.change(planner.params, ids, jnp.asarray(cur), exclude_seg=jnp.asarray(seg[ts], jnp.int32))
+    want_rgb, want_depth = denormalize_planner_frames(np.clip(cur + np.asarray(change)[:, 1], -1.0, 1.0), planner.norm)
+    got_rgb, got_depth = goals.frames(ts)
+    np.testing.assert_array_equal(got_rgb, want_rgb)
+    np.testing.assert_allclose(got_depth, want_depth, atol=1e-5)
+    assert float(np.abs(got_rgb.astype(int) - table.rgb[ts]).max()) > 0  # a change, not the frame itself
+
+    files = glob.glob(os.path.join(table.path, "lookup-goals-train-*.npz"))
+    assert len(files) == 1
+    before = os.path.getmtime(files[0])
+    again = lookup_goal_index(planner, table, plan_frame=2, progress=False)
+    assert os.path.getmtime(files[0]) == before
+    for k in idx:
+        np.testing.assert_array_equal(again[k], idx[k])
+    with pytest.raises(ValueError, match="plan_frame must be"):
+        lookup_goal_index(planner, table, plan_frame=4, progress=False)
+
+    plain = PolicyPairLoader(table, 16, seed=0, k_max=2)
+    loader = PolicyPairLoader(table, 16, seed=0, k_max=2, lookup_goal_fraction=0.5, lookup_goals=goals)
+    rows, ep = loader.sample_ids(0)
+    look = loader.lookup_goal_mask(rows, ep)
+    assert look.any() and (~look).any()
+    b, p = loader.batch_at(0), plain.batch_at(0)
+    np.testing.assert_array_equal(b["action"], p["action"])
+    np.testing.assert_array_equal(b["rgb_goal"][~look], p["rgb_goal"][~look])
+    np.testing.assert_array_equal(b["goal_steps"][look], np.minimum(4, loader.to_end[rows][look]))
+    want_rgb, want_depth = normalize_policy_frames(*goals.frames(loader.anchors[rows][look]), loader.norm)
+    np.testing.assert_array_equal(b["rgb_goal"][look], want_rgb)
+    np.testing.assert_allclose(b["depth_goal"][look], want_depth, atol=1e-6)
+    stats = json.loads(json.dumps(loader.statistics()))
+    assert stats["lookup_goal_fraction"] == 0.5 and stats["lookup_goals"]["plan_frame"] == 2
+    with pytest.raises(ValueError, match="lookup_goal_fraction must be"):
+        PolicyPairLoader(table, 16, lookup_goal_fraction=1.0, lookup_goals=goals)
+    with pytest.raises(ValueError, match="needs lookup_goals"):
+        PolicyPairLoader(table, 16, lookup_goal_fraction=0.5)

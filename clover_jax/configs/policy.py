@@ -151,6 +151,14 @@ def _base() -> ml_collections.ConfigDict:
     # open) that get a current opening saying "closed on nothing" and the gripper label "open" (a
     # retry; for model.gripper_opening_input; training split only)
     c.data.empty_grasp_fraction = 0.0
+    # beyond the paper, off: share of the training pairs whose goal image is the retrieval lookup's
+    # plan frame `lookup_plan_frame` from the current frame (clover_jax.control.retrieval_planner.
+    # LookupGoals, the goals the lookup-refining planner shows in closed loop) instead of the
+    # demonstration's own future; `lookup` holds the lookup's options (its LOOKUP_DEFAULTS keys)
+    c.data.lookup_goal_fraction = 0.0
+    c.data.lookup_plan_frame = 1
+    c.data.lookup = ml_collections.ConfigDict(
+        {"tail_clips": False, "fitting_first_steps": 0, "object_weight": 0.0, "block_shift": "off"})
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

@@ -381,3 +381,125 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
         stats = for_model.get("dataset") or for_model
     return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
                             stats=stats, **lookup)
+
+
+# bump when lookup_goal_index's result for the same inputs changes (invalidates its cache files)
+LOOKUP_GOAL_VERSION = 1
+
+
+def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, chunk: int = 256,
+                      cache: bool = True, progress: bool = True) -> dict:
+    """Which plan frame the lookup shows at every frame of `table`, the planner's own training split
+    (for policy training on lookup goals, beyond the paper): for frame t of segment s, the nearest
+    clip of s's task outside s (a demonstration never sees its own future), as `RetrievalPlanner.plan`
+    looks it up from the frame.
+
+    Returns {"cond": int32 [N], "fut": int32 [N]: the table frames of that clip's conditioning frame
+    and of its plan frame `plan_frame` (1..K), "shift": int32 [N, 2] its block_shift in pixels (rows,
+    columns; 0 with block_shift off), "found": bool [N]: False where no other demonstration of the
+    task exists}. Cached beside the data as ``lookup-goals-<split>-<hash>.npz`` (the hash covers the
+    table's fingerprint, the planner's options and plan_frame; a read-only directory skips it)."""
+    import hashlib
+    import json
+    import os
+
+    from tqdm import tqdm
+
+    k = planner.num_frames
+    if isinstance(plan_frame, bool) or int(plan_frame) != plan_frame or not 1 <= plan_frame <= k:
+        raise ValueError(f"plan_frame must be an integer in [1, {k}] (the planner's K), got {plan_frame!r}")
+    if planner.has_memory:
+        raise ValueError("lookup goals are looked up from single frames: fitting_first_steps (which needs the "
+                         "steps since a subtask began) must be 0")
+    if int(table.height) != planner.image_size:
+        raise ValueError(f"the table holds {table.height} px frames, the planner {planner.image_size} px")
+    key = {"version": LOOKUP_GOAL_VERSION, "fingerprint": table.fingerprint, "plan_frame": int(plan_frame),
+           "num_frames": k, "stride": planner.stride, "pool": planner.pool, "tail_clips": planner.tail_clips,
+           "object_weight": planner.object_weight, "block_shift": planner.block_shift,
+           "num_clips": planner.num_clips, "norm": planner.norm}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    path = os.path.join(table.path, f"lookup-goals-{table.split}-{digest}.npz")
+    names = ("cond", "fut", "shift", "found")
+    if cache and os.path.exists(path):
+        with np.load(path) as z:
+            out = {n: z[n] for n in names}
+        if all(len(out[n]) == table.num_frames for n in names):
+            return out
+    task_of_seg = np.asarray([tasks.task_index(t) for t in table.seg_task], np.int32)
+    h, w = planner.image_size, planner.image_size
+    frac = 1.0 if planner.block_shift == "full" else plan_frame / k
+
+    @jax.jit
+    def one(params, rgb, depth, task_ids, segs):
+        cur = normalize_planner_frames(rgb, depth, planner.norm)
+        j, found, offset = planner._nearest(params, task_ids, cur, segs)
+        shift = jnp.round(offset * frac * jnp.asarray([h, w], jnp.float32)).astype(jnp.int32)
+        if planner.block_shift == "off":
+            shift = jnp.zeros_like(shift)
+        return params["cond"][j], params["fut"][j, plan_frame - 1], shift, found
+
+    n = table.num_frames
+    parts = {m: [] for m in names}
+    for lo in tqdm(range(0, n, chunk), desc="lookup goals", disable=not progress, unit="chunk"):
+        t = np.arange(lo, min(lo + chunk, n))
+        pad = chunk - len(t)  # one compiled shape: pad the last chunk with its first frame
+        tp = np.concatenate([t, np.full(pad, t[0])])
+        seg = table.frame_seg[tp]
+        res = one(planner.params, jnp.asarray(table.rgb[tp]), jnp.asarray(table.depth[tp], jnp.float32),
+                  jnp.asarray(task_of_seg[seg]), jnp.asarray(seg, jnp.int32))
+        for m, v in zip(names, res):
+            parts[m].append(np.asarray(v)[: len(t)])
+    out = {m: np.concatenate(parts[m]) for m in names}
+    out["cond"], out["fut"] = out["cond"].astype(np.int32), out["fut"].astype(np.int32)
+    if cache:
+        tmp = f"{path}.tmp-{os.getpid()}.npz"
+        try:
+            np.savez(tmp, **out)
+            os.replace(tmp, path)
+        except OSError:
+            pass
+    return out
+
+
+def lookup_goal_frames(table, index: dict, t: np.ndarray, norm: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The lookup's plan frame at table frames t [P] (numpy): the current frame plus the clip's change
+    (`lookup_goal_index`), moved by its block shift, clipped, and rendered to (rgb uint8 [P, H, W, 3],
+    depth float32 metres [P, H, W]) as `RetrievalPlanner.plan` renders a plan; norm: the planner's
+    depth normalisation (`planner_depth_norm`). Where no clip was found the goal is the frame itself."""
+    cur = normalize_planner_frames(table.rgb[t], table.depth[t], norm)
+    cond, fut = index["cond"][t], index["fut"][t]
+    change = (normalize_planner_frames(table.rgb[fut], table.depth[fut], norm)
+              - normalize_planner_frames(table.rgb[cond], table.depth[cond], norm))
+    shift = index["shift"][t]
+    if shift.any():
+        change = np.asarray(shift_frames(jnp.asarray(change)[:, None], jnp.asarray(shift)[:, None]))[:, 0]
+    change = np.where(index["found"][t][:, None, None, None], change, 0.0)
+    return denormalize_planner_frames(np.clip(cur + change, -1.0, 1.0), norm)
+
+
+class LookupGoals:
+    """Goal frames from the lookup, for training a policy on the goals the lookup shows it in closed
+    loop (beyond the paper): `lookup_goal_index` over `table` (the training split; the planner's
+    own table) with lookup options `lookup` (`check_lookup_options`) and plan frame `plan_frame`.
+
+    frames(t int [P]) -> (rgb uint8 [P, H, W, 3], depth float32 metres [P, H, W]); found bool [N]
+    says which table frames have a clip (the rest would get their own frame); steps: the plan
+    frame's offset in the demonstrations (plan_frame * stride)."""
+
+    def __init__(self, table, lookup: dict | None = None, *, plan_frame: int = 1, num_frames: int = 8,
+                 stride: int = 5, stats: dict | None = None, progress: bool = True):
+        self.lookup = check_lookup_options(lookup)
+        planner = RetrievalPlanner(table, num_frames=num_frames, stride=stride, stats=stats, require_all_tasks=False,
+                                   **self.lookup)
+        self.index = lookup_goal_index(planner, table, plan_frame=plan_frame, progress=progress)
+        self.norm, self.table = planner.norm, table
+        self.plan_frame, self.steps = int(plan_frame), int(plan_frame) * planner.stride
+        self.found = self.index["found"]
+
+    def frames(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return lookup_goal_frames(self.table, self.index, np.asarray(t), self.norm)
+
+    def describe(self) -> dict:
+        """JSON-able: what a checkpoint trained on these goals records."""
+        return {"plan_frame": self.plan_frame, "steps": self.steps, "lookup": dict(self.lookup),
+                "frames_with_a_clip": int(self.found.sum()), "frames": int(len(self.found))}

@@ -661,6 +661,11 @@ class PolicyPairLoader(_IndexedLoader):
       holding_cur, holding_goal  float32 [B]  holding_target, 1 = the hand holds an object (holding
                              read-out); training-only targets like the two above
       rgb_prev, depth_prev   (motion_offset > 0 only) the frame max(t - motion_offset, segment start)
+    With lookup_goal_fraction > 0 (beyond the paper, training split only) that share of the pairs
+    shows as goal the lookup's plan frame from the current frame (`lookup_goals`, a LookupGoals over
+    this table) instead of the demonstration's own future; goal_steps and the goal's training-only
+    targets (opening, tool pose, holding) are then those of the demonstration's frame that many
+    steps ahead (LookupGoals.steps, at most the segment's end), the action label unchanged.
     Also has `statistics()` (JSON-able; saved in checkpoints) and `batch_at(step)`.
     """
 
@@ -669,8 +674,18 @@ class PolicyPairLoader(_IndexedLoader):
                  extra_paths: tuple = (), hold_fraction: float = 0.0, goal_relabel: bool = False,
                  motion_offset: int = 0, held_goal_repeat: int = 1, held_goal_gain: float = 0.0,
                  repeat_tasks: tuple = (), task_repeat: int = 1, gripper_label: str = "step",
-                 empty_grasp_fraction: float = 0.0):
+                 empty_grasp_fraction: float = 0.0, lookup_goal_fraction: float = 0.0, lookup_goals=None):
         super().__init__(table, batch_size, seed, prefetch)
+        if not (np.isfinite(lookup_goal_fraction) and 0.0 <= float(lookup_goal_fraction) < 1.0):
+            raise ValueError(f"lookup_goal_fraction must be in [0, 1) (0: off), got {lookup_goal_fraction!r}")
+        if lookup_goal_fraction and lookup_goals is None:
+            raise ValueError("lookup_goal_fraction > 0 needs lookup_goals (a clover_jax.control.retrieval_planner."
+                             "LookupGoals over this table)")
+        if lookup_goals is not None and len(lookup_goals.found) != table.num_frames:
+            raise ValueError(f"lookup_goals index {len(lookup_goals.found)} frames, the table holds {table.num_frames}: "
+                             "they must be built over this very table")
+        self.lookup_goal_fraction = float(lookup_goal_fraction)
+        self.lookup_goals = lookup_goals if self.lookup_goal_fraction else None
         self.gripper_label = check_gripper_label(gripper_label)
         if not (np.isfinite(empty_grasp_fraction) and 0.0 <= float(empty_grasp_fraction) < 1.0):
             raise ValueError(f"empty_grasp_fraction must be in [0, 1) (0: off), got {empty_grasp_fraction!r}")
@@ -714,7 +729,8 @@ class PolicyPairLoader(_IndexedLoader):
             anchors = np.concatenate([anchors] + [anchors[hit]] * (self.task_repeat - 1))
         self.anchors = anchors
         self.held = table.goal_last[table.frame_seg[self.anchors]]  # goal = the segment's last frame
-        self.room = np.minimum(last[self.anchors] - self.anchors, self.k_max)  # k in [1, room]
+        self.to_end = last[self.anchors] - self.anchors  # steps to the segment's last frame, >= 1
+        self.room = np.minimum(self.to_end, self.k_max)  # k in [1, room]
         if self.num_anchors == 0:
             raise DatasetFormatError(f"{table.path!r} split {table.split!r}: no segment has two frames")
         self.stats = _check_stats(_norm_stats(table, stats, norm_split), table, ("depth_mean", "depth_std"))
@@ -731,6 +747,8 @@ class PolicyPairLoader(_IndexedLoader):
                 "held_goal_gain": self.held_goal_gain,
                 "repeat_tasks": list(self.repeat_tasks), "task_repeat": self.task_repeat,
                 "gripper_label": self.gripper_label, "empty_grasp_fraction": self.empty_grasp_fraction,
+                "lookup_goal_fraction": self.lookup_goal_fraction,
+                "lookup_goals": self.lookup_goals.describe() if self.lookup_goals is not None else None,
                 "image_size": self.table.height, "seed": self.seed,
                 "action_mean": s.get("action_mean"), "action_std": s.get("action_std"), "dataset": s}
 
@@ -766,6 +784,15 @@ class PolicyPairLoader(_IndexedLoader):
         goal_apart = self.table.robot_obs[g, GRIPPER_WIDTH] > HOLD_MIN_WIDTH
         return (self._uniform(rows, epochs, 3) < self.empty_grasp_fraction) & goal_apart
 
+    def lookup_goal_mask(self, rows: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+        """bool per sample: a lookup-goal pair (its goal image is the lookup's plan frame from the
+        current frame, `LookupGoals`), with probability lookup_goal_fraction among the demonstration
+        pairs whose frame has a clip to look up."""
+        if self.lookup_goals is None:
+            return np.zeros(len(rows), bool)
+        t = self.anchors[rows]
+        return (self._uniform(rows, epochs, 5) < self.lookup_goal_fraction) & ~self.held[rows] & self.lookup_goals.found[t]
+
     def _tool_pose_label(self, t: np.ndarray, g: np.ndarray, gain: float) -> np.ndarray:
         """Arm labels [P, 6] from the recorded tool poses of frames t and goals g [P]: gain x (goal -
         current) / the action scales (the euler difference wrapped to (-pi, pi]), clipped to [-1, 1]."""
@@ -779,6 +806,9 @@ class PolicyPairLoader(_IndexedLoader):
         t = self.anchors[rows]
         hold = self.hold_mask(rows, epochs)
         k = np.where(hold, 0, self.goal_offsets(rows, epochs))
+        look = self.lookup_goal_mask(rows, epochs) & ~hold
+        if look.any():  # the training-only targets of the goal come from the demonstration's real future
+            k = np.where(look, np.minimum(self.lookup_goals.steps, self.to_end[rows]), k)
         g = t + k
         tb = self.table
         action = tb.action[t].copy()
@@ -792,6 +822,8 @@ class PolicyPairLoader(_IndexedLoader):
             action[:, 6] = goal_gripper_label(tb, t, g)
         rgb_cur, depth_cur = normalize_policy_frames(tb.rgb[t], tb.depth[t], self.norm)
         rgb_goal, depth_goal = normalize_policy_frames(tb.rgb[g], tb.depth[g], self.norm)
+        if look.any():
+            rgb_goal[look], depth_goal[look] = normalize_policy_frames(*self.lookup_goals.frames(t[look]), self.norm)
         out = {"rgb_cur": rgb_cur, "depth_cur": depth_cur, "rgb_goal": rgb_goal, "depth_goal": depth_goal,
                "action": action, "lang_emb": tb.sentence_emb[tb.seg_sentence[tb.frame_seg[t]]],
                "goal_steps": k.astype(np.float32),
@@ -927,7 +959,18 @@ def policy_data_source(config, split: str, *, seed_offset: int = 1_000_003) -> P
     if extra and ds_split == "train":
         stats = dataset_statistics(table)  # the demonstrations normalise the mixture
         table = FrameTable.concatenate([table] + [FrameTable.load(p, "train", height=size, width=size) for p in extra])
+    look_fraction = float(config.data.get("lookup_goal_fraction", 0.0)) if ds_split == "train" else 0.0
+    lookup_goals = None
+    if look_fraction:
+        if extra:
+            raise ValueError("lookup_goal_fraction looks goals up in the demonstrations' own table: it cannot be "
+                             f"combined with extra_train_paths ({extra})")
+        from clover_jax.control.retrieval_planner import LookupGoals
+
+        lookup_goals = LookupGoals(table, dict(config.data.get("lookup", {})),
+                                   plan_frame=int(config.data.get("lookup_plan_frame", 1)))
     return PolicyPairLoader(table, int(config.train.batch_size), seed=seed, k_max=int(config.data.k_max), stats=stats,
+                            lookup_goal_fraction=look_fraction, lookup_goals=lookup_goals,
                             extra_paths=extra if ds_split == "train" else (),
                             hold_fraction=float(config.data.get("hold_fraction", 0.0)),
                             goal_relabel=bool(config.data.get("goal_relabel", False)),
