@@ -889,6 +889,14 @@ def test_retrieval_hints_leave_a_clips_own_segment_out(table):
     np.testing.assert_allclose(free, np.asarray(jax.jit(ret.change)(ret.params, tids, cond)), atol=1e-6)
 
 
+def test_the_policy_configs_lookup_defaults_are_the_lookups():
+    from clover_jax.configs.policy import get_config as policy_config
+    from clover_jax.control.retrieval_planner import LOOKUP_DEFAULTS
+
+    for preset in ("tiny", "cpu", "paper"):
+        assert dict(policy_config(preset).data.lookup) == LOOKUP_DEFAULTS, preset
+
+
 def test_lookup_goals_show_the_lookups_plan_frame_from_another_demonstration(table):
     """LookupGoals (beyond the paper): for every frame, the nearest clip of the same task from
     another segment, its plan frame rendered as RetrievalPlanner renders a plan (the same frames as
@@ -935,6 +943,20 @@ def test_lookup_goals_show_the_lookups_plan_frame_from_another_demonstration(tab
     assert os.path.getmtime(files[0]) == before
     for k in idx:
         np.testing.assert_array_equal(again[k], idx[k])
+    import clover_jax.control.retrieval_planner as rp
+
+    def no_table(*a, **kw):
+        raise AssertionError("a cache hit must not build the lookup table")
+
+    real = rp.RetrievalPlanner
+    rp.RetrievalPlanner = no_table
+    try:  # the same goals from the cache alone, without building the lookup table
+        cached = LookupGoals(table, {"object_weight": 1.0}, plan_frame=2, num_frames=3, stride=2, progress=False)
+    finally:
+        rp.RetrievalPlanner = real
+    for k in idx:
+        np.testing.assert_array_equal(cached.index[k], idx[k])
+    np.testing.assert_array_equal(cached.frames(ts)[0], got_rgb)
     with pytest.raises(ValueError, match="plan_frame must be"):
         lookup_goal_index(planner, table, plan_frame=4, progress=False)
 

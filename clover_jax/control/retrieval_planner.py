@@ -30,6 +30,8 @@ from flax import struct
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
 from clover_jax.envs import layout, scene, tasks
 
+# retrieval_features' default pooling (the lookup's features: 2 x 2 average pools)
+DEFAULT_POOL = 2
 # the block each task acts on (index into layout.BLOCKS), -1 for a task that names none
 TASK_BLOCK = np.asarray([next((i for i, c in enumerate(layout.BLOCKS) if f"_{c}_" in f"_{t}_"), -1)
                          for t in tasks.TASK_NAMES], np.int32)
@@ -47,7 +49,7 @@ class Observed:
     obs: dict
 
 
-def retrieval_features(rgbd, pool: int = 2):
+def retrieval_features(rgbd, pool: int = DEFAULT_POOL):
     """Nearest-neighbour features of planner frames [N, H, W, 4] (normalised, [-1, 1]; numpy or jax)
     -> float32 [N, F]: depth and RGB minus each frame's per-channel median, average-pooled
     `pool` x `pool` (an odd trailing row / column dropped)."""
@@ -205,7 +207,7 @@ class RetrievalPlanner:
     the last reach the block). Only for a task that names a block, seen in both frames.
     """
 
-    def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = 2,
+    def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = DEFAULT_POOL,
                  require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False,
                  fitting_first_steps: int = 0, object_weight: float = 0.0, block_shift: str = "off"):
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
@@ -387,6 +389,41 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
 LOOKUP_GOAL_VERSION = 1
 
 
+LOOKUP_GOAL_FIELDS = ("cond", "fut", "shift", "found")
+
+
+def lookup_goal_cache_path(table, *, plan_frame: int, num_frames: int, stride: int, pool: int, num_clips: int,
+                           norm: dict, lookup: dict) -> str:
+    """Where `lookup_goal_index` caches its result for `table` (beside the data): the file name's
+    hash covers the table's fingerprint, plan_frame, the clips' shape and count, the features'
+    pooling, the depth normalisation and the lookup options that change the result."""
+    import hashlib
+    import json
+    import os
+
+    key = {"version": LOOKUP_GOAL_VERSION, "fingerprint": table.fingerprint, "plan_frame": int(plan_frame),
+           "num_frames": int(num_frames), "stride": int(stride), "pool": int(pool),
+           "tail_clips": bool(lookup["tail_clips"]), "object_weight": float(lookup["object_weight"]),
+           "block_shift": lookup["block_shift"], "num_clips": int(num_clips), "norm": norm}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return os.path.join(table.path, f"lookup-goals-{table.split}-{digest}.npz")
+
+
+def load_lookup_goal_index(path: str, table) -> dict | None:
+    """A cached `lookup_goal_index` result for `table`, or None when the file is absent or does not
+    hold one entry per table frame (then it is rebuilt)."""
+    import os
+
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as z:
+            out = {n: z[n] for n in LOOKUP_GOAL_FIELDS}
+    except (OSError, KeyError, ValueError):
+        return None
+    return out if all(len(out[n]) == table.num_frames for n in LOOKUP_GOAL_FIELDS) else None
+
+
 def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, chunk: int = 256,
                       cache: bool = True, progress: bool = True) -> dict:
     """Which plan frame the lookup shows at every frame of `table`, the planner's own training split
@@ -399,8 +436,6 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
     columns; 0 with block_shift off), "found": bool [N]: False where no other demonstration of the
     task exists}. Cached beside the data as ``lookup-goals-<split>-<hash>.npz`` (the hash covers the
     table's fingerprint, the planner's options and plan_frame; a read-only directory skips it)."""
-    import hashlib
-    import json
     import os
 
     from tqdm import tqdm
@@ -413,17 +448,13 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
                          "steps since a subtask began) must be 0")
     if int(table.height) != planner.image_size:
         raise ValueError(f"the table holds {table.height} px frames, the planner {planner.image_size} px")
-    key = {"version": LOOKUP_GOAL_VERSION, "fingerprint": table.fingerprint, "plan_frame": int(plan_frame),
-           "num_frames": k, "stride": planner.stride, "pool": planner.pool, "tail_clips": planner.tail_clips,
-           "object_weight": planner.object_weight, "block_shift": planner.block_shift,
-           "num_clips": planner.num_clips, "norm": planner.norm}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    path = os.path.join(table.path, f"lookup-goals-{table.split}-{digest}.npz")
-    names = ("cond", "fut", "shift", "found")
-    if cache and os.path.exists(path):
-        with np.load(path) as z:
-            out = {n: z[n] for n in names}
-        if all(len(out[n]) == table.num_frames for n in names):
+    path = lookup_goal_cache_path(table, plan_frame=plan_frame, num_frames=k, stride=planner.stride,
+                                  pool=planner.pool, num_clips=planner.num_clips, norm=planner.norm,
+                                  lookup={"tail_clips": planner.tail_clips, "object_weight": planner.object_weight,
+                                          "block_shift": planner.block_shift})
+    if cache:
+        out = load_lookup_goal_index(path, table)
+        if out is not None:
             return out
     task_of_seg = np.asarray([tasks.task_index(t) for t in table.seg_task], np.int32)
     h, w = planner.image_size, planner.image_size
@@ -438,6 +469,7 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
             shift = jnp.zeros_like(shift)
         return params["cond"][j], params["fut"][j, plan_frame - 1], shift, found
 
+    names = LOOKUP_GOAL_FIELDS
     n = table.num_frames
     parts = {m: [] for m in names}
     for lo in tqdm(range(0, n, chunk), desc="lookup goals", disable=not progress, unit="chunk"):
@@ -488,12 +520,23 @@ class LookupGoals:
 
     def __init__(self, table, lookup: dict | None = None, *, plan_frame: int = 1, num_frames: int = 8,
                  stride: int = 5, stats: dict | None = None, progress: bool = True):
+        from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors
+
         self.lookup = check_lookup_options(lookup)
-        planner = RetrievalPlanner(table, num_frames=num_frames, stride=stride, stats=stats, require_all_tasks=False,
-                                   **self.lookup)
-        self.index = lookup_goal_index(planner, table, plan_frame=plan_frame, progress=progress)
-        self.norm, self.table = planner.norm, table
-        self.plan_frame, self.steps = int(plan_frame), int(plan_frame) * planner.stride
+        if self.lookup["fitting_first_steps"]:
+            raise ValueError("lookup goals are looked up from single frames: fitting_first_steps (which needs the "
+                             "steps since a subtask began) must be 0")
+        self.norm, self.table = planner_depth_norm(stats if stats is not None else dataset_statistics(table)), table
+        self.plan_frame, self.steps = int(plan_frame), int(plan_frame) * int(stride)
+        # the cache key needs only the options and the clip count: a hit skips the lookup table's build
+        num_clips = len(planner_clip_anchors(table, num_frames, stride, tail=self.lookup["tail_clips"]))
+        path = lookup_goal_cache_path(table, plan_frame=plan_frame, num_frames=num_frames, stride=stride,
+                                      pool=DEFAULT_POOL, num_clips=num_clips, norm=self.norm, lookup=self.lookup)
+        self.index = load_lookup_goal_index(path, table)
+        if self.index is None:
+            planner = RetrievalPlanner(table, num_frames=num_frames, stride=stride, stats=stats,
+                                       require_all_tasks=False, **self.lookup)
+            self.index = lookup_goal_index(planner, table, plan_frame=plan_frame, progress=progress)
         self.found = self.index["found"]
 
     def frames(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

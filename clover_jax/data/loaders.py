@@ -807,7 +807,7 @@ class PolicyPairLoader(_IndexedLoader):
         hold = self.hold_mask(rows, epochs)
         k = np.where(hold, 0, self.goal_offsets(rows, epochs))
         look = self.lookup_goal_mask(rows, epochs) & ~hold
-        if look.any():  # the training-only targets of the goal come from the demonstration's real future
+        if self.lookup_goals is not None:  # the goal's training-only targets: the demonstration's real future
             k = np.where(look, np.minimum(self.lookup_goals.steps, self.to_end[rows]), k)
         g = t + k
         tb = self.table
