@@ -13,8 +13,8 @@ the plan frames to the true ones, beside copy-frame's. A closed loop that plans 
 of a task (a second plan, or a receding horizon) is as good as the plans it gets there.
 
 --object_weights W1,W2 adds tail-clip tables whose lookup also weighs where the task's block is
-(RetrievalPlanner.object_weight); --block_shifts full,ramp adds, for each of those, the same table
-with the clip's change moved by its block's offset (RetrievalPlanner.block_shift); --tasks blocks
+(RetrievalPlanner.object_weight); --block_shifts full,ramp,hand adds, for each of those, the same table
+with the clip's change moved by its block's (or, "hand", its hand's) offset (RetrievalPlanner.block_shift); --tasks blocks
 draws the clips from the tasks that name a block only (rotate, push, lift), where those terms act.
 Tables of the same split share one copy of its frames.
 """
@@ -49,7 +49,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--object_weights", default="", help="comma-separated object_weight values for extra "
                    "tail-clip tables (beyond the paper)")
-    p.add_argument("--block_shifts", default="", help="comma-separated block_shift modes (full, ramp) added to "
+    p.add_argument("--block_shifts", default="", help="comma-separated block_shift modes (full, ramp, hand) added to "
                    "each --object_weights table")
     p.add_argument("--tasks", default="all", choices=("all", "blocks"), help="which tasks' clips are scored")
     p.add_argument("--out", default="outputs/retrieval_phase.json")

@@ -784,6 +784,62 @@ def test_block_shift_moves_the_clips_change_by_its_blocks_offset(table):
                                np.asarray(jax.jit(off.change)(params, oid, oframe)), atol=1e-6)
 
 
+def test_hand_shift_looks_up_the_block_as_seen_from_the_hand_and_moves_the_change_onto_the_hand(table):
+    """block_shift "hand" (beyond the paper): hand_centroid finds the hand's cyan bar (not the blue
+    block); the object term then compares the task's block relative to the hand, so the lookup takes
+    the clip whose block sits where the query's does as seen from its hand (not the clip whose block
+    sits at the query's block in the image), and the clip's change moves by the hand's offset, so
+    the clip's arm starts on the current arm."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import TASK_BLOCK, RetrievalPlanner, block_centroids, hand_centroid, shift_frames
+    from clover_jax.envs import layout, scene
+
+    n = 16
+    rgb = np.full((1, n, n, 3), 0.7, np.float32)
+    rgb[0, 2:4, 3:7] = np.asarray(scene.HAND_RGBA[:3])
+    rgb[0, 10:12, 10:12] = np.asarray(scene.BLOCK_RGBA["blue"][:3])
+    frames = np.concatenate([rgb * 2 - 1, np.zeros((1, n, n, 1), np.float32)], -1)
+    hc, hs = hand_centroid(frames)
+    assert bool(hs[0]) and not bool(hand_centroid(frames[:, 8:])[1][0])
+    np.testing.assert_allclose(hc[0], [3.0 / n, 5.0 / n], atol=1e-6)
+    assert bool(block_centroids(frames)[1][0, 1])  # the block is still the blue block, the bar is not
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        planners = {m: RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=1e6,
+                                        block_shift=m) for m in ("full", "hand")}
+    hand = planners["hand"]
+    h = hand.image_size
+    task_of = np.asarray(hand.params["task"])
+    tid = next(t for t in np.unique(task_of) if TASK_BLOCK[t] >= 0 and (task_of == t).sum() > 2)
+    b = TASK_BLOCK[tid]
+    rows = np.flatnonzero(task_of == tid)
+    query_row, decoy, target = rows[0], rows[1], rows[-1]
+    qframe = np.asarray(hand._frames(hand.params, hand.params["cond"][query_row][None])).copy()
+    qframe[0, 4:6, 6:8, :3] = np.asarray(scene.BLOCK_RGBA[layout.BLOCKS[b]][:3]) * 2 - 1
+    qframe[0, 1:3, 1:5, :3] = np.asarray(scene.HAND_RGBA[:3]) * 2 - 1  # the hand, painted in
+    qframe = jnp.asarray(qframe)
+    qb, qh = np.asarray(block_centroids(qframe)[0][0, b]), np.asarray(hand_centroid(qframe)[0][0])
+    assert bool(hand_centroid(qframe)[1][0])
+    bc, bs = np.asarray(hand.params["block_centre"]).copy(), np.asarray(hand.params["block_seen"]).copy()
+    hcs, hss = np.asarray(hand.params["hand_centre"]).copy(), np.asarray(hand.params["hand_seen"]).copy()
+    bc[rows, b], bs[rows, b], hcs[rows], hss[rows] = (0.0, 0.0), True, (0.95, 0.95), True
+    bc[decoy, b] = qb  # the block where the query's is, the hand far from it
+    bc[target, b], hcs[target] = qb + np.asarray([-2.0, 1.0]) / h, qh + np.asarray([-2.0, 1.0]) / h
+    params = dict(hand.params, block_centre=jnp.asarray(bc), block_seen=jnp.asarray(bs),
+                  hand_centre=jnp.asarray(hcs), hand_seen=jnp.asarray(hss))
+    ids = jnp.asarray([tid], jnp.int32)
+    assert int(jax.jit(planners["full"].neighbours)(params, ids, qframe)[0]) == decoy
+    assert int(jax.jit(hand.neighbours)(params, ids, qframe)[0]) == target
+    base = (hand._frames(params, params["fut"][target][None]) - hand._frames(params, params["cond"][target][None])[:, None])
+    got = jax.jit(hand.change)(params, ids, qframe)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(shift_frames(base, jnp.asarray([[[2, -1]] * 3]))), atol=1e-6)
+
+
 def test_block_centroids_find_each_block_by_its_colour_and_the_lookup_weighs_them(table):
     """object_weight (beyond the paper): block_centroids finds each block's centre from colour
     alone, under shading and beside other colours, and says when a block is not seen; with a

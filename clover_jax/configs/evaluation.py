@@ -64,7 +64,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # first frame (RetrievalPlanner.object_weight; squared image fractions in feature-distance units)
     c.retrieval_object_weight = 0.0
     # beyond the paper, "off" (needs retrieval_object_weight): "full" moves the nearest clip's change by the pixel
-    # offset between its block and this episode's, "ramp" moves frame k by k / K of it (RetrievalPlanner.block_shift)
+    # offset between its block and this episode's, "ramp" moves frame k by k / K of it, "hand" weighs the block as
+    # seen from the hand and moves the change by the hands' offset (RetrievalPlanner.block_shift)
     c.retrieval_block_shift = "off"
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"

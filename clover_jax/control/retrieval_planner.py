@@ -63,22 +63,23 @@ def retrieval_features(rgbd, pool: int = DEFAULT_POOL):
     return x.reshape(n, -1)
 
 
-def block_centroids(rgbd, min_pixels: int = 2):
-    """Where each block is in planner frames rgbd [N, H, W, 4] (normalised, [-1, 1]; numpy or jax):
-    (centre float32 [N, 3, 2] as (row, column) fractions of the image, seen bool [N, 3]), blocks in
-    layout.BLOCKS order. A block's pixels are those whose chromaticity is within BLOCK_CHROMA_TOL of
-    its material colour's (shading scales a pixel's colour, which keeps its chromaticity); it is
-    seen with at least `min_pixels` of them (a hidden block's centre is 0.5, 0.5)."""
+def colour_centroids(rgbd, colours, min_pixels: int = 2):
+    """Where each of the reference colours (float [M, 3], RGB in [0, 1]) is in planner frames rgbd
+    [N, H, W, 4] (normalised, [-1, 1]; numpy or jax): (centre float32 [N, M, 2] as (row, column)
+    fractions of the image, seen bool [N, M]). A colour's pixels are those whose chromaticity
+    (rgb / sum) is within BLOCK_CHROMA_TOL of the reference's, and bright enough (shading scales a
+    pixel's colour, which keeps its chromaticity); it is seen with at least `min_pixels` of them
+    (an unseen colour's centre is 0.5, 0.5)."""
     xp = jnp if isinstance(rgbd, jax.Array) else np
     n, h, w, _ = rgbd.shape
     rgb = (xp.asarray(rgbd[..., :3], dtype=xp.float32) + 1.0) * 0.5
     total = rgb.sum(-1, keepdims=True)
     chroma = rgb / xp.maximum(total, 1e-3)
-    ref = np.stack([np.asarray(scene.BLOCK_RGBA[c][:3], np.float32) for c in layout.BLOCKS])
-    ref = ref / ref.sum(-1, keepdims=True)  # [3, 3]
+    ref = np.asarray(colours, np.float32)[:, :3]
+    ref = ref / ref.sum(-1, keepdims=True)  # [M, 3]
     mask = (xp.linalg.norm(chroma[:, :, :, None] - ref, axis=-1) < BLOCK_CHROMA_TOL) & (total > BLOCK_MIN_BRIGHTNESS)
-    mask = mask.astype(xp.float32)  # [N, H, W, 3]
-    count = mask.sum((1, 2))  # [N, 3]
+    mask = mask.astype(xp.float32)  # [N, H, W, M]
+    count = mask.sum((1, 2))  # [N, M]
     rows = (np.arange(h, dtype=np.float32) + 0.5) / h
     cols = (np.arange(w, dtype=np.float32) + 0.5) / w
     safe = xp.maximum(count, 1.0)
@@ -87,6 +88,20 @@ def block_centroids(rgbd, min_pixels: int = 2):
     seen = count >= min_pixels
     centre = xp.where(seen[..., None], xp.stack([r, c], axis=-1), 0.5)
     return centre.astype(xp.float32), seen
+
+
+def block_centroids(rgbd, min_pixels: int = 2):
+    """Where each block is in planner frames rgbd [N, H, W, 4] (normalised, [-1, 1]; numpy or jax):
+    (centre float32 [N, 3, 2] as (row, column) fractions of the image, seen bool [N, 3]), blocks in
+    layout.BLOCKS order, found by their material colours (`colour_centroids`)."""
+    return colour_centroids(rgbd, [scene.BLOCK_RGBA[c] for c in layout.BLOCKS], min_pixels)
+
+
+def hand_centroid(rgbd, min_pixels: int = 2):
+    """Where the hand is in planner frames rgbd [N, H, W, 4]: (centre float32 [N, 2], seen bool [N]),
+    the centre of its cyan bar (scene.HAND_RGBA, `colour_centroids`)."""
+    centre, seen = colour_centroids(rgbd, [scene.HAND_RGBA], min_pixels)
+    return centre[:, 0], seen[:, 0]
 
 
 def object_cost(centre_q, seen_q, centre_c, seen_c):
@@ -98,7 +113,7 @@ def object_cost(centre_q, seen_q, centre_c, seen_c):
     return jnp.where(both, d2, jnp.where(seen_q[:, None] ^ seen_c, BLOCK_SEEN_IN_ONE, 0.0))
 
 
-BLOCK_SHIFTS = ("off", "full", "ramp")
+BLOCK_SHIFTS = ("off", "full", "ramp", "hand")
 
 
 def check_block_shift(mode, object_weight: float) -> str:
@@ -204,7 +219,14 @@ class RetrievalPlanner:
     a few pixels from this episode's (blocks are 4-6 px wide at 64 px), so its arm reaches beside
     it. "full" moves the clip's change (every frame) by the pixel offset between the two block
     centres, "ramp" moves frame k by k / K of it (the first frames stay where the current arm is,
-    the last reach the block). Only for a task that names a block, seen in both frames.
+    the last reach the block). Only for a task that names a block, seen in both frames. A change
+    moved by the block's offset also moves the part that erases the clip's arm from its first
+    position, which then lands beside the current arm and leaves it in the plan (a second arm).
+    "hand" keeps that from happening: the object term compares the task's block as seen from the
+    hand (block centre minus the hand's cyan bar's centre, `hand_centroid`, in each frame), and the
+    clip's change moves by the offset between the two hands, so the clip's arm starts on the current
+    arm and reaches for a block that sits where this episode's does relative to it. Only for a
+    task that names a block, with the hand seen in both frames.
     """
 
     def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = DEFAULT_POOL,
@@ -243,8 +265,9 @@ class RetrievalPlanner:
             feats.append(retrieval_features(frames, self.pool))
             if self.object_weight:  # only then: it costs as much as the features
                 c, v = block_centroids(frames)
-                centres.append(c)
-                seen.append(v)
+                hc, hv = hand_centroid(frames)
+                centres.append(np.concatenate([c, hc[:, None]], axis=1))  # blocks, then the hand
+                seen.append(np.concatenate([v, hv[:, None]], axis=1))
         feats = np.concatenate(feats)
         self.image_size = int(table.height)
         self.params = {"rgb": jnp.asarray(table.rgb), "depth": jnp.asarray(table.depth, jnp.float32),
@@ -253,8 +276,9 @@ class RetrievalPlanner:
                        "cond": jnp.asarray(anchors, jnp.int32), "fut": jnp.asarray(fut, jnp.int32),
                        "seg": jnp.asarray(table.frame_seg[anchors], jnp.int32), "fits": jnp.asarray(fits)}
         if self.object_weight:
-            self.params.update(block_centre=jnp.asarray(np.concatenate(centres)),
-                               block_seen=jnp.asarray(np.concatenate(seen)))
+            centres, seen = np.concatenate(centres), np.concatenate(seen)
+            self.params.update(block_centre=jnp.asarray(centres[:, :-1]), block_seen=jnp.asarray(seen[:, :-1]),
+                               hand_centre=jnp.asarray(centres[:, -1]), hand_seen=jnp.asarray(seen[:, -1]))
         self.num_clips = int(len(anchors))
         self.num_fitting_clips = int(fits.sum())
 
@@ -270,9 +294,10 @@ class RetrievalPlanner:
         return normalize_planner_frames(params["rgb"][idx], params["depth"][idx], self.norm)
 
     def _nearest(self, params, task_ids, rgbd, exclude_seg, fitting_only=None):
-        """(rows [B], found bool [B], block offset float32 [B, 2]): the nearest admissible clips,
-        whether there was one, and (with the object term) the task's block centre in rgbd minus its
-        centre in the clip's first frame, in image fractions (0 without a block seen in both);
+        """(rows [B], found bool [B], offset float32 [B, 2]): the nearest admissible clips, whether
+        there was one, and (with the object term) the task's block centre in rgbd minus its centre
+        in the clip's first frame, in image fractions (0 without a block seen in both; with
+        block_shift "hand" the same for the hand's centre);
         fitting_only bool [B]: those rows look up only clips that fit their segment."""
         q = retrieval_features(rgbd, self.pool)
         d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
@@ -283,8 +308,13 @@ class RetrievalPlanner:
             b = jnp.maximum(block, 0)
             cq, vq = block_centroids(rgbd)
             rows = jnp.arange(task_ids.shape[0])
+            cq, vq = cq[rows, b], vq[rows, b]  # [B, 2], [B]: the task's block
             cc, vc = jnp.moveaxis(params["block_centre"][:, b], 1, 0), params["block_seen"][:, b].T  # [B, N, .]
-            cost = object_cost(cq[rows, b], vq[rows, b], cc, vc)
+            if self.block_shift == "hand":  # the block as seen from the hand, in both frames
+                hq, hvq = hand_centroid(rgbd)
+                cq, vq = cq - hq, vq & hvq
+                cc, vc = cc - params["hand_centre"][None], vc & params["hand_seen"][None]
+            cost = object_cost(cq, vq, cc, vc)
             d = d + self.object_weight * jnp.where(has[:, None], cost, 0.0)
         ok = params["task"][None] == task_ids[:, None]
         if exclude_seg is not None:
@@ -294,9 +324,12 @@ class RetrievalPlanner:
         d = jnp.where(ok, d, jnp.inf)
         j = jnp.argmin(d, axis=1)
         offset = jnp.zeros((task_ids.shape[0], 2), jnp.float32)
-        if self.object_weight:
-            both = has & vq[rows, b] & vc[rows, j]
-            offset = jnp.where(both[:, None], cq[rows, b] - cc[rows, j], 0.0)
+        if self.object_weight and self.block_shift == "hand":
+            both = has & hvq & params["hand_seen"][j]
+            offset = jnp.where(both[:, None], hq - params["hand_centre"][j], 0.0)
+        elif self.object_weight:
+            both = has & vq & vc[rows, j]
+            offset = jnp.where(both[:, None], cq - cc[rows, j], 0.0)
         return j, jnp.isfinite(jnp.min(d, axis=1)), offset
 
     def neighbours(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
@@ -330,7 +363,7 @@ class RetrievalPlanner:
         change = nb_fut - nb_cond[:, None]
         if self.block_shift != "off":
             k, h, w = change.shape[1:4]
-            frac = jnp.ones(k) if self.block_shift == "full" else jnp.arange(1, k + 1) / k
+            frac = jnp.arange(1, k + 1) / k if self.block_shift == "ramp" else jnp.ones(k)
             pixels = offset[:, None] * frac[None, :, None] * jnp.asarray([h, w], jnp.float32)
             change = shift_frames(change, jnp.round(pixels).astype(jnp.int32))
         return jnp.where(found[:, None, None, None, None], change, 0.0)
@@ -458,7 +491,7 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
             return out
     task_of_seg = np.asarray([tasks.task_index(t) for t in table.seg_task], np.int32)
     h, w = planner.image_size, planner.image_size
-    frac = 1.0 if planner.block_shift == "full" else plan_frame / k
+    frac = plan_frame / k if planner.block_shift == "ramp" else 1.0
 
     @jax.jit
     def one(params, rgb, depth, task_ids, segs):
