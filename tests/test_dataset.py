@@ -840,6 +840,55 @@ def test_hand_shift_looks_up_the_block_as_seen_from_the_hand_and_moves_the_chang
     np.testing.assert_allclose(np.asarray(got), np.asarray(shift_frames(base, jnp.asarray([[[2, -1]] * 3]))), atol=1e-6)
 
 
+def test_match_holding_looks_up_a_clip_in_the_episodes_grasp_phase(table):
+    """match_holding (beyond the paper): holding_of reads the hand's state from robot_obs (closed
+    command, fingers apart); the lookup then takes the nearest clip whose hand holds exactly when
+    the episode's does, and one of the other phase only when the task has none in its own; a plan
+    without robot_obs, or a hinted planner's table with it, is refused."""
+    import warnings
+
+    import jax
+    import jax.numpy as jnp
+
+    from clover_jax.control.retrieval_planner import Observed, RetrievalPlanner, check_lookup_options
+    from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_WIDTH
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False)
+        held = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, match_holding=True)
+    ro = np.zeros((3, 15), np.float32)
+    ro[:, GRIPPER_ACTION], ro[:, GRIPPER_WIDTH] = [-1.0, -1.0, 1.0], [0.05, 0.001, 0.08]
+    states = Observed(obs={"robot_obs": jnp.asarray(ro)})
+    np.testing.assert_array_equal(np.asarray(held.holding_of(states)), [True, False, False])  # on a block; on nothing; open
+    assert plain.holding_of(states) is None
+    task_of = np.asarray(plain.params["task"])
+    tid = next(t for t in np.unique(task_of) if (task_of == t).sum() > 2)
+    rows = np.flatnonzero(task_of == tid)
+    q = jnp.asarray(plain._frames(plain.params, plain.params["cond"][rows[0]][None]))
+    ids = jnp.asarray([tid], jnp.int32)
+    nearest = int(jax.jit(plain.neighbours)(plain.params, ids, q)[0])
+    for phase in (True, False):
+        hold = np.zeros(len(task_of), bool)
+        hold[rows] = not phase
+        hold[rows[-1]] = phase  # the one clip of the task in the episode's phase
+        params = dict(held.params, holding=jnp.asarray(hold))
+        got = int(jax.jit(held.neighbours)(params, ids, q, holding=jnp.asarray([phase]))[0])
+        assert got == rows[-1], (phase, got)
+        hold[rows] = not phase  # none in its phase: the nearest of the other
+        params = dict(held.params, holding=jnp.asarray(hold))
+        assert int(jax.jit(held.neighbours)(params, ids, q, holding=jnp.asarray([phase]))[0]) == nearest
+    rgb, depth = (np.asarray(v) for v in (table.rgb[:1], table.depth[:1]))
+    with pytest.raises(ValueError, match="robot_obs"):
+        held.plan(held.params, ids, Observed(obs={"rgb": jnp.asarray(rgb), "depth": jnp.asarray(depth)}))
+    with pytest.raises(ValueError, match="needs whether each episode's hand holds"):
+        held.neighbours(held.params, ids, q)
+    with pytest.raises(ValueError, match="hinted planner"):
+        held.hint_fn(True)
+    with pytest.raises(ValueError, match="match_holding must be"):
+        check_lookup_options({"match_holding": "yes"})
+
+
 def test_block_centroids_find_each_block_by_its_colour_and_the_lookup_weighs_them(table):
     """object_weight (beyond the paper): block_centroids finds each block's centre from colour
     alone, under shading and beside other colours, and says when a block is not seen; with a

@@ -220,9 +220,12 @@ def test_the_lookup_options_are_read_once_from_the_config_and_named_in_reports()
     assert lookup_options(cfg) == LOOKUP_DEFAULTS and describe_lookup(lookup_options(cfg)) == []
     cfg.retrieval_tail_clips, cfg.retrieval_object_weight, cfg.retrieval_block_shift = True, 1000.0, "ramp"
     opts = lookup_options(cfg)
-    assert opts == {"tail_clips": True, "fitting_first_steps": 0, "object_weight": 1000.0, "block_shift": "ramp"}
+    assert opts == {"tail_clips": True, "fitting_first_steps": 0, "object_weight": 1000.0, "block_shift": "ramp",
+                    "match_holding": False}
     words = describe_lookup(opts)
     assert words[0] == "tail clips" and "object_weight 1000" in words[1] and "block_shift ramp" in words[2]
+    cfg.retrieval_match_holding = True
+    assert "match_holding" in describe_lookup(lookup_options(cfg))[-1]
     old = {k: v for k, v in json.loads(cfg.to_json()).items() if k != "retrieval_block_shift"}  # an older report
     assert lookup_options(old)["block_shift"] == "off"
 

@@ -67,6 +67,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # offset between its block and this episode's, "ramp" moves frame k by k / K of it, "hand" weighs the block as
     # seen from the hand and moves the change by the hands' offset (RetrievalPlanner.block_shift)
     c.retrieval_block_shift = "off"
+    # beyond the paper, off: the lookup takes a clip whose hand holds an object exactly when this episode's does
+    # (from proprioception, robot_obs; RetrievalPlanner.match_holding)
+    c.retrieval_match_holding = False
     # the env's action frame (clover_jax.envs.env.EnvConfig.action_frame). "": the action space
     # the policy's demonstrations were recorded in (from its checkpoint); "target" or "tool"
     # overrides the frame (a diagnostic: the policy then acts in a frame it did not learn). The

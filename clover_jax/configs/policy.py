@@ -158,7 +158,8 @@ def _base() -> ml_collections.ConfigDict:
     c.data.lookup_goal_fraction = 0.0
     c.data.lookup_plan_frame = 1
     c.data.lookup = ml_collections.ConfigDict(
-        {"tail_clips": False, "fitting_first_steps": 0, "object_weight": 0.0, "block_shift": "off"})
+        {"tail_clips": False, "fitting_first_steps": 0, "object_weight": 0.0, "block_shift": "off",
+         "match_holding": False})
     c.data.num_distractors = 2
 
     c.control = ml_collections.ConfigDict()

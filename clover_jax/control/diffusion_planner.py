@@ -140,9 +140,10 @@ class DiffusionPlanner:
         return self.retrieval.update_memory(memory, states)
 
     def plan_from_frames(self, params, task_ids: jax.Array, rgb: jax.Array, depth: jax.Array, rng: jax.Array,
-                         memory=None) -> dict:
+                         memory=None, holding=None) -> dict:
         """rgb uint8 [B, H, W, 3], depth metres [B, H, W] -> plan dict (see the module docstring);
-        memory: the retrieval table's (RetrievalPlanner.fitting_only)."""
+        memory: the retrieval table's (RetrievalPlanner.fitting_only); holding bool [B]: whether each
+        hand holds an object, for a retrieval table with match_holding (RetrievalPlanner.holding_of)."""
         self.check_observation(rgb, depth)
         task_ids = jnp.asarray(task_ids, jnp.int32)
         if not isinstance(task_ids, jax.core.Tracer):
@@ -153,7 +154,7 @@ class DiffusionPlanner:
         change = None
         if self.retrieval is not None:
             params, table = params["net"], params["retrieval"]
-            change = self.retrieval.change(table, task_ids, cond, memory=memory)
+            change = self.retrieval.change(table, task_ids, cond, memory=memory, holding=holding)
         frames = self.planner.sample(params, rng, cond, self.text_tokens[task_ids], self.text_mask[task_ids],
                                      num_steps=self.num_steps, guidance=self.guidance, loop=self.loop,
                                      chunk=self.chunk, hint=change if self.planner.uses_hint else None,
@@ -167,7 +168,8 @@ class DiffusionPlanner:
         obs = states.obs
         if "rgb" not in obs or "depth" not in obs:
             raise ValueError("the diffusion planner needs RGB-D observations: build the env with EnvConfig(image_size=...)")
-        return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng, memory=memory)
+        holding = self.retrieval.holding_of(states) if self.retrieval is not None else None
+        return self.plan_from_frames(params, task_ids, obs["rgb"], obs["depth"], rng, memory=memory, holding=holding)
 
 
 def planner_from_checkpoint(path: str, retrieval_data: str = "", lookup: dict | None = None,

@@ -29,6 +29,7 @@ from flax import struct
 
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
 from clover_jax.envs import layout, scene, tasks
+from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_WIDTH, HOLD_MIN_WIDTH
 
 # retrieval_features' default pooling (the lookup's features: 2 x 2 average pools)
 DEFAULT_POOL = 2
@@ -39,6 +40,10 @@ TASK_BLOCK = np.asarray([next((i for i, c in enumerate(layout.BLOCKS) if f"_{c}_
 BLOCK_CHROMA_TOL, BLOCK_MIN_BRIGHTNESS = 0.08, 0.3
 # the object term's cost (squared image fractions) when the block is seen in one frame only
 BLOCK_SEEN_IN_ONE = 0.5
+# match_holding: added to the distance of a clip whose hand holds where this episode's does not (or
+# the other way round): far above any feature or object distance, so such a clip is taken only
+# when the task has no clip in the episode's phase
+HOLDING_MISMATCH_COST = 1e6
 
 
 @struct.dataclass
@@ -140,7 +145,8 @@ def shift_frames(x, offset):
 
 
 # the lookup's options beyond the paper (RetrievalPlanner keyword arguments) and their "off" values
-LOOKUP_DEFAULTS = {"tail_clips": False, "fitting_first_steps": 0, "object_weight": 0.0, "block_shift": "off"}
+LOOKUP_DEFAULTS = {"tail_clips": False, "fitting_first_steps": 0, "object_weight": 0.0, "block_shift": "off",
+                   "match_holding": False}
 
 
 def check_lookup_options(options: dict | None) -> dict:
@@ -155,6 +161,9 @@ def check_lookup_options(options: dict | None) -> dict:
     out["fitting_first_steps"] = check_fitting_first_steps(out["fitting_first_steps"], out["tail_clips"])
     out["object_weight"] = check_object_weight(out["object_weight"])
     out["block_shift"] = check_block_shift(out["block_shift"], out["object_weight"])
+    if not isinstance(out["match_holding"], (bool, np.bool_)):
+        raise ValueError(f"match_holding must be True or False, got {out['match_holding']!r}")
+    out["match_holding"] = bool(out["match_holding"])
     return out
 
 
@@ -169,6 +178,8 @@ def describe_lookup(options: dict) -> list[str]:
         out.append(f"the task's block position weighs in the lookup (object_weight {float(o['object_weight']):g})")
     if o["block_shift"] != "off":
         out.append(f"the clip's change is moved by its block's offset (block_shift {o['block_shift']})")
+    if o["match_holding"]:
+        out.append("the lookup takes a clip whose hand holds an object exactly when this episode's does (match_holding)")
     return out
 
 
@@ -227,12 +238,20 @@ class RetrievalPlanner:
     clip's change moves by the offset between the two hands, so the clip's arm starts on the current
     arm and reaches for a block that sits where this episode's does relative to it. Only for a
     task that names a block, with the hand seen in both frames.
+
+    match_holding (beyond the paper, off): the lookup takes a clip whose first frame's hand holds an
+    object (`holding_of`: the gripper commanded closed and the fingers stopped apart, from
+    proprioception, `robot_obs`) exactly when this episode's hand does, unless the task has no clip
+    in that phase. A frame cannot tell a hand closed on a block from one about to close (the
+    fingers are hidden under the hand's bar at 64 px), and a clip of the other phase shows the
+    wrong half of the task: a lift without the grasp, or a descent and release after it.
     """
 
     def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = DEFAULT_POOL,
                  require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False,
-                 fitting_first_steps: int = 0, object_weight: float = 0.0, block_shift: str = "off"):
-        from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
+                 fitting_first_steps: int = 0, object_weight: float = 0.0, block_shift: str = "off",
+                 match_holding: bool = False):
+        from clover_jax.data.loaders import dataset_statistics, holding_target, planner_clip_anchors, planner_clip_frames
 
         if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
             from clover_jax.data.rlds_format import DatasetFormatError
@@ -246,6 +265,7 @@ class RetrievalPlanner:
         self.has_memory = self.fitting_first_steps > 0
         self.object_weight = check_object_weight(object_weight)
         self.block_shift = check_block_shift(block_shift, self.object_weight)
+        self.match_holding = bool(match_holding)
         anchors = planner_clip_anchors(table, self.num_frames, self.stride, tail=self.tail_clips)
         fits = np.isin(anchors, planner_clip_anchors(table, self.num_frames, self.stride))
         fut = planner_clip_frames(table, anchors, self.num_frames, self.stride)
@@ -279,6 +299,8 @@ class RetrievalPlanner:
             centres, seen = np.concatenate(centres), np.concatenate(seen)
             self.params.update(block_centre=jnp.asarray(centres[:, :-1]), block_seen=jnp.asarray(seen[:, :-1]),
                                hand_centre=jnp.asarray(centres[:, -1]), hand_seen=jnp.asarray(seen[:, -1]))
+        if self.match_holding:
+            self.params["holding"] = jnp.asarray(holding_target(table.robot_obs[anchors]) > 0)
         self.num_clips = int(len(anchors))
         self.num_fitting_clips = int(fits.sum())
 
@@ -293,12 +315,13 @@ class RetrievalPlanner:
     def _frames(self, params, idx):
         return normalize_planner_frames(params["rgb"][idx], params["depth"][idx], self.norm)
 
-    def _nearest(self, params, task_ids, rgbd, exclude_seg, fitting_only=None):
+    def _nearest(self, params, task_ids, rgbd, exclude_seg, fitting_only=None, holding=None):
         """(rows [B], found bool [B], offset float32 [B, 2]): the nearest admissible clips, whether
         there was one, and (with the object term) the task's block centre in rgbd minus its centre
         in the clip's first frame, in image fractions (0 without a block seen in both; with
         block_shift "hand" the same for the hand's centre);
-        fitting_only bool [B]: those rows look up only clips that fit their segment."""
+        fitting_only bool [B]: those rows look up only clips that fit their segment; holding bool
+        [B] (with match_holding): whether each episode's hand holds an object."""
         q = retrieval_features(rgbd, self.pool)
         d = params["feat_sq"][None] - 2.0 * q @ params["feats"].T  # + |q|^2, the same for every clip
         task_ids = jnp.asarray(task_ids, jnp.int32)
@@ -316,6 +339,11 @@ class RetrievalPlanner:
                 cc, vc = cc - params["hand_centre"][None], vc & params["hand_seen"][None]
             cost = object_cost(cq, vq, cc, vc)
             d = d + self.object_weight * jnp.where(has[:, None], cost, 0.0)
+        if self.match_holding:
+            if holding is None:
+                raise ValueError("match_holding needs whether each episode's hand holds an object (holding=)")
+            mismatch = params["holding"][None] != jnp.asarray(holding, bool)[:, None]
+            d = d + jnp.where(mismatch, HOLDING_MISMATCH_COST, 0.0)
         ok = params["task"][None] == task_ids[:, None]
         if exclude_seg is not None:
             ok = ok & (params["seg"][None] != jnp.asarray(exclude_seg, jnp.int32)[:, None])
@@ -332,11 +360,11 @@ class RetrievalPlanner:
             offset = jnp.where(both[:, None], cq - cc[rows, j], 0.0)
         return j, jnp.isfinite(jnp.min(d, axis=1)), offset
 
-    def neighbours(self, params, task_ids, rgbd, exclude_seg=None) -> jax.Array:
+    def neighbours(self, params, task_ids, rgbd, exclude_seg=None, holding=None) -> jax.Array:
         """Rows [B] of the nearest same-task clips to normalised frames rgbd [B, H, W, 4]; with
         exclude_seg [B] (segment ids of the table, -1 for none) a clip of that segment is never
         its row's neighbour (a training clip must not be shown its own future)."""
-        return self._nearest(params, task_ids, rgbd, exclude_seg)[0]
+        return self._nearest(params, task_ids, rgbd, exclude_seg, holding=holding)[0]
 
     def fitting_only(self, memory) -> jax.Array | None:
         """bool [B] (the rows whose lookup is restricted to fitting clips) from the planner memory
@@ -352,12 +380,26 @@ class RetrievalPlanner:
     def update_memory(self, memory, states) -> jax.Array:
         return memory + 1
 
-    def change(self, params, task_ids, rgbd, exclude_seg=None, memory=None) -> jax.Array:
+    def holding_of(self, states) -> jax.Array | None:
+        """Whether each episode's hand holds an object, bool [B], from states.obs["robot_obs"] [B, 15]
+        (the gripper commanded closed and the fingers stopped apart: `holding_target`); None
+        without match_holding."""
+        if not self.match_holding:
+            return None
+        ro = states.obs.get("robot_obs")
+        if ro is None:
+            raise ValueError("match_holding reads the gripper from the observations' robot_obs: give states whose "
+                             "obs hold 'robot_obs' [B, 15]")
+        if ro.shape[-1] != 15:
+            raise ValueError(f"robot_obs must hold 15 values per episode, got shape {tuple(ro.shape)}")
+        return (ro[..., GRIPPER_ACTION] < 0) & (ro[..., GRIPPER_WIDTH] > HOLD_MIN_WIDTH)
+
+    def change(self, params, task_ids, rgbd, exclude_seg=None, memory=None, holding=None) -> jax.Array:
         """The nearest same-task clip's change against its own conditioning frame, [B, K, H, W, 4]
         in normalised units, for normalised frames rgbd [B, H, W, 4] (zeros for a task without a
         clip, or without one outside the excluded segment), moved by `block_shift`; memory: see
-        `fitting_only`."""
-        j, found, offset = self._nearest(params, task_ids, rgbd, exclude_seg, self.fitting_only(memory))
+        `fitting_only`; holding: see `_nearest`."""
+        j, found, offset = self._nearest(params, task_ids, rgbd, exclude_seg, self.fitting_only(memory), holding)
         nb_cond = self._frames(params, params["cond"][j])
         nb_fut = self._frames(params, params["fut"][j])
         change = nb_fut - nb_cond[:, None]
@@ -373,6 +415,9 @@ class RetrievalPlanner:
         `change` as PlannerClipLoader's `hints`. exclude_own_segment: the loader's clips are rows of
         this planner's own table (its training split), so a clip's own segment is left out; False
         for clips of another split (the segment ids are then ignored)."""
+        if self.match_holding:
+            raise ValueError("match_holding needs each clip's gripper state, which the training hints do not pass: "
+                             "a hinted planner's table must have it off")
         fn = jax.jit(self.change)
 
         def hints(cond_rgbd, task_ids, segments):
@@ -387,7 +432,8 @@ class RetrievalPlanner:
             raise ValueError(f"the retrieval planner holds {self.image_size} px frames, got observations "
                              f"of {rgb.shape[1]}x{rgb.shape[2]}")
         cur = normalize_planner_frames(rgb, depth, self.norm)
-        out = jnp.clip(cur[:, None] + self.change(params, task_ids, cur, memory=memory), -1.0, 1.0)
+        change = self.change(params, task_ids, cur, memory=memory, holding=self.holding_of(states))
+        out = jnp.clip(cur[:, None] + change, -1.0, 1.0)
         rgb_out, depth_out = denormalize_planner_frames(out, self.norm)
         return {"rgb": rgb_out, "depth": depth_out}
 
@@ -438,6 +484,8 @@ def lookup_goal_cache_path(table, *, plan_frame: int, num_frames: int, stride: i
            "num_frames": int(num_frames), "stride": int(stride), "pool": int(pool),
            "tail_clips": bool(lookup["tail_clips"]), "object_weight": float(lookup["object_weight"]),
            "block_shift": lookup["block_shift"], "num_clips": int(num_clips), "norm": norm}
+    if lookup.get("match_holding"):  # absent when off, so the caches made before the option stay valid
+        key["match_holding"] = True
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     return os.path.join(table.path, f"lookup-goals-{table.split}-{digest}.npz")
 
@@ -473,6 +521,8 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
 
     from tqdm import tqdm
 
+    from clover_jax.data.loaders import holding_target
+
     k = planner.num_frames
     if isinstance(plan_frame, bool) or int(plan_frame) != plan_frame or not 1 <= plan_frame <= k:
         raise ValueError(f"plan_frame must be an integer in [1, {k}] (the planner's K), got {plan_frame!r}")
@@ -484,7 +534,7 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
     path = lookup_goal_cache_path(table, plan_frame=plan_frame, num_frames=k, stride=planner.stride,
                                   pool=planner.pool, num_clips=planner.num_clips, norm=planner.norm,
                                   lookup={"tail_clips": planner.tail_clips, "object_weight": planner.object_weight,
-                                          "block_shift": planner.block_shift})
+                                          "block_shift": planner.block_shift, "match_holding": planner.match_holding})
     if cache:
         out = load_lookup_goal_index(path, table)
         if out is not None:
@@ -494,9 +544,9 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
     frac = plan_frame / k if planner.block_shift == "ramp" else 1.0
 
     @jax.jit
-    def one(params, rgb, depth, task_ids, segs):
+    def one(params, rgb, depth, task_ids, segs, holding):
         cur = normalize_planner_frames(rgb, depth, planner.norm)
-        j, found, offset = planner._nearest(params, task_ids, cur, segs)
+        j, found, offset = planner._nearest(params, task_ids, cur, segs, holding=holding if planner.match_holding else None)
         shift = jnp.round(offset * frac * jnp.asarray([h, w], jnp.float32)).astype(jnp.int32)
         if planner.block_shift == "off":
             shift = jnp.zeros_like(shift)
@@ -511,7 +561,7 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
         tp = np.concatenate([t, np.full(pad, t[0])])
         seg = table.frame_seg[tp]
         res = one(planner.params, jnp.asarray(table.rgb[tp]), jnp.asarray(table.depth[tp], jnp.float32),
-                  jnp.asarray(task_of_seg[seg]), jnp.asarray(seg, jnp.int32))
+                  jnp.asarray(task_of_seg[seg]), jnp.asarray(seg, jnp.int32), jnp.asarray(holding_target(table.robot_obs[tp]) > 0))
         for m, v in zip(names, res):
             parts[m].append(np.asarray(v)[: len(t)])
     out = {m: np.concatenate(parts[m]) for m in names}
