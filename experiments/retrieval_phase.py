@@ -15,7 +15,10 @@ of a task (a second plan, or a receding horizon) is as good as the plans it gets
 --object_weights W1,W2 adds tail-clip tables whose lookup also weighs where the task's block is
 (RetrievalPlanner.object_weight); --block_shifts full,ramp,hand adds, for each of those, the same table
 with the clip's change moved by its block's (or, "hand", its hand's) offset (RetrievalPlanner.block_shift); --tasks blocks
-draws the clips from the tasks that name a block only (rotate, push, lift), where those terms act.
+draws the clips from the tasks that name a block only (rotate, push, lift), where those terms act;
+--match_holding adds each object table again with RetrievalPlanner.match_holding. Every table also
+reports its holding agreement: the share of lookups whose clip's hand holds an object exactly when
+the episode's does (a clip of the other grasp phase shows the wrong half of a task).
 Tables of the same split share one copy of its frames.
 """
 from __future__ import annotations
@@ -51,6 +54,8 @@ def main(argv=None):
                    "tail-clip tables (beyond the paper)")
     p.add_argument("--block_shifts", default="", help="comma-separated block_shift modes (full, ramp, hand) added to "
                    "each --object_weights table")
+    p.add_argument("--match_holding", action="store_true", help="adds each --object_weights table again with "
+                   "match_holding (beyond the paper: clips in the episode's grasp phase, from robot_obs)")
     p.add_argument("--tasks", default="all", choices=("all", "blocks"), help="which tasks' clips are scored")
     p.add_argument("--out", default="outputs/retrieval_phase.json")
     a = p.parse_args(argv)
@@ -72,9 +77,12 @@ def main(argv=None):
     bad = [m for m in shifts if m not in BLOCK_SHIFTS or m == "off"]
     if bad:
         p.error(f"--block_shifts takes modes from {BLOCK_SHIFTS[1:]}, got {bad}")
+    if a.match_holding and not weights:
+        p.error("--match_holding adds variants of the --object_weights tables: give --object_weights")
     if shifts and not weights:
         p.error("--block_shifts needs --object_weights (the shift uses the object term's block centres)")
-    from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
+    from clover_jax.data.loaders import (FrameTable, PlannerClipLoader, denormalize_planner_frames, holding_target,
+                                         normalize_planner_frames)
     from clover_jax.envs import tasks
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
     from data_pipelines.rlds_dataset import default_encoder
@@ -103,7 +111,10 @@ def main(argv=None):
     for w in weights:
         tables[f"tail_clips_object{w:g}"] = obj = lookup_table(tail_clips=True, object_weight=w)
         for m in shifts:  # the same table (params) with another shift
-            tables[f"tail_clips_object{w:g}_shift_{m}"] = obj.with_block_shift(m)
+            tables[f"tail_clips_object{w:g}_shift_{m}"] = obj.with_lookup(block_shift=m)
+        if a.match_holding:  # each of those tables again, looking up clips in the episode's grasp phase
+            for name in [n for n in tables if n.startswith(f"tail_clips_object{w:g}")]:
+                tables[f"{name}_holding"] = tables[name].with_lookup(match_holding=True)
     stats = tables["fitting_clips"].dataset_stats  # the train split's, the same for every table
     ld = PlannerClipLoader(val, 8, num_frames=k, stride=a.stride, stats=stats, encoder=default_encoder(),
                            tail_clips=True)
@@ -120,18 +131,27 @@ def main(argv=None):
         tids = jnp.asarray([tasks.task_index(val.seg_task[s]) for s in seg[rows]], jnp.int32)
         cr, cd = denormalize_planner_frames(clips["cond_rgbd"], ld.norm)
         tr, td = denormalize_planner_frames(clips["frames_rgbd"], ld.norm)
-        now = Observed(obs={"rgb": jnp.asarray(cr), "depth": jnp.asarray(cd)})
+        t_cond = ld.anchors[rows]
+        now = Observed(obs={"rgb": jnp.asarray(cr), "depth": jnp.asarray(cd), "robot_obs": jnp.asarray(val.robot_obs[t_cond])})
+        hold_now = holding_target(val.robot_obs[t_cond]) > 0
         copy = goal_distance(policy, params, norm, np.repeat(cr[:, None], k, 1), np.repeat(cd[:, None], k, 1), tr, td)
         for table, ret in tables.items():
             plan = jax.jit(ret.plan)(ret.params, tids, now)
             pr, pd = np.asarray(plan["rgb"]), np.asarray(plan["depth"])
             agree = action_agreement(policy, params, norm, cr, cd, pr, pd, tr[:, 0], td[:, 0])
+            cur = normalize_planner_frames(jnp.asarray(cr), jnp.asarray(cd), ret.norm)  # as ret.plan normalises
+            j = np.asarray(jax.jit(ret.neighbours)(ret.params, tids, cur, holding=ret.holding_of(now)))
+            hold_clip = np.asarray(ret.params["holding"])[j]
             out[table][name] = {"clips": int(len(rows)), **agree,
+                               # the grasp phase: the share of lookups whose clip's hand holds as the episode's does
+                               "holding_agreement": round(float((hold_clip == hold_now).mean()), 4),
+                               "episodes_holding": int(hold_now.sum()),
                                "goal_embedding_distance": [round(float(x), 5) for x in goal_distance(
                                    policy, params, norm, pr, pd, tr, td)],
                                "copy_frame_goal_embedding_distance": [round(float(x), 5) for x in copy]}
             print(f"{table} {name:8s} clips {len(rows)} action cosine by plan frame "
-                  f"{np.round(agree['action_cosine_by_goal'], 2)}", file=sys.stderr)
+                  f"{np.round(agree['action_cosine_by_goal'], 2)}, holding agreement "
+                  f"{out[table][name]['holding_agreement']:.2f}", file=sys.stderr)
     for table, ret in tables.items():
         report["tables"][table] = {"train_clips": ret.num_clips, "phases": out[table]}
     emit_report(report, a.out)

@@ -299,17 +299,20 @@ class RetrievalPlanner:
             centres, seen = np.concatenate(centres), np.concatenate(seen)
             self.params.update(block_centre=jnp.asarray(centres[:, :-1]), block_seen=jnp.asarray(seen[:, :-1]),
                                hand_centre=jnp.asarray(centres[:, -1]), hand_seen=jnp.asarray(seen[:, -1]))
-        if self.match_holding:
-            self.params["holding"] = jnp.asarray(holding_target(table.robot_obs[anchors]) > 0)
+        self.params["holding"] = jnp.asarray(holding_target(table.robot_obs[anchors]) > 0)  # bool [N], for match_holding
         self.num_clips = int(len(anchors))
         self.num_fitting_clips = int(fits.sum())
 
-    def with_block_shift(self, mode: str) -> "RetrievalPlanner":
-        """This planner with another `block_shift`, sharing its table (params) and block centres."""
+    def with_lookup(self, *, block_shift: str | None = None, match_holding: bool | None = None) -> "RetrievalPlanner":
+        """This planner with another `block_shift` and / or `match_holding` (None: unchanged),
+        sharing its table (params), block and hand centres and clip phases."""
         import copy
 
         out = copy.copy(self)
-        out.block_shift = check_block_shift(mode, self.object_weight)
+        if block_shift is not None:
+            out.block_shift = check_block_shift(block_shift, self.object_weight)
+        if match_holding is not None:
+            out.match_holding = bool(match_holding)
         return out
 
     def _frames(self, params, idx):
