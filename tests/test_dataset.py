@@ -810,9 +810,9 @@ def test_hand_shift_looks_up_the_block_as_seen_from_the_hand_and_moves_the_chang
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        planners = {m: RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=1e6,
-                                        block_shift=m) for m in ("full", "hand")}
-    hand = planners["hand"]
+        hand = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, object_weight=1e6,
+                                block_shift="hand")
+    planners = {"hand": hand, "full": hand.with_lookup(block_shift="full")}  # one table for both
     h = hand.image_size
     task_of = np.asarray(hand.params["task"])
     tid = next(t for t in np.unique(task_of) if TASK_BLOCK[t] >= 0 and (task_of == t).sum() > 2)

@@ -29,7 +29,7 @@ from flax import struct
 
 from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
 from clover_jax.envs import layout, scene, tasks
-from clover_jax.envs.layout import GRIPPER_ACTION, GRIPPER_WIDTH, HOLD_MIN_WIDTH
+from clover_jax.envs.layout import ROBOT_OBS_DIM
 
 # retrieval_features' default pooling (the lookup's features: 2 x 2 average pools)
 DEFAULT_POOL = 2
@@ -393,9 +393,11 @@ class RetrievalPlanner:
         if ro is None:
             raise ValueError("match_holding reads the gripper from the observations' robot_obs: give states whose "
                              "obs hold 'robot_obs' [B, 15]")
-        if ro.shape[-1] != 15:
-            raise ValueError(f"robot_obs must hold 15 values per episode, got shape {tuple(ro.shape)}")
-        return (ro[..., GRIPPER_ACTION] < 0) & (ro[..., GRIPPER_WIDTH] > HOLD_MIN_WIDTH)
+        if ro.shape[-1] != ROBOT_OBS_DIM:
+            raise ValueError(f"robot_obs must hold {ROBOT_OBS_DIM} values per episode, got shape {tuple(ro.shape)}")
+        from clover_jax.data.loaders import holding_target
+
+        return holding_target(ro) > 0
 
     def change(self, params, task_ids, rgbd, exclude_seg=None, memory=None, holding=None) -> jax.Array:
         """The nearest same-task clip's change against its own conditioning frame, [B, K, H, W, 4]
@@ -508,6 +510,14 @@ def load_lookup_goal_index(path: str, table) -> dict | None:
     return out if all(len(out[n]) == table.num_frames for n in LOOKUP_GOAL_FIELDS) else None
 
 
+def check_single_frame_lookup(fitting_first_steps: int) -> None:
+    """Lookup goals are looked up from single frames: refuse fitting_first_steps, which needs the
+    steps since a subtask began."""
+    if fitting_first_steps:
+        raise ValueError("lookup goals are looked up from single frames: fitting_first_steps (which needs the "
+                         "steps since a subtask began) must be 0")
+
+
 def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, chunk: int = 256,
                       cache: bool = True, progress: bool = True) -> dict:
     """Which plan frame the lookup shows at every frame of `table`, the planner's own training split
@@ -529,9 +539,7 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
     k = planner.num_frames
     if isinstance(plan_frame, bool) or int(plan_frame) != plan_frame or not 1 <= plan_frame <= k:
         raise ValueError(f"plan_frame must be an integer in [1, {k}] (the planner's K), got {plan_frame!r}")
-    if planner.has_memory:
-        raise ValueError("lookup goals are looked up from single frames: fitting_first_steps (which needs the "
-                         "steps since a subtask began) must be 0")
+    check_single_frame_lookup(planner.fitting_first_steps)
     if int(table.height) != planner.image_size:
         raise ValueError(f"the table holds {table.height} px frames, the planner {planner.image_size} px")
     path = lookup_goal_cache_path(table, plan_frame=plan_frame, num_frames=k, stride=planner.stride,
@@ -549,7 +557,7 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
     @jax.jit
     def one(params, rgb, depth, task_ids, segs, holding):
         cur = normalize_planner_frames(rgb, depth, planner.norm)
-        j, found, offset = planner._nearest(params, task_ids, cur, segs, holding=holding if planner.match_holding else None)
+        j, found, offset = planner._nearest(params, task_ids, cur, segs, holding=holding)  # holding: match_holding only
         shift = jnp.round(offset * frac * jnp.asarray([h, w], jnp.float32)).astype(jnp.int32)
         if planner.block_shift == "off":
             shift = jnp.zeros_like(shift)
@@ -609,9 +617,7 @@ class LookupGoals:
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors
 
         self.lookup = check_lookup_options(lookup)
-        if self.lookup["fitting_first_steps"]:
-            raise ValueError("lookup goals are looked up from single frames: fitting_first_steps (which needs the "
-                             "steps since a subtask began) must be 0")
+        check_single_frame_lookup(self.lookup["fitting_first_steps"])
         self.norm, self.table = planner_depth_norm(stats if stats is not None else dataset_statistics(table)), table
         self.plan_frame, self.steps = int(plan_frame), int(plan_frame) * int(stride)
         # the cache key needs only the options and the clip count: a hit skips the lookup table's build
