@@ -37,9 +37,12 @@ def test_unet_output_shape_equals_input(tiny):
     assert np.all(np.isfinite(np.asarray(out)))
 
 
-def test_unet_is_causal_in_time():
-    """Changing noisy frame j + 1 leaves the output for frames <= j unchanged; frame j + 1 changes."""
-    net = VideoUNet(channels=(8, 16), attn_levels=(1,), heads=2, groups=4, patch=1, text_latents=2, text_dim=8)
+@pytest.mark.parametrize("patch,full_res_width", [(1, 0), (2, 4)])
+def test_unet_is_causal_in_time(patch, full_res_width):
+    """Changing noisy frame j + 1 leaves the output for frames <= j unchanged; frame j + 1 changes
+    (also with space-to-depth and the full-resolution head)."""
+    net = VideoUNet(channels=(8, 16), attn_levels=(1,), heads=2, groups=4, patch=patch, text_latents=2, text_dim=8,
+                    full_res_width=full_res_width)
     r = np.random.default_rng(1)
     x = jnp.asarray(r.normal(size=(1, 4, 8, 8, 4)), jnp.float32)
     cond = jnp.asarray(r.normal(size=(1, 8, 8, 4)), jnp.float32)
@@ -557,3 +560,57 @@ def test_skip_blend_passes_the_noisy_sample_through_at_low_noise(tiny):
     loss, metrics = make_planner_loss(planner, cfg)(params, {k: jnp.asarray(v) for k, v in b.items()},
                                                     jax.random.PRNGKey(0))
     assert np.isfinite(float(loss)) and np.isfinite(float(metrics["x0_mse"]))
+
+
+def test_full_resolution_head_starts_as_the_network_without_it():
+    """model.full_res_width (beyond the paper): the head's parameters are the only new ones, its
+    zero-initialised output conv makes a network warm-started from one without the head compute
+    the same x0; once trained it corrects the output per pixel, reading the conditioning frame at
+    full resolution (a one-pixel change of cond moves the head's correction within its three 3x3
+    convs' 7x7 reach); a negative width is an error."""
+    c = get_config("tiny")
+    c.model.patch = 2
+    plain = build_planner(c)
+    pp = plain.init(jax.random.PRNGKey(0))
+    hc = get_config("tiny")
+    hc.model.patch, hc.model.full_res_width = 2, 6
+    headed = build_planner(hc)
+    hp = headed.init(jax.random.PRNGKey(1))
+    assert set(hp["params"]["unet"]) - set(pp["params"]["unet"]) == {"full_res_head"}
+    assert set(pp["params"]["unet"]) <= set(hp["params"]["unet"])
+    merged = {"params": {**pp["params"], "unet": {**pp["params"]["unet"],
+                                                  "full_res_head": hp["params"]["unet"]["full_res_head"]}}}
+    b = _batch(c, b=2, seed=5)
+    t = jnp.array([0.3, 0.8])
+    x0 = lambda model, params, cond: np.asarray(model.net.apply(params, b["frames_rgbd"], cond, t, b["lang_tokens"],
+                                                                b["lang_mask"]))
+    # the UNet's own conv_out starts at zero too: give both networks the same trained-like value
+    live = lambda params: jax.tree_util.tree_map_with_path(
+        lambda p, x: x + 0.05 * jax.random.normal(jax.random.PRNGKey(7), x.shape)
+        if "conv_out" in jax.tree_util.keystr(p) and "full_res_head" not in jax.tree_util.keystr(p) else x, params)
+    base = x0(plain, live(pp), b["cond_rgbd"])
+    np.testing.assert_allclose(x0(headed, live(merged), b["cond_rgbd"]), base, atol=1e-5)
+    trained = jax.tree_util.tree_map_with_path(
+        lambda p, x: x + 0.1 * jax.random.normal(jax.random.PRNGKey(8), x.shape)
+        if "full_res_head" in jax.tree_util.keystr(p) else x, live(merged))
+    out = x0(headed, trained, b["cond_rgbd"])
+    assert np.abs(out - base).max() > 1e-3
+    # the head reads cond per pixel: a one-pixel change of cond at (8, 8) moves its correction only
+    # within its three 3x3 convs' 7x7 reach (the coarse output conv's reach is whole p x p blocks)
+    from clover_jax.models.unet import FullResHead
+
+    head = FullResHead(width=6, out_channels=4, patch=2)
+    r = np.random.default_rng(3)
+    args = [jnp.asarray(r.normal(size=s), jnp.float32) for s in [(1, 2, 16, 16, 4), (1, 2, 8, 8, 5),
+                                                                   (1, 2, 16, 16, 4), (1, 16, 16, 4)]]
+    hparams = head.init(jax.random.PRNGKey(0), *args)
+    hparams = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.PRNGKey(9), x.shape), hparams)
+    y0 = np.asarray(head.apply(hparams, *args))
+    args[3] = args[3].at[:, 8, 8].add(1.0)
+    moved = np.abs(np.asarray(head.apply(hparams, *args)) - y0).max(axis=(0, 1, 4)) > 1e-6
+    rows, cols = np.nonzero(moved)
+    assert moved[8, 8] and rows.min() == 5 and rows.max() == 11 and cols.min() == 5 and cols.max() == 11
+    bad = get_config("tiny")
+    bad.model.full_res_width = -1
+    with pytest.raises(ValueError, match="full_res_width"):
+        build_planner(bad)

@@ -14,7 +14,8 @@
 Sections:
   model      UNet architecture (must match to resume or load a checkpoint) and image size; `hint`
              (beyond the paper, off): the network also reads the change of the most similar
-             same-task training clip (a retrieval hint, clover_jax.models.planner)
+             same-task training clip (a retrieval hint, clover_jax.models.planner); `full_res_width`
+             (beyond the paper, 0 = off): a residual head at the image's own resolution
   diffusion  schedule length T, min-SNR gamma, condition dropout, residual target and its scale,
              motion weight
   flow       optical-flow regulariser: weight (0 disables it), RAFT-style head sizes, pairs per clip
@@ -56,6 +57,9 @@ def _base() -> ml_collections.ConfigDict:
     c.model.flow_corr_radius = 3
     c.model.flow_iters = 4
     c.model.hint = False  # beyond the paper: a retrieval hint input (the nearest training clip's change)
+    # beyond the paper: width of a residual head at the image's own resolution (clover_jax.models.unet.FullResHead),
+    # which the space-to-depth grid's single output conv cannot replace; 0 = off
+    c.model.full_res_width = 0
 
     c.diffusion = ml_collections.ConfigDict()
     c.diffusion.num_timesteps = 100

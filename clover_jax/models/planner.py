@@ -251,7 +251,9 @@ def build_planner(config) -> VisualPlanner:
                      heads=int(m.heads), groups=int(m.groups), patch=int(m.patch), out_channels=4,
                      text_latents=int(m.text_latents), text_dim=int(m.text_dim), text_depth=int(m.text_depth),
                      max_frames=max(16, int(m.num_frames)), feature_level=int(m.feature_level),
-                     hint=bool(m.get("hint", False)))
+                     hint=bool(m.get("hint", False)), full_res_width=int(m.get("full_res_width", 0)))
+    if unet.full_res_width < 0:
+        raise ValueError(f"model.full_res_width must be >= 0 (0: no full-resolution head), got {unet.full_res_width}")
     if unet.hint and not bool(d.residual):
         raise ValueError("model.hint (a retrieval hint in change units) needs the residual target (diffusion.residual)")
     if not 0 <= int(m.feature_level) < len(m.channels):

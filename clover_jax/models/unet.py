@@ -31,6 +31,9 @@ own zero-initialised conv, and is added to the output times a learned per-channe
 computing exactly what the same network without the hint computes, and can learn first to copy
 the hint, then to correct it.
 
+With `full_res_width > 0` (beyond the paper, off in every preset) a small head at the image's
+own resolution corrects the output (FullResHead: why, and what it reads).
+
 `return_features=True` also returns the decoder feature map at `feature_level` for every frame,
 [B, K, h, w, C], on which the training-only optical-flow regulariser runs.
 """
@@ -214,6 +217,38 @@ class PerceiverResampler(nn.Module):
         return nn.LayerNorm(name="ln_out")(lat)
 
 
+class FullResHead(nn.Module):
+    """Beyond the paper (model.full_res_width > 0): a residual head at the image's own resolution.
+
+    With space-to-depth p the UNet's last feature map lies on an (H/p) x (W/p) grid, and one conv
+    rebuilds every p x p block of output pixels from it, too few values to pass a detailed frame
+    through (at 64 px with p = 4: 32 channels on 16 x 16 for 16384 output values). This head reads,
+    per pixel, the coarse output, the noisy frames x_t, the conditioning frame (whose edges say
+    where the arm is now, which the change must erase) and a depth-to-space of the last features,
+    applies two 3x3 convs of `width` channels per frame, and adds a correction through a third,
+zero-initialised 3x3 conv, so a
+    network warm-started from one without the head computes what it computed.
+
+    Shapes: out, x_t [B, K, H, W, C_out]; feats [B, K, H/p, W/p, C]; cond [B, H, W, C_out] -> [B, K, H, W, C_out]."""
+
+    width: int
+    out_channels: int
+    patch: int
+    feat_channels: int = 8
+
+    @nn.compact
+    def __call__(self, out, feats, x_t, cond):
+        b, k, hh, ww, _ = out.shape
+        p = self.patch
+        f = nn.Dense(p * p * self.feat_channels, name="feat_proj")(feats)
+        f = f.reshape(b, k, hh // p, ww // p, p, p, self.feat_channels).transpose(0, 1, 2, 4, 3, 5, 6)
+        f = f.reshape(b, k, hh, ww, self.feat_channels)
+        z = jnp.concatenate([out, x_t, jnp.broadcast_to(cond[:, None], x_t.shape), f], axis=-1)
+        z = nn.silu(FrameConv(self.width, name="conv1")(z))
+        z = nn.silu(FrameConv(self.width, name="conv2")(z))
+        return FrameConv(self.out_channels, zero_init=True, name="conv_out")(z)
+
+
 class VideoUNet(nn.Module):
     """See the module docstring. Shapes: x_t [B,K,H,W,C_out], cond [B,H,W,C_out], t [B],
     text [B,L,D_text], text_mask [B,L] -> [B,K,H,W,C_out] (and features [B,K,h,w,C])."""
@@ -231,6 +266,7 @@ class VideoUNet(nn.Module):
     max_frames: int = 16
     feature_level: int = 1
     hint: bool = False
+    full_res_width: int = 0
 
     @nn.compact
     def __call__(self, x_t, cond, t, text, text_mask, return_features: bool = False, hint=None):
@@ -260,6 +296,12 @@ class VideoUNet(nn.Module):
             c = x.shape[-1]
             x = x.reshape(b, k, hh // p, p, ww // p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
             return x.reshape(b, k, hh // p, ww // p, p * p * c)
+
+        def depth_to_space(y, c):
+            if p == 1:
+                return y
+            y = y.reshape(b, k, hh // p, ww // p, p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
+            return y.reshape(b, k, hh, ww, c)
 
         x = space_to_depth(jnp.concatenate([x_t, jnp.broadcast_to(cond[:, None], x_t.shape)], axis=-1))
         h = FrameConv(base, name="conv_in")(x)
@@ -294,9 +336,10 @@ class VideoUNet(nn.Module):
                 h = FrameConv(ch, name=f"up{level}_upsample")(h)
         h = nn.silu(FrameGroupNorm(self.groups, name="norm_out")(h))
         out = FrameConv(p * p * self.out_channels, zero_init=True, name="conv_out")(h)
-        if p > 1:  # depth-to-space
-            out = out.reshape(b, k, hh // p, ww // p, p, p, self.out_channels).transpose(0, 1, 2, 4, 3, 5, 6)
-            out = out.reshape(b, k, hh, ww, self.out_channels)
+        out = depth_to_space(out, self.out_channels)
+        if self.full_res_width:
+            out = out + FullResHead(self.full_res_width, self.out_channels, p, name="full_res_head")(
+                out, h, x_t, cond)
         if self.hint:
             gate = HINT_GATE_SCALE * self.param("hint_gate", nn.initializers.zeros, (self.out_channels,))
             out = out + gate * hint
