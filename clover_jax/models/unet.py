@@ -71,6 +71,16 @@ def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> 
     return emb
 
 
+def depth_to_space(y: jax.Array, p: int) -> jax.Array:
+    """[B, K, h, w, p * p * C] -> [B, K, p h, p w, C] (each position's channels fill its p x p block)."""
+    if p == 1:
+        return y
+    b, k, h, w, c = y.shape
+    c //= p * p
+    y = y.reshape(b, k, h, w, p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
+    return y.reshape(b, k, h * p, w * p, c)
+
+
 def _identity_temporal_init(key, shape, dtype=jnp.float32):
     """Causal temporal conv kernel [3 C, C] (taps j-2, j-1, j stacked) that passes frame j through."""
     del key
@@ -226,8 +236,8 @@ class FullResHead(nn.Module):
     per pixel, the coarse output, the noisy frames x_t, the conditioning frame (whose edges say
     where the arm is now, which the change must erase) and a depth-to-space of the last features,
     applies two 3x3 convs of `width` channels per frame, and adds a correction through a third,
-zero-initialised 3x3 conv, so a
-    network warm-started from one without the head computes what it computed.
+    zero-initialised 3x3 conv, so a network warm-started from one without the head computes what
+    it computed.
 
     Shapes: out, x_t [B, K, H, W, C_out]; feats [B, K, H/p, W/p, C]; cond [B, H, W, C_out] -> [B, K, H, W, C_out]."""
 
@@ -238,11 +248,8 @@ zero-initialised 3x3 conv, so a
 
     @nn.compact
     def __call__(self, out, feats, x_t, cond):
-        b, k, hh, ww, _ = out.shape
         p = self.patch
-        f = nn.Dense(p * p * self.feat_channels, name="feat_proj")(feats)
-        f = f.reshape(b, k, hh // p, ww // p, p, p, self.feat_channels).transpose(0, 1, 2, 4, 3, 5, 6)
-        f = f.reshape(b, k, hh, ww, self.feat_channels)
+        f = depth_to_space(nn.Dense(p * p * self.feat_channels, name="feat_proj")(feats), p)
         z = jnp.concatenate([out, x_t, jnp.broadcast_to(cond[:, None], x_t.shape), f], axis=-1)
         z = nn.silu(FrameConv(self.width, name="conv1")(z))
         z = nn.silu(FrameConv(self.width, name="conv2")(z))
@@ -297,12 +304,6 @@ class VideoUNet(nn.Module):
             x = x.reshape(b, k, hh // p, p, ww // p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
             return x.reshape(b, k, hh // p, ww // p, p * p * c)
 
-        def depth_to_space(y, c):
-            if p == 1:
-                return y
-            y = y.reshape(b, k, hh // p, ww // p, p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
-            return y.reshape(b, k, hh, ww, c)
-
         x = space_to_depth(jnp.concatenate([x_t, jnp.broadcast_to(cond[:, None], x_t.shape)], axis=-1))
         h = FrameConv(base, name="conv_in")(x)
         if self.hint:
@@ -336,7 +337,7 @@ class VideoUNet(nn.Module):
                 h = FrameConv(ch, name=f"up{level}_upsample")(h)
         h = nn.silu(FrameGroupNorm(self.groups, name="norm_out")(h))
         out = FrameConv(p * p * self.out_channels, zero_init=True, name="conv_out")(h)
-        out = depth_to_space(out, self.out_channels)
+        out = depth_to_space(out, p)
         if self.full_res_width:
             out = out + FullResHead(self.full_res_width, self.out_channels, p, name="full_res_head")(
                 out, h, x_t, cond)
