@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from clover_jax.data.loaders import denormalize_planner_frames, normalize_planner_frames, planner_depth_norm
+from clover_jax.data.loaders import denormalize_planner_frames, holding_target, normalize_planner_frames, planner_depth_norm
 from clover_jax.envs import layout, scene, tasks
 from clover_jax.envs.layout import ROBOT_OBS_DIM
 
@@ -251,7 +251,7 @@ class RetrievalPlanner:
                  require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False,
                  fitting_first_steps: int = 0, object_weight: float = 0.0, block_shift: str = "off",
                  match_holding: bool = False):
-        from clover_jax.data.loaders import dataset_statistics, holding_target, planner_clip_anchors, planner_clip_frames
+        from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
 
         if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
             from clover_jax.data.rlds_format import DatasetFormatError
@@ -392,11 +392,9 @@ class RetrievalPlanner:
         ro = states.obs.get("robot_obs")
         if ro is None:
             raise ValueError("match_holding reads the gripper from the observations' robot_obs: give states whose "
-                             "obs hold 'robot_obs' [B, 15]")
+                             f"obs hold 'robot_obs' [B, {ROBOT_OBS_DIM}]")
         if ro.shape[-1] != ROBOT_OBS_DIM:
             raise ValueError(f"robot_obs must hold {ROBOT_OBS_DIM} values per episode, got shape {tuple(ro.shape)}")
-        from clover_jax.data.loaders import holding_target
-
         return holding_target(ro) > 0
 
     def change(self, params, task_ids, rgbd, exclude_seg=None, memory=None, holding=None) -> jax.Array:
@@ -534,7 +532,6 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
 
     from tqdm import tqdm
 
-    from clover_jax.data.loaders import holding_target
 
     k = planner.num_frames
     if isinstance(plan_frame, bool) or int(plan_frame) != plan_frame or not 1 <= plan_frame <= k:

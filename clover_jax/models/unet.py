@@ -71,8 +71,17 @@ def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> 
     return emb
 
 
+def space_to_depth(x: jax.Array, p: int) -> jax.Array:
+    """[B, K, H, W, C] -> [B, K, H/p, W/p, p * p * C] (each p x p block becomes one position's channels)."""
+    if p == 1:
+        return x
+    b, k, h, w, c = x.shape
+    x = x.reshape(b, k, h // p, p, w // p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
+    return x.reshape(b, k, h // p, w // p, p * p * c)
+
+
 def depth_to_space(y: jax.Array, p: int) -> jax.Array:
-    """[B, K, h, w, p * p * C] -> [B, K, p h, p w, C] (each position's channels fill its p x p block)."""
+    """[B, K, h, w, p * p * C] -> [B, K, p h, p w, C], the inverse of space_to_depth."""
     if p == 1:
         return y
     b, k, h, w, c = y.shape
@@ -297,17 +306,10 @@ class VideoUNet(nn.Module):
         latents = PerceiverResampler(self.text_latents, self.text_dim, self.text_depth, name="resampler")(text, text_mask)
         emb = emb + nn.Dense(emb_dim, name="text_pool")(jnp.mean(latents, axis=1))
 
-        def space_to_depth(x):
-            if p == 1:
-                return x
-            c = x.shape[-1]
-            x = x.reshape(b, k, hh // p, p, ww // p, p, c).transpose(0, 1, 2, 4, 3, 5, 6)
-            return x.reshape(b, k, hh // p, ww // p, p * p * c)
-
-        x = space_to_depth(jnp.concatenate([x_t, jnp.broadcast_to(cond[:, None], x_t.shape)], axis=-1))
+        x = space_to_depth(jnp.concatenate([x_t, jnp.broadcast_to(cond[:, None], x_t.shape)], axis=-1), p)
         h = FrameConv(base, name="conv_in")(x)
         if self.hint:
-            h = h + FrameConv(base, zero_init=True, name="hint_in")(space_to_depth(hint))
+            h = h + FrameConv(base, zero_init=True, name="hint_in")(space_to_depth(hint, p))
         attn = lambda level, name: SpaceTimeAttention(self.heads, self.groups, self.max_frames, name=name)
         skips = [h]
         for level, ch in enumerate(self.channels):
