@@ -9,6 +9,7 @@ from clover_jax.configs.planner import get_config
 from clover_jax.models.diffusion import Diffusion, cosine_alpha_bar, min_snr_weight
 from clover_jax.models.planner import build_planner, keep_large_changes, make_planner_loss
 from clover_jax.models.unet import VideoUNet
+from clover_jax.training.checkpoint import transfer_params
 
 
 @pytest.fixture(scope="module")
@@ -464,10 +465,10 @@ def test_retrieval_hint_starts_as_the_unhinted_planner_and_is_checked(tiny):
     hinted = build_planner(hc)
     assert hinted.uses_hint and not planner.uses_hint
     hp = hinted.init(jax.random.PRNGKey(1))
-    unet_p = dict(hp["params"]["unet"])
-    assert set(unet_p) - set(params["params"]["unet"]) == {"hint_in", "hint_gate"}
-    merged = {"params": {**params["params"], "unet": {**params["params"]["unet"], "hint_in": unet_p["hint_in"],
-                                                      "hint_gate": unet_p["hint_gate"]}}}
+    assert set(hp["params"]["unet"]) - set(params["params"]["unet"]) == {"hint_in", "hint_gate"}
+    # the warm start's own transfer (train.init_partial): only the hint's parameters stay fresh
+    merged, fresh, widened = transfer_params(params, hp)
+    assert fresh and {f.split("/")[2] for f in fresh} == {"hint_in", "hint_gate"} and not widened
     b = _batch(config, b=3, seed=4)
     hint = np.random.default_rng(9).uniform(-1, 1, b["frames_rgbd"].shape).astype(np.float32)
     t = jnp.array([0.2, 0.5, 0.9])
@@ -578,8 +579,8 @@ def test_full_resolution_head_starts_as_the_network_without_it():
     hp = headed.init(jax.random.PRNGKey(1))
     assert set(hp["params"]["unet"]) - set(pp["params"]["unet"]) == {"full_res_head"}
     assert set(pp["params"]["unet"]) <= set(hp["params"]["unet"])
-    merged = {"params": {**pp["params"], "unet": {**pp["params"]["unet"],
-                                                  "full_res_head": hp["params"]["unet"]["full_res_head"]}}}
+    merged, fresh, widened = transfer_params(pp, hp)  # the warm start's own transfer (train.init_partial)
+    assert fresh and {f.split("/")[2] for f in fresh} == {"full_res_head"} and not widened
     b = _batch(c, b=2, seed=5)
     t = jnp.array([0.3, 0.8])
     x0 = lambda model, params, cond: np.asarray(model.net.apply(params, b["frames_rgbd"], cond, t, b["lang_tokens"],

@@ -257,13 +257,36 @@ def warm_start_params(directory: str, config, builder: str, params_template):
     return _single_device_uncommitted(out["ema_params"])
 
 
+def transfer_params(source, params_template) -> tuple[Any, list[str], list[str]]:
+    """The parameter tree of `params_template` with every leaf that `source` (a parameter tree of
+    a related architecture) holds at the same path and shape taken from `source`; a dense kernel
+    [n + m, k] where `source` holds [n, k] (m inputs appended) takes the source rows and zeros for
+    the m new ones, so the layer computes what it computed before until training moves them; every
+    other leaf keeps the template's (fresh) value. Returns (params, paths left fresh, paths widened).
+    What `partial_warm_start_params` applies to a checkpoint's EMA parameters."""
+    flat_source = {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(source)[0]}
+    fresh: list[str] = []
+    widened: list[str] = []
+
+    def take(path, leaf):
+        name = leaf_name(path)
+        got = flat_source.get(name)
+        if (got is not None and got.ndim == 2 and leaf.ndim == 2 and got.shape[1] == leaf.shape[1]
+                and got.shape[0] < leaf.shape[0] and name.endswith("kernel")):
+            widened.append(name)
+            return jnp.zeros(leaf.shape, leaf.dtype).at[:got.shape[0]].set(jnp.asarray(got, leaf.dtype))
+        if got is None or tuple(got.shape) != tuple(leaf.shape):
+            fresh.append(name)
+            return leaf
+        return jnp.asarray(got, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(take, params_template), fresh, widened
+
+
 def partial_warm_start_params(directory: str, builder: str, params_template) -> tuple[Any, list[str], list[str]]:
     """Like `warm_start_params`, for a run whose architecture differs from the checkpoint's in a
-    few parameters (a switch that widens one layer, say): every leaf of `params_template` whose
-    path and shape the checkpoint also holds is taken from its EMA parameters; a dense kernel
-    [n + m, k] where the checkpoint holds [n, k] (m inputs appended) takes the stored rows and
-    zeros for the m new ones (so the model starts computing what the checkpoint computed); the
-    others keep the template's (fresh) values. Returns (params, paths left fresh, paths widened).
+    few parameters (a switch that widens one layer, say): `transfer_params` from its EMA parameters
+    into `params_template`. Returns (params, paths left fresh, paths widened).
     The builder must match; a checkpoint that shares no leaf, or a missing folder, is refused."""
     directory = resolve_checkpoint_dir(directory, "warm start")
     meta = read_meta(directory)
@@ -281,25 +304,7 @@ def partial_warm_start_params(directory: str, builder: str, params_template) -> 
     mngr = _manager(directory, create=False)
     out = mngr.restore(meta["step"], args=ocp.args.Composite(ema_params=ocp.args.StandardRestore(abstract)))
     mngr.close()
-    flat_stored = {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(out["ema_params"])[0]}
-    fresh: list[str] = []
-    widened: list[str] = []
-
-    def take(path, leaf):
-        name = leaf_name(path)
-        got = flat_stored.get(name)
-        if (got is not None and got.ndim == 2 and leaf.ndim == 2 and got.shape[1] == leaf.shape[1]
-                and got.shape[0] < leaf.shape[0] and name.endswith("kernel")):
-            # a dense layer given more inputs (appended last): the stored rows, zeros for the new
-            # inputs, so the layer computes what it computed before until training moves them
-            widened.append(name)
-            return jnp.zeros(leaf.shape, leaf.dtype).at[:got.shape[0]].set(jnp.asarray(got, leaf.dtype))
-        if got is None or tuple(got.shape) != tuple(leaf.shape):
-            fresh.append(name)
-            return leaf
-        return jnp.asarray(got, leaf.dtype)
-
-    params = jax.tree_util.tree_map_with_path(take, params_template)
+    params, fresh, widened = transfer_params(out["ema_params"], params_template)
     if len(fresh) == len(jax.tree_util.tree_leaves(params_template)):
         raise CheckpointMismatchError(f"cannot warm-start from {directory}: it shares no parameter with this run")
     return _single_device_uncommitted(params), fresh, widened
