@@ -532,7 +532,6 @@ def lookup_goal_index(planner: RetrievalPlanner, table, *, plan_frame: int = 1, 
 
     from tqdm import tqdm
 
-
     k = planner.num_frames
     if isinstance(plan_frame, bool) or int(plan_frame) != plan_frame or not 1 <= plan_frame <= k:
         raise ValueError(f"plan_frame must be an integer in [1, {k}] (the planner's K), got {plan_frame!r}")
