@@ -18,7 +18,12 @@ conditioning frame. It says how predictable the future is from one frame and the
 data size, without learning. With --init_strength s < 1 (beyond the paper) every planner's sampler
 starts at time s * T from that same retrieved change, noised (SDEdit): the lookup refined by the
 model. With --tail_clips that retrieval table also holds the clips that start in a demonstration's last
-K * stride frames (`clover_jax.data.loaders.planner_clip_anchors`, beyond the paper). With --change_threshold tau > 0 (beyond the paper) every planner's pixels whose change
+K * stride frames (`clover_jax.data.loaders.planner_clip_anchors`, beyond the paper); --object_weight W,
+--block_shift MODE and --match_holding are the closed loop's other lookup options (its
+`retrieval_object_weight`, `retrieval_block_shift`, `retrieval_match_holding`; see
+`RetrievalPlanner`), so the lookup scored or refined here is the one an evaluation runs. The table is
+built as the closed loop builds it (`retrieval_planner_from_dataset`, normalised in each planner's
+own units). With --change_threshold tau > 0 (beyond the paper) every planner's pixels whose change
 against the conditioning frame is at most tau in every channel are reset to it (the low-amplitude
 haze over the static scene; `clover_jax.models.planner.keep_large_changes`).
 Goal-embedding distance: 1 - cos between the IDM's goal-query embeddings of the generated and the
@@ -167,6 +172,15 @@ def main(argv=None):
     p.add_argument("--tail_clips", action="store_true",
                    help="the retrieval table (--retrieval, --init_strength < 1, hinted planners) also holds the clips "
                         "that start in a demonstration's last K * stride frames (beyond the paper)")
+    p.add_argument("--object_weight", type=float, default=0.0,
+                   help="> 0: the lookup also weighs the task's block position (beyond the paper; as the closed "
+                        "loop's retrieval_object_weight)")
+    p.add_argument("--block_shift", default="off",
+                   help="off | full | ramp | hand: move the looked-up change by the block's (or hand's) offset "
+                        "(beyond the paper; needs --object_weight; as retrieval_block_shift)")
+    p.add_argument("--match_holding", action="store_true",
+                   help="the lookup takes a clip whose hand holds an object exactly when the clip's does (beyond "
+                        "the paper; as retrieval_match_holding)")
     p.add_argument("--reconstruction", action="store_true",
                    help="also sample every planner from the true change noised to a low time (a diagnostic)")
     a = p.parse_args(argv)
@@ -174,10 +188,20 @@ def main(argv=None):
         p.error("--clips and --batch must be >= 1")
     from clover_jax.models.planner import check_change_threshold
 
+    from clover_jax.control.retrieval_planner import Observed, check_lookup_options
+
     try:
         check_change_threshold(a.change_threshold)
     except ValueError as e:
         p.error(f"--change_threshold: {e}")
+    try:
+        lookup = check_lookup_options({"tail_clips": a.tail_clips, "object_weight": a.object_weight,
+                                       "block_shift": a.block_shift, "match_holding": a.match_holding})
+    except ValueError as e:
+        p.error(f"the lookup's options: {e}")
+    if not (a.retrieval or a.init_strength < 1) and lookup != check_lookup_options({}):
+        p.error("--tail_clips / --object_weight / --block_shift / --match_holding shape the lookup, which only "
+                "--retrieval, --init_strength < 1 or a hinted planner uses")
 
     from clover_jax.data.loaders import FrameTable, PlannerClipLoader, denormalize_planner_frames
     from clover_jax.training.checkpoint import load_model_from_checkpoint, resolve_checkpoint_dir
@@ -211,12 +235,13 @@ def main(argv=None):
     retrievals: dict = {}  # (stride, K) -> RetrievalPlanner over the train split (--retrieval, hinted planners)
 
     def retrieval_for(stride: int, stats: dict, k: int):
-        from clover_jax.control.retrieval_planner import RetrievalPlanner
+        """The closed loop's lookup (evaluate's retrieval planner, a refining planner's table) over the
+        train split, normalised with `stats` (a planner checkpoint's dataset_stats)."""
+        from clover_jax.control.retrieval_planner import retrieval_planner_from_dataset
 
         if (stride, k) not in retrievals:
-            retrievals[stride, k] = RetrievalPlanner(FrameTable.load(a.data, "train", height=size, width=size),
-                                                     num_frames=k, stride=stride, stats=stats,
-                                                     require_all_tasks=False, tail_clips=a.tail_clips)
+            retrievals[stride, k] = retrieval_planner_from_dataset(a.data, size, num_frames=k, stride=stride,
+                                                                   for_model=stats, lookup=lookup)
         return retrievals[stride, k]
 
     def clip_task_ids(loader):
@@ -225,6 +250,11 @@ def main(argv=None):
         rows, _ = loader.sample_ids(0)
         return jnp.asarray([tasks_lib.task_index(table.seg_task[s]) for s in table.frame_seg[loader.anchors[rows]]],
                            jnp.int32)
+
+    def clip_robot_obs(loader):
+        """robot_obs [B, 15] of each clip's conditioning frame (the lookup's match_holding reads it)."""
+        rows, _ = loader.sample_ids(0)
+        return jnp.asarray(table.robot_obs[loader.anchors[rows]], jnp.float32)
 
     for name, (d, planner, params, meta) in loaded.items():
         stats = meta["dataset_stats"]
@@ -244,19 +274,20 @@ def main(argv=None):
                 report["methods"]["true_one_ahead"] = score(ahead(t_rgb), ahead(t_d), t_rgb, t_d, policy,
                                                             cond_rgb=c_rgb, cond_depth=c_d)
             if a.retrieval:
-                from clover_jax.control.retrieval_planner import Observed
-
-                ret = retrieval_for(loader.stride, stats["dataset"], planner.num_frames)
-                now = Observed(obs={"rgb": jnp.asarray(c_rgb), "depth": jnp.asarray(c_d)})
+                ret = retrieval_for(loader.stride, stats, planner.num_frames)
+                now = Observed(obs={"rgb": jnp.asarray(c_rgb), "depth": jnp.asarray(c_d),
+                                    "robot_obs": clip_robot_obs(loader)})
                 r = jax.jit(ret.plan)(ret.params, clip_task_ids(loader), now)
                 report["methods"]["retrieval"] = score(np.asarray(r["rgb"]), np.asarray(r["depth"]), t_rgb, t_d, policy,
                                                        cond_rgb=c_rgb, cond_depth=c_d)
-                report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool, "tail_clips": a.tail_clips,
-                                       "tasks_without_clips": ret.tasks_without_clips}
+                report["retrieval"] = {"train_clips": ret.num_clips, "feature_pool": ret.pool, "lookup": lookup,
+                                       "tail_clips": a.tail_clips, "tasks_without_clips": ret.tasks_without_clips}
         change = None
         if planner.uses_hint or a.init_strength < 1:  # the nearest training clip's change, as in the closed loop
-            ret = retrieval_for(loader.stride, stats["dataset"], planner.num_frames)
-            change = np.asarray(jax.jit(ret.change)(ret.params, clip_task_ids(loader), jnp.asarray(clips["cond_rgbd"])))
+            ret = retrieval_for(loader.stride, stats, planner.num_frames)
+            holding = ret.holding_of(Observed(obs={"robot_obs": clip_robot_obs(loader)}))
+            change = np.asarray(jax.jit(ret.change)(ret.params, clip_task_ids(loader), jnp.asarray(clips["cond_rgbd"]),
+                                                    holding=holding))
         hints = change if planner.uses_hint else None
         inits = change if a.init_strength < 1 else None
         steps = a.steps or int(meta["config"]["sample"]["num_steps"])
@@ -286,6 +317,7 @@ def main(argv=None):
         report["planners"][name] = {"checkpoint": os.path.abspath(d), "step": meta["step"], "ddim_steps": steps,
                                     "guidance": guidance, "init_strength": a.init_strength,
                                     "retrieval_tail_clips": a.tail_clips if (planner.uses_hint or a.init_strength < 1) else None,
+                                    "lookup": lookup if (planner.uses_hint or a.init_strength < 1) else None,
                                     "change_threshold": a.change_threshold,
                                     "skip_sigma_data": float(meta["config"]["diffusion"].get("skip_sigma_data", 0.0)),
                                     "flow_weight": meta["config"]["flow"]["weight"],

@@ -267,3 +267,49 @@ def test_a_planner_sampled_from_the_retrieved_change(trained, dataset):
     with pytest.raises(ValueError, match="start time"):
         DiffusionPlanner(plain.planner, plain.params, plain.norm, encoder=HashEncoder(), init_strength=0.5,
                          num_steps=t, retrieval=planner.retrieval)
+
+
+def test_eval_planner_builds_the_closed_loops_lookup_with_its_options(trained, dataset, tmp_path, monkeypatch):
+    """experiments.eval_planner scores (--retrieval) and refines (--init_strength < 1) the lookup that
+    an evaluation runs: built by retrieval_planner_from_dataset with the lookup options given on its
+    command line, in the planner's own units, and recorded in the report; lookup options that
+    nothing would use, or that the lookup refuses, are command-line errors before anything loads."""
+    import warnings
+
+    from clover_jax.control import retrieval_planner as rp
+    from experiments import eval_planner
+
+    config, workdir, _, _ = trained
+    built = []
+    real = rp.retrieval_planner_from_dataset
+
+    def spy(*args, **kwargs):
+        built.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(rp, "retrieval_planner_from_dataset", spy)
+    out = str(tmp_path / "eval.json")
+    base = ["--ckpt", workdir, "--policy", "", "--data", dataset, "--clips", "2", "--batch", "2", "--steps", "2",
+            "--out", out]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the synthetic data lacks most tasks and records no scene signature
+        eval_planner.main(base + ["--retrieval", "--init_strength", "0.5", "--tail_clips", "--object_weight", "100",
+                                  "--block_shift", "full", "--match_holding"])
+    want = {"tail_clips": True, "fitting_first_steps": 0, "object_weight": 100.0, "block_shift": "full",
+            "match_holding": True}
+    assert len(built) == 1 and built[0]["lookup"] == want  # one table, shared by the baseline row and the init
+    assert "dataset" in built[0]["for_model"]  # the checkpoint's dataset_stats: the planner's own units
+    report = json.load(open(out))
+    assert report["retrieval"]["lookup"] == want and report["planners"]["flow"]["lookup"] == want
+    for name in ("retrieval", "flow", "copy_frame"):
+        assert np.isfinite(report["methods"][name]["ssim"]).all() and len(report["methods"][name]["ssim"]) == \
+            config.model.num_frames
+    # the plain sampler records no lookup; lookup options without a lookup, or refused ones, stop at once
+    eval_planner.main(base)
+    assert json.load(open(out))["planners"]["flow"]["lookup"] is None and len(built) == 1
+    for bad in (["--object_weight", "100"], ["--retrieval", "--block_shift", "full"],
+                ["--retrieval", "--object_weight", "-1"], ["--retrieval", "--block_shift", "sideways",
+                                                           "--object_weight", "1"]):
+        with pytest.raises(SystemExit):
+            eval_planner.main(base + bad)
+    assert len(built) == 1
