@@ -36,6 +36,7 @@ from clover_jax.envs import env as env_lib
 from clover_jax.envs.env import EnvConfig, InitialCondition, PlayTableEnv
 from clover_jax.envs.experts import ScriptedExpert
 from clover_jax.envs.sequences import SequenceRecorder
+from clover_jax.host import host_description
 from clover_jax.language import instructions
 from clover_jax.configs.overrides import apply_overrides
 from data_pipelines.rlds_dataset import RLDSWriter
@@ -187,6 +188,7 @@ def generate(config, out: str, progress: bool = True) -> dict:
 
         result = writer.write(episodes(), total=n * len(scenes))
         stats["seconds"] = time.time() - t0
+        stats["host"] = host_description()  # the episodes depend on it (clover_jax.host)
         stats["writer"] = {k: v for k, v in result.items() if isinstance(v, (int, float, str))}
         with open(stats_path, "w") as f:
             json.dump(stats, f, indent=1)

@@ -28,10 +28,13 @@ end), so a killed run restarts from zero. This writer produces TFDS's own layout
 Resumability: episodes arrive in a fixed order and are cut into shards of ``episodes_per_shard``
 (the last may be shorter). A shard is written to ``.tmp-<name>-<pid>``, fsynced and renamed when
 complete; then ``progress-<split>.json`` (the manifest: shards with their episode ids, bytes,
-sha256, and ``complete``) is replaced atomically. A killed run loses at most the shard in progress;
+sha256, the host that wrote them (``clover_jax.host.host_description``), and ``complete``) is
+replaced atomically. A killed run loses at most the shard in progress;
 a new writer on the same folder reads the manifest and continues after the last complete shard.
 Shard bytes depend only on the episodes and ``episodes_per_shard``, so kill-and-resume gives
-byte-identical shards to an uninterrupted run (tested in tests/test_dataset.py).
+byte-identical shards to an uninterrupted run (tested in tests/test_dataset.py). The simulated
+episodes themselves are bit-identical only on hosts of the same vector extension and library
+versions (``clover_jax.host``): the shards' ``host`` says where each was rendered.
 
 Usage (what the producer passes; one dict per episode, numpy arrays, T steps)::
 
@@ -78,6 +81,7 @@ from clover_jax.data.rlds_format import (
     shard_filename,
     write_json_atomic,
 )
+from clover_jax.host import host_description
 
 
 class EpisodeError(ValueError):
@@ -309,6 +313,9 @@ class RLDSWriter:
         self.progress, self.description = progress, description
         self._encoder = encoder
         self._emb_cache: dict[str, np.ndarray] = {}
+        # each shard names the host that rendered it: simulated episodes differ between hosts of
+        # another vector extension (clover_jax.host), so a split resumed elsewhere says so
+        self._host = host_description()
         self._features = make_features(self.height, self.width)
         os.makedirs(self.path, exist_ok=True)
         self.config = {"height": self.height, "width": self.width, "episodes_per_shard": self.episodes_per_shard,
@@ -401,7 +408,8 @@ class RLDSWriter:
             os.fsync(f.fileno())
         os.replace(tmp, final)
         entry = {"index": index, "file": name, "num_episodes": len(records), "num_steps": sum(r[2] for r in records),
-                 "num_bytes": os.path.getsize(final), "sha256": sha, "episode_ids": [r[0] for r in records]}
+                 "num_bytes": os.path.getsize(final), "sha256": sha, "episode_ids": [r[0] for r in records],
+                 "host": self._host}
         with _locked(self.path):
             self._prog["shards"].append(entry)
             write_json_atomic(progress_path(self.path, self.split), self._prog)

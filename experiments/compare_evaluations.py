@@ -15,9 +15,12 @@ against open loop of another; A may equal B), labelled "MA:MB".
 A and B may each be a comma-separated list of reports, one per chain seed (A1,A2 B1,B2): report i
 of A is paired with report i of B (same scene, chain seed, budget), and the paired chains of all
 seeds are joined into one bootstrap; a chain seed listed twice is refused (it would count the
-same chains twice). `same_host` says whether every report records the same machine and library
-versions (`experiments.reporting.host_description`; None when a report predates the record):
-across machines the per-chain results carry extra noise from contact dynamics.
+same chains twice). `same_host` says whether every report records the same machine, vector
+extension and library versions (`clover_jax.host.hosts_match`; None when a report predates the
+record or one of its fields): across machines the per-chain results carry extra noise from
+contact dynamics. `same_lookup_data` says the same of the clip table a lookup-using planner read
+(the reports' `lookup_data` fingerprints; None when a report predates it or uses no lookup): the
+data regenerated on another host holds other demonstrations.
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ import argparse
 import json
 import sys
 
+from clover_jax.host import hosts_match
 from experiments.reporting import emit_report
 
 
@@ -77,9 +81,11 @@ def compare(a, b, methods: list[str] | None = None, pairs: list[tuple[str, str]]
             raise ValueError(f"no method in both reports (A: {list(a_reps[0]['methods'])}, B: {list(b_reps[0]['methods'])})")
         rows = [(m, m, m) for m in common]
     chain_seed = a_reps[0]["config"]["chain_seed"] if len(a_reps) == 1 else [s for s, _ in seeds]
-    hosts = [r.get("host") for r in a_reps + b_reps]
-    same_host = None if any(h is None for h in hosts) else all(h == hosts[0] for h in hosts)
-    out = {"scene": a_reps[0]["config"]["scene"], "chain_seed": chain_seed, "same_host": same_host, "methods": {}}
+    same_host = hosts_match([r.get("host") for r in a_reps + b_reps])
+    lookups = [(r.get("lookup_data") or {}).get("fingerprint") for r in a_reps + b_reps]
+    same_lookup = None if any(f is None for f in lookups) else all(f == lookups[0] for f in lookups)
+    out = {"scene": a_reps[0]["config"]["scene"], "chain_seed": chain_seed, "same_host": same_host,
+           "same_lookup_data": same_lookup, "methods": {}}
     for label, ma, mb in rows:
         sa, sb = [], []
         for ra, rb in zip(a_reps, b_reps):
@@ -128,6 +134,8 @@ def main(argv=None):
         print(format_paired(m, d), file=sys.stderr)
     if res["same_host"] is False:
         print("note: the reports come from different machines or library versions (see their 'host')", file=sys.stderr)
+    if res["same_lookup_data"] is False:
+        print("note: the reports' planners looked plans up in different data (see their 'lookup_data')", file=sys.stderr)
     emit_report(res, args.out)
 
 

@@ -34,7 +34,8 @@ from clover_jax.configs import evaluation as eval_configs
 from clover_jax.configs.overrides import apply_overrides
 from clover_jax.control import methods as methods_lib
 from clover_jax.control.expert_assist import EXPERT_CHANNELS, check_source, loop_state
-from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report, host_description
+from clover_jax.host import host_description
+from experiments.reporting import ENV_FAILURE_COUNTERS, closed_loop_summary, emit_report
 
 
 def _finite_json(x):
@@ -253,6 +254,19 @@ def record_videos(env, controller, rows: list, chains: list, *, seed: int, budge
             save_gif(path, [np.repeat(np.repeat(f, 2, 0), 2, 1) for f in clip], fps=15)
             paths.append(path)
     return paths
+
+
+def lookup_data_identity(planner, path: str) -> dict | None:
+    """{"path", "fingerprint", "num_steps", "num_segments"} of the clip table that `planner` looks
+    plans up in (a RetrievalPlanner, or a DiffusionPlanner refining or hinted by one); None when it
+    uses none. The lookup's frames are this machine's regeneration of the data, which differs
+    between hosts of another vector extension (`clover_jax.host`), so the report names it."""
+    from clover_jax.control.retrieval_planner import RetrievalPlanner
+
+    table = planner if isinstance(planner, RetrievalPlanner) else getattr(planner, "retrieval", None)
+    if table is None:
+        return None
+    return {"path": path, **table.table_identity}
 
 
 def build_controller(planner_kind: str, cfg, env, *, size: int):
@@ -476,7 +490,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     env, data_cfg = evaluation_env(cfg, ckpt_key)
     size = env.config.image_size
     t0 = time.time()
-    reports, walls, videos, uses_lookup = {}, {}, [], False
+    reports, walls, videos, uses_lookup, lookup_data = {}, {}, [], False, None
     groups = {}
     for row in rows:
         groups.setdefault(row.planner, []).append(row)
@@ -485,6 +499,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
         ctrl = build_controller(planner_kind, cfg, env, size=size)
         planner = getattr(ctrl, "planner", None)  # the retrieval planner, or a diffusion planner with its table
         uses_lookup |= planner_kind == "retrieval" or getattr(planner, "retrieval", None) is not None
+        lookup_data = lookup_data or lookup_data_identity(planner, str(cfg.retrieval_data))
         res = evaluate_rows(env, ctrl, group, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
                             batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
         if planner_kind is not None and int(cfg.videos) > 0 and video_dir:
@@ -504,6 +519,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
         ("planner_ckpt", any(r.planner == "diffusion" for r in rows))) if used}
     return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents, "num_chains": len(chains),
             "methods": reports, "reference": ref, "paired_vs_reference": paired, "uses_lookup": uses_lookup,
+            "lookup_data": lookup_data,
             "action_space": action_space(env.config), "data_action_space": action_space(data_cfg),
             "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls, "videos": videos,
             "device": str(jax.devices()[0].platform), "host": host_description()}

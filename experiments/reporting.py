@@ -6,7 +6,6 @@
     closed_loop_summary(num_successes, chains, seed=..., planner=..., checkpoint=...,
                         failure_counters=..., extra=...)
                                                   the common JSON of a closed-loop chain run
-    host_description()                            the machine and library versions a run used
 """
 from __future__ import annotations
 
@@ -19,31 +18,6 @@ import numpy as np
 
 # the env's per-episode failure counters (clover_jax.envs.env.PlayTableEnv: State.metrics)
 ENV_FAILURE_COUNTERS = ("nonfinite_actions", "clipped_actions", "diverged_steps")
-
-
-def host_description() -> dict:
-    """{"cpu", "cores", "python", "jax", "jaxlib", "mujoco"}: what a closed-loop figure depends on
-    beyond its config. The same run repeats chain for chain on one machine, but contact dynamics
-    amplify the last-bit float differences of another CPU's compiled code, so per-chain results
-    differ between machines (measured: 6 of 16 chains ended at another length); a paired
-    comparison is tightest between reports of one host."""
-    import platform
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.lower().startswith("model name")]
-        if names:
-            cpu = names[0]
-    except OSError:
-        pass
-    versions = {}
-    for mod in ("jax", "jaxlib", "mujoco"):
-        try:
-            versions[mod] = __import__(mod).__version__
-        except (ImportError, AttributeError):
-            versions[mod] = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), **versions}
 
 
 def with_config_defaults(report: dict) -> dict:

@@ -385,6 +385,10 @@ def test_kill_and_resume_is_byte_identical(tmp_path):
     assert json.load(open(os.path.join(part, "progress-train.json")))["shards"] == \
         json.load(open(os.path.join(ref, "progress-train.json")))["shards"]
     assert FrameTable.load(part, "train").num_frames == N_TRAIN * T
+    # each shard names the host that rendered it (episodes differ between vector extensions)
+    from clover_jax.host import host_description
+
+    assert all(sh["host"] == host_description() for sh in state["shards"] + w._prog["shards"])
     # the producer may also leave the done episodes out (after an exception mid-run here)
     skip = str(tmp_path / "skip")
 
@@ -638,6 +642,14 @@ def test_retrieval_planner_finds_a_clip_in_its_own_table_through_a_desk_colour_c
     assert planner.tasks_without_clips and set(planner.tasks_without_clips).isdisjoint(table.seg_task)
     ld = PlannerClipLoader(table, 6, seed=3, num_frames=3, stride=2, encoder=HashEncoder(), stats=None)
     assert planner.num_clips == ld.num_anchors
+    # an evaluation report names the frames plans come from, directly or through a refining planner
+    from experiments.evaluate import lookup_data_identity
+
+    ident = {"path": "p", "fingerprint": table.fingerprint, "num_steps": table.num_frames,
+             "num_segments": len(table.seg_start)}
+    assert lookup_data_identity(planner, "p") == ident
+    assert lookup_data_identity(types.SimpleNamespace(retrieval=planner), "p") == ident
+    assert lookup_data_identity(types.SimpleNamespace(retrieval=None), "p") is None
     with pytest.warns(UserWarning, match="copy-frame plans"):
         tails = RetrievalPlanner(table, num_frames=3, stride=2, require_all_tasks=False, tail_clips=True)
     assert tails.num_clips == PlannerClipLoader(table, 6, num_frames=3, stride=2, encoder=HashEncoder(),

@@ -433,14 +433,27 @@ def test_compare_evaluations_pairs_the_common_chains(tmp_path):
         ce.compare([a, a], [b, b])
     with pytest.raises(ValueError, match="chain_seed"):
         ce.compare([a, a1], [b1, b])
-    # the machine: unknown when a report predates the record, else whether all reports share it
-    from experiments.reporting import host_description
+    # the machine: unknown when a report predates the record or one of its fields, else whether all
+    # reports share it (the vector extension included: one model name covers AVX2 and AVX-512 hosts)
+    from clover_jax.host import host_description, vector_extension
 
     here = host_description()
-    assert set(here) == {"cpu", "cores", "python", "jax", "jaxlib", "mujoco"} and here["jax"] and here["cores"] >= 1
-    assert res["same_host"] is None
+    assert set(here) == {"cpu", "isa", "cores", "python", "jax", "jaxlib", "mujoco", "xla_flags"}
+    assert here["jax"] and here["cores"] >= 1
+    assert vector_extension({"fpu", "avx", "avx2", "avx512f"}) == "avx512f"
+    assert vector_extension({"fpu", "avx", "avx2"}) == "avx2" and vector_extension({"fpu"}) is None
+    assert res["same_host"] is None and res["same_lookup_data"] is None
     assert ce.compare(dict(a, host=here), dict(b, host=here))["same_host"] is True
     assert ce.compare(dict(a, host=here), dict(b, host={**here, "cpu": "another CPU"}))["same_host"] is False
+    assert ce.compare(dict(a, host=here), dict(b, host={**here, "isa": "avx2" if here["isa"] != "avx2" else "avx"})
+                      )["same_host"] is False
+    older = {k: v for k, v in here.items() if k not in ("isa", "xla_flags")}  # a report of before the fields
+    assert ce.compare(dict(a, host=here), dict(b, host=older))["same_host"] is None
+    # the lookup's data: whether the planners looked plans up in the same frames
+    la, lb = {"path": "d", "fingerprint": "f1", "num_steps": 10, "num_segments": 2}, {"fingerprint": "f2"}
+    assert ce.compare(dict(a, lookup_data=la), dict(b, lookup_data=la))["same_lookup_data"] is True
+    assert ce.compare(dict(a, lookup_data=la), dict(b, lookup_data=lb))["same_lookup_data"] is False
+    assert ce.compare(dict(a, lookup_data=la), dict(b, lookup_data=None))["same_lookup_data"] is None
 
 
 def test_merged_sweep_points_must_share_chains_checkpoint_and_settings():

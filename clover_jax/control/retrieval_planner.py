@@ -259,6 +259,9 @@ class RetrievalPlanner:
             raise DatasetFormatError(f"{table.path!r} holds relabelling data (pair_goal 'last_frame'), not demonstration videos")
         self.num_frames, self.stride, self.pool = int(num_frames), int(stride), int(pool)
         self.dataset_stats = stats if stats is not None else dataset_statistics(table)
+        # the clips' own data (dataset_stats may be a consuming model's): which frames plans come from
+        self.table_identity = {"fingerprint": table.fingerprint, "num_steps": int(table.num_frames),
+                               "num_segments": int(len(table.seg_start))}
         self.norm = planner_depth_norm(self.dataset_stats)
         self.tail_clips = bool(tail_clips)
         self.fitting_first_steps = check_fitting_first_steps(fitting_first_steps, self.tail_clips)
