@@ -490,16 +490,15 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
     env, data_cfg = evaluation_env(cfg, ckpt_key)
     size = env.config.image_size
     t0 = time.time()
-    reports, walls, videos, uses_lookup, lookup_data = {}, {}, [], False, None
+    reports, walls, videos, lookup_data = {}, {}, [], None
     groups = {}
     for row in rows:
         groups.setdefault(row.planner, []).append(row)
     for planner_kind, group in groups.items():
         t = time.time()
         ctrl = build_controller(planner_kind, cfg, env, size=size)
-        planner = getattr(ctrl, "planner", None)  # the retrieval planner, or a diffusion planner with its table
-        uses_lookup |= planner_kind == "retrieval" or getattr(planner, "retrieval", None) is not None
-        lookup_data = lookup_data or lookup_data_identity(planner, str(cfg.retrieval_data))
+        # the retrieval planner, or a diffusion planner with its table (wrappers pass the planner on)
+        lookup_data = lookup_data or lookup_data_identity(getattr(ctrl, "planner", None), str(cfg.retrieval_data))
         res = evaluate_rows(env, ctrl, group, chains, seed=int(cfg.chain_seed), budget=int(cfg.budget),
                             batch=int(cfg.batch), track=bool(cfg.failures), progress=progress)
         if planner_kind is not None and int(cfg.videos) > 0 and video_dir:
@@ -518,7 +517,7 @@ def run_evaluation(cfg, progress: bool = True, video_dir: str = "") -> dict:
         ("idm_ckpt", any(r.planner for r in rows)), ("bc_ckpt", any(r.planner is None for r in rows)),
         ("planner_ckpt", any(r.planner == "diffusion" for r in rows))) if used}
     return {"config": _finite_json(json.loads(cfg.to_json_best_effort())), "checkpoints": idents, "num_chains": len(chains),
-            "methods": reports, "reference": ref, "paired_vs_reference": paired, "uses_lookup": uses_lookup,
+            "methods": reports, "reference": ref, "paired_vs_reference": paired, "uses_lookup": lookup_data is not None,
             "lookup_data": lookup_data,
             "action_space": action_space(env.config), "data_action_space": action_space(data_cfg),
             "wall_s": round(time.time() - t0, 1), "wall_s_by_planner": walls, "videos": videos,

@@ -173,6 +173,11 @@ def test_arm_gain_scales_each_arm_channel_and_passes_the_state_through():
     from clover_jax.control.arm_gain import ArmGain
 
     ctrl = ArmGain(_Policy(), (1, 1, 1, 1, 1, 0))
+    assert ctrl.planner is None  # the wrapped loop's planner, passed on (a report reads its lookup)
+    inner = _Policy()
+    inner.planner = object()
+    assert ArmGain(inner, (1,) * 6).planner is inner.planner
+    assert ExpertAssist(inner, _Expert(), "arm").planner is inner.planner
     states = {"x": jnp.zeros((4, 2))}
     cs = ctrl.init(ctrl.params, jnp.arange(4), states, None)
     for _ in range(3):

@@ -31,6 +31,7 @@ class ArmGain:
             raise ValueError("ArmGain wraps a batched controller (attribute batched = True)")
         self.controller, self.gains = controller, check_gains(gains)
         self.params = controller.params
+        self.planner = getattr(controller, "planner", None)  # what a report reads of the loop it wraps
 
     def init(self, params, task_ids, states, rng, **kwargs):
         return self.controller.init(params, task_ids, states, rng, **kwargs)

@@ -67,6 +67,7 @@ class ExpertAssist:
             raise ValueError("ExpertAssist wraps a batched controller (attribute batched = True)")
         self.controller, self.expert, self.source = controller, expert, check_source(source)
         self.params = controller.params
+        self.planner = getattr(controller, "planner", None)  # what a report reads of the loop it wraps
 
     def init(self, params, task_ids, states, rng, **kwargs) -> AssistState:
         loop = self.controller.init(params, task_ids, states, rng, **kwargs)
