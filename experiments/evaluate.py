@@ -395,12 +395,16 @@ def check_config(cfg) -> list:
         check_change_threshold(cfg.planner.change_threshold)
     except ValueError as e:
         raise ValueError(f"planner.change_threshold: {e}") from None
-    if any(r.planner == "retrieval" for r in rows):
+    refines_lookup = any(r.planner == "diffusion" for r in rows) and float(cfg.planner.init_strength) < 1.0
+    if any(r.planner == "retrieval" for r in rows) or refines_lookup:
+        from clover_jax.control.retrieval_planner import dataset_paths
         from clover_jax.data.rlds_format import open_split
 
         if not cfg.retrieval_data:
-            raise ValueError("control.ablation_planner = 'retrieval' needs retrieval_data (a dataset path)")
-        open_split(str(cfg.retrieval_data), "train")  # a missing or incomplete dataset is refused here
+            user = "retrieval" if not refines_lookup else "diffusion with planner.init_strength < 1"
+            raise ValueError(f"control.ablation_planner = {user!r} needs retrieval_data (a dataset path)")
+        for path in dataset_paths(str(cfg.retrieval_data)):
+            open_split(path, "train")  # a missing or incomplete dataset is refused here
     if cfg.control.expert_assist:
         check_source(str(cfg.control.expert_assist))
     if tuple(cfg.control.arm_gain):

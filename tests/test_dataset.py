@@ -1095,3 +1095,30 @@ def test_lookup_goals_show_the_lookups_plan_frame_from_another_demonstration(tab
         PolicyPairLoader(table, 16, lookup_goal_fraction=1.0, lookup_goals=goals)
     with pytest.raises(ValueError, match="needs lookup_goals"):
         PolicyPairLoader(table, 16, lookup_goal_fraction=0.5)
+
+
+def test_retrieval_planner_looks_up_clips_in_several_datasets(dataset, tmp_path):
+    """retrieval_data "A,B" (evaluate.py): the lookup's table is the union of both train splits, and
+    its identity in reports is the union's; an empty entry, a dataset named twice or no path is refused."""
+    import warnings
+
+    from clover_jax.control.retrieval_planner import dataset_paths, retrieval_planner_from_dataset
+
+    other = str(tmp_path / "more" / "1.0.0")
+    _write(other, "train", n=2, scene="B")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # tasks without clips get copy-frame plans
+        one, two = (retrieval_planner_from_dataset(p, H, num_frames=3, stride=2) for p in (dataset, other))
+        both = retrieval_planner_from_dataset(f"{dataset}, {other}", H, num_frames=3, stride=2)
+    assert both.num_clips == one.num_clips + two.num_clips
+    assert both.table_identity["num_steps"] == one.table_identity["num_steps"] + two.table_identity["num_steps"]
+    assert both.table_identity["num_segments"] == one.table_identity["num_segments"] + two.table_identity["num_segments"]
+    union = FrameTable.concatenate([FrameTable.load(p, "train", height=H, width=W) for p in (dataset, other)])
+    assert both.table_identity["fingerprint"] == union.fingerprint != one.table_identity["fingerprint"]
+    np.testing.assert_array_equal(np.asarray(both.params["task"]),
+                                  np.concatenate([np.asarray(one.params["task"]), np.asarray(two.params["task"])]))
+    assert dataset_paths(f" {dataset} ,{other}") == [dataset, other]
+    for bad, why in [("", "needs a dataset path"), (f"{dataset},,{other}", "empty entry"),
+                     (f"{dataset},{dataset}", "twice")]:
+        with pytest.raises(ValueError, match=why):
+            retrieval_planner_from_dataset(bad, H, num_frames=3, stride=2)

@@ -179,6 +179,18 @@ def test_bad_method_settings_are_clear_errors():
     cfg.retrieval_data = "/nonexistent/clover_rlds"
     with pytest.raises(DatasetFormatError, match="does not exist"):
         check_config(cfg)
+    cfg.retrieval_data = "/nonexistent/a,,/nonexistent/b"  # several datasets: each entry is checked
+    with pytest.raises(ValueError, match="empty entry"):
+        check_config(cfg)
+    # a diffusion planner that refines the lookup needs its data too
+    cfg = eval_config("cpu")
+    cfg.methods, cfg.control.ablation_planner, cfg.planner.init_strength = "timeout", "diffusion", 0.1
+    cfg.retrieval_data = ""
+    with pytest.raises(ValueError, match="init_strength < 1' needs retrieval_data"):
+        check_config(cfg)
+    cfg.retrieval_data = "/nonexistent/clover_rlds"
+    with pytest.raises(DatasetFormatError, match="does not exist"):
+        check_config(cfg)
     # the diffusion planner's sampler settings are refused before anything loads
     for key, value, msg in (("sentences", "test", "planner.sentences"), ("init_strength", 0.0, "init_strength"),
                             ("init_strength", 1.5, "init_strength"), ("change_threshold", -0.1, "change_threshold"),

@@ -52,7 +52,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.bc_ckpt = defaults.BC_CHECKPOINT
     c.planner_ckpt = defaults.PLANNER_CHECKPOINT
     # the dataset whose train split the retrieval planner plans from (control.ablation_planner = "retrieval",
-    # a diagnostic baseline beyond the paper: clover_jax.control.retrieval_planner)
+    # a diagnostic baseline beyond the paper: clover_jax.control.retrieval_planner), and that a diffusion planner
+    # refines (planner.init_strength < 1); several datasets, comma-separated, give one table of all their clips
     c.retrieval_data = "data/clover_rlds/1.0.0"
     # beyond the paper, off: that table also holds the clips starting in a demonstration's last K * stride
     # frames (their futures end on its final frame; clover_jax.data.loaders.planner_clip_anchors)

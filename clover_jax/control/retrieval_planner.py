@@ -444,12 +444,28 @@ class RetrievalPlanner:
         return {"rgb": rgb_out, "depth": depth_out}
 
 
+def dataset_paths(spec: str) -> list[str]:
+    """The dataset paths of a lookup's `retrieval_data`: one path, or several comma-separated (blanks
+    around each ignored); an empty spec, an empty entry or a path named twice is a ValueError."""
+    parts = [p.strip() for p in str(spec).split(",")]
+    if not spec or not any(parts):
+        raise ValueError("the retrieval planner needs a dataset path (config: retrieval_data)")
+    if not all(parts):
+        raise ValueError(f"retrieval_data {spec!r} holds an empty entry: give dataset paths separated by single commas")
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"retrieval_data {spec!r} names a dataset twice: its clips would count twice in the lookup")
+    return parts
+
+
 def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8, stride: int = 5,
                                    split: str = "train", require_all_tasks: bool = False,
                                    for_model: dict | None = None, lookup: dict | None = None) -> RetrievalPlanner:
     """A RetrievalPlanner over split `split` of the dataset at `path`, decoded at `size` px (tasks
     the demonstrations lack get copy-frame plans, with a warning, unless require_all_tasks);
-    lookup: its options beyond the paper (`check_lookup_options`; default all off).
+    lookup: its options beyond the paper (`check_lookup_options`; default all off). `path` may
+    name several datasets, comma-separated (`dataset_paths`): the table is then the union of
+    their splits (`FrameTable.concatenate`, which refuses another resolution, look or action
+    space), e.g. the demonstrations plus more demonstrations recorded with other seeds.
 
     for_model: the dataset_stats of a model checkpoint that consumes the plans (a hinted or
     retrieval-initialised diffusion planner): the frames are then normalised with the model's
@@ -458,10 +474,9 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
     from clover_jax.data.loaders import FrameTable
     from clover_jax.envs import scene
 
-    if not path:
-        raise ValueError("the retrieval planner needs a dataset path (config: retrieval_data)")
+    paths = dataset_paths(path)
     lookup = check_lookup_options(lookup)  # before the table is read
-    table = FrameTable.load(path, split, height=size, width=size)
+    table = FrameTable.concatenate([FrameTable.load(p, split, height=size, width=size) for p in paths])
     stats = None
     if for_model:  # a checkpoint that records no statistics leaves the table's own
         scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
