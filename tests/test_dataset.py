@@ -1109,6 +1109,7 @@ def test_retrieval_planner_looks_up_clips_in_several_datasets(dataset, tmp_path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # tasks without clips get copy-frame plans
         one, two = (retrieval_planner_from_dataset(p, H, num_frames=3, stride=2) for p in (dataset, other))
+    with pytest.warns(UserWarning, match=f"in '{dataset},{other}' \\(train\\)"):  # the warning names the union
         both = retrieval_planner_from_dataset(f"{dataset}, {other}", H, num_frames=3, stride=2)
     assert both.num_clips == one.num_clips + two.num_clips
     assert both.table_identity["num_steps"] == one.table_identity["num_steps"] + two.table_identity["num_steps"]

@@ -205,7 +205,8 @@ class RetrievalPlanner:
     """See the module docstring.
 
     table: a `FrameTable` of the training split; num_frames K, stride: the clips' shape; stats:
-    normalisation statistics (default: the table's `dataset_statistics`); pool: feature pooling.
+    normalisation statistics (default: the table's `dataset_statistics`); pool: feature pooling;
+    source: how error messages and warnings name the table's data (default: its path).
     A task without a training clip is a ValueError, unless require_all_tasks=False: then its
     episodes get the current frame as every sub-goal (a copy-frame plan). tail_clips (beyond the
     paper, off): the table also holds the clips that start in a demonstration's last K * stride
@@ -250,13 +251,15 @@ class RetrievalPlanner:
     def __init__(self, table, *, num_frames: int = 8, stride: int = 5, stats: dict | None = None, pool: int = DEFAULT_POOL,
                  require_all_tasks: bool = True, chunk: int = 2048, tail_clips: bool = False,
                  fitting_first_steps: int = 0, object_weight: float = 0.0, block_shift: str = "off",
-                 match_holding: bool = False):
+                 match_holding: bool = False, source: str | None = None):
         from clover_jax.data.loaders import dataset_statistics, planner_clip_anchors, planner_clip_frames
+
+        source = table.path if source is None else source  # how messages name the data (a union: all its paths)
 
         if table.goal_last.any():  # as PlannerClipLoader refuses it: no videos to look motion up in
             from clover_jax.data.rlds_format import DatasetFormatError
 
-            raise DatasetFormatError(f"{table.path!r} holds relabelling data (pair_goal 'last_frame'), not demonstration videos")
+            raise DatasetFormatError(f"{source!r} holds relabelling data (pair_goal 'last_frame'), not demonstration videos")
         self.num_frames, self.stride, self.pool = int(num_frames), int(stride), int(pool)
         self.dataset_stats = stats if stats is not None else dataset_statistics(table)
         # the clips' own data (dataset_stats may be a consuming model's): which frames plans come from
@@ -276,9 +279,9 @@ class RetrievalPlanner:
         present = set(names)
         missing = [t for t in tasks.TASK_NAMES if t not in present]
         if missing and require_all_tasks:
-            raise ValueError(f"no training clip of task(s) {missing} in {table.path!r} ({table.split})")
+            raise ValueError(f"no training clip of task(s) {missing} in {source!r} ({table.split})")
         if missing:
-            warnings.warn(f"no training clip of task(s) {missing} in {table.path!r} ({table.split}): their "
+            warnings.warn(f"no training clip of task(s) {missing} in {source!r} ({table.split}): their "
                           "episodes get copy-frame plans", stacklevel=2)
         self.tasks_without_clips = missing
         feats, centres, seen = [], [], []
@@ -482,7 +485,7 @@ def retrieval_planner_from_dataset(path: str, size: int, *, num_frames: int = 8,
         scene.check_frames_match(table.scene_signature, for_model, "the planner", path)
         stats = for_model.get("dataset") or for_model
     return RetrievalPlanner(table, num_frames=num_frames, stride=stride, require_all_tasks=require_all_tasks,
-                            stats=stats, **lookup)
+                            stats=stats, source=",".join(paths), **lookup)
 
 
 # bump when lookup_goal_index's result for the same inputs changes (invalidates its cache files)
